@@ -1,0 +1,24 @@
+"""`beacon demo`: a short scripted run of one domain with its belief, printed and plotted."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+HELP = "run a batch of scripted episodes with the belief filter and plot it (stalk by default)"
+
+_DOMAINS = {
+    "stalk": "beacon_rl.experiments.stalk_demo",
+    "door": "beacon_rl.experiments.door_demo",
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--domain", choices=sorted(_DOMAINS), default="stalk")
+    parser.add_argument("--envs", type=int, default=8, help="batch size B of the env")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="runs/demo", help="folder for the PNGs")
+
+
+def run(args: argparse.Namespace) -> int:
+    return importlib.import_module(_DOMAINS[args.domain]).run(args)
