@@ -1,0 +1,86 @@
+"""The training view of a demonstration dataset: (observation window, action chunk) per step.
+
+Every step t of every episode is one sample: the observations o_{t-T_o+1..t} (the first
+observation repeated before the episode start) and the actions a_{t..t+T_p-1} (the last
+action repeated after the episode end), as diffusion_policy pads them. Windows never cross
+an episode boundary. Samples are gathered by index from the memory-mapped steps, so the
+particle clouds of the encoder row are not copied T_o times.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from beacon_rl.data.demo_store import DatasetError, episode_bounds, load_dataset
+
+
+def flat_features(steps: TensorDictBase, keys: Sequence) -> torch.Tensor:
+    """Concatenate the given per-step keys into one float [S, D] tensor (ints cast to float)."""
+    return torch.cat([steps.get(k).reshape(steps.shape[0], -1).to(torch.float32) for k in keys], dim=-1)
+
+
+class RowDataset:
+    """Samples of one table row: "observation" [b, T_o, D], "action" [b, T_p, A], extra window keys."""
+
+    def __init__(
+        self,
+        steps: TensorDictBase,
+        manifest: dict,
+        row: str,
+        observation_keys: Sequence,
+        window_keys: Sequence = (),
+        obs_horizon: int = 2,
+        pred_horizon: int = 4,
+    ):
+        if obs_horizon < 1 or pred_horizon < 1:
+            raise ValueError(f"obs_horizon and pred_horizon must be >= 1, got {obs_horizon}, {pred_horizon}")
+        missing = [k for k in [*observation_keys, *window_keys, "action"] if k not in steps.keys(True)]
+        if missing:
+            raise DatasetError(f"dataset has no key(s) {missing} needed by row {row!r}")
+        self.row, self.manifest = row, manifest
+        self.observation_keys, self.window_keys = tuple(observation_keys), tuple(window_keys)
+        self.obs_horizon, self.pred_horizon = obs_horizon, pred_horizon
+        self._steps = steps
+        self._observation = flat_features(steps, observation_keys)
+        self._action = steps.get("action").to(torch.float32)
+        self.episode_index = steps.get("episode").clone()
+        first, last = episode_bounds(self.episode_index)
+        t = torch.arange(steps.shape[0])
+        self._obs_idx = torch.maximum(t[:, None] - torch.arange(obs_horizon - 1, -1, -1), first[:, None])
+        self._act_idx = torch.minimum(t[:, None] + torch.arange(pred_horizon), last[:, None])
+
+    @property
+    def observation_dim(self) -> int:
+        return self._observation.shape[-1]
+
+    @property
+    def action_dim(self) -> int:
+        return self._action.shape[-1]
+
+    def __len__(self) -> int:
+        return self._observation.shape[0]
+
+    def __getitem__(self, idx: torch.Tensor) -> TensorDict:
+        idx = torch.as_tensor(idx, dtype=torch.long).reshape(-1)
+        obs_idx, act_idx = self._obs_idx[idx], self._act_idx[idx]
+        out = TensorDict(
+            {"observation": self._observation[obs_idx], "action": self._action[act_idx]}, batch_size=[idx.shape[0]]
+        )
+        for key in self.window_keys:
+            value = self._steps.get(key)
+            out.set(key, value[obs_idx.reshape(-1)].reshape(*obs_idx.shape, *value.shape[1:]).to(torch.float32))
+        return out
+
+
+def load_row_dataset(data_dir, row: str, obs_horizon: int = 2, pred_horizon: int = 4) -> RowDataset:
+    """The samples of a named Table 1 / Table 2 row from a dataset folder written by `beacon collect`."""
+    from beacon_rl.experiments.rows import get_row
+
+    spec = get_row(row)
+    steps, manifest = load_dataset(data_dir)
+    if manifest.get("domain") != spec.domain:
+        raise DatasetError(f"row {row!r} belongs to the {spec.domain} domain, {data_dir} holds {manifest.get('domain')}")
+    return RowDataset(steps, manifest, row, spec.train_keys, spec.window_keys, obs_horizon, pred_horizon)

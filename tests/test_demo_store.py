@@ -1,0 +1,106 @@
+"""Dataset folders: round trip, padding of windows at episode ends, clear errors for broken folders."""
+
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from beacon_rl.data.demo_store import DatasetError, load_dataset, read_manifest, write_dataset
+from beacon_rl.data.row_dataset import RowDataset
+
+
+def _episode(length, offset):
+    t = torch.arange(length, dtype=torch.float32) + offset
+    return TensorDict(
+        {
+            "obs": torch.stack([t, -t], -1),
+            "contact": torch.full((length, 1), -1, dtype=torch.int64),
+            "action": t[:, None].repeat(1, 2),
+            ("particles", "states"): t[:, None, None].expand(length, 3, 6).clone(),
+        },
+        [length],
+    )
+
+
+INFO = {"domain": "stalk", "demonstrator": "synthetic", "seed": 0, "k": "1.0", "discarded": 0}
+
+
+def test_round_trip_and_manifest(tmp_path):
+    manifest = write_dataset(tmp_path / "d", [_episode(3, 0), _episode(5, 100)], INFO)
+    steps, loaded = load_dataset(tmp_path / "d")
+    assert loaded == manifest and manifest["episodes"] == 2 and manifest["steps"] == 8
+    assert manifest["keys"]["particles/states"] == {"shape": [3, 6], "dtype": "float32"}
+    assert steps["episode"].tolist() == [0, 0, 0, 1, 1, 1, 1, 1]
+    assert steps["step"].tolist() == [0, 1, 2, 0, 1, 2, 3, 4]
+    assert torch.equal(steps["obs"][3], torch.tensor([100.0, -100.0]))
+
+
+def test_same_episodes_give_byte_identical_storage(tmp_path):
+    a = write_dataset(tmp_path / "a", [_episode(4, 0)], INFO)
+    b = write_dataset(tmp_path / "b", [_episode(4, 0)], INFO)
+    assert a["checksum"] == b["checksum"]
+
+
+def test_append_keeps_earlier_episodes(tmp_path):
+    write_dataset(tmp_path / "d", [_episode(3, 0)], {**INFO, "discarded": 1})
+    manifest = write_dataset(tmp_path / "d", [_episode(2, 50)], {**INFO, "discarded": 2}, append=True)
+    steps, _ = load_dataset(tmp_path / "d")
+    assert manifest["episodes"] == 2 and manifest["discarded"] == 3
+    assert steps["episode"].tolist() == [0, 0, 0, 1, 1]
+    assert not (tmp_path / "d.partial").exists() and not (tmp_path / "d.old").exists()
+
+
+def test_missing_folder_and_manifest(tmp_path):
+    with pytest.raises(DatasetError, match="does not exist"):
+        load_dataset(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="no manifest.json"):
+        load_dataset(tmp_path / "empty")
+
+
+def test_wrong_format_version(tmp_path):
+    write_dataset(tmp_path / "d", [_episode(3, 0)], INFO)
+    path = tmp_path / "d" / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest["format_version"] = 99
+    path.write_text(json.dumps(manifest))
+    with pytest.raises(DatasetError, match="version 99"):
+        read_manifest(tmp_path / "d")
+
+
+def test_corrupted_and_truncated_storage(tmp_path):
+    write_dataset(tmp_path / "d", [_episode(6, 0)], INFO)
+    memmap = tmp_path / "d" / "storage" / "obs.memmap"
+    data = bytearray(memmap.read_bytes())
+    data[0] ^= 0xFF
+    memmap.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match="checksum"):
+        load_dataset(tmp_path / "d")
+    memmap.write_bytes(bytes(data[:8]))
+    with pytest.raises(DatasetError, match="truncated"):
+        load_dataset(tmp_path / "d", verify=False)
+
+
+def test_windows_pad_and_never_cross_episodes(tmp_path):
+    write_dataset(tmp_path / "d", [_episode(3, 0), _episode(5, 100)], INFO)
+    steps, manifest = load_dataset(tmp_path / "d")
+    ds = RowDataset(steps, manifest, "test", ["obs", "contact"], [("particles", "states")], 2, 4)
+    assert len(ds) == 8 and ds.observation_dim == 3 and ds.action_dim == 2
+    s = ds[torch.tensor([0, 2, 3, 7])]
+    # episode start: the first observation repeated
+    assert s["observation"][0, :, 0].tolist() == [0.0, 0.0]
+    assert s["observation"][2, :, 0].tolist() == [100.0, 100.0]
+    # episode end: the last action repeated, never the next episode's
+    assert s["action"][1, :, 0].tolist() == [2.0, 2.0, 2.0, 2.0]
+    assert s["action"][3, :, 0].tolist() == [104.0, 104.0, 104.0, 104.0]
+    assert s["action"][2, :, 0].tolist() == [100.0, 101.0, 102.0, 103.0]
+    assert s["particles", "states"].shape == (4, 2, 3, 6)
+    assert s["particles", "states"][3, :, 0, 0].tolist() == [103.0, 104.0]
+
+
+def test_row_needs_its_keys(tmp_path):
+    write_dataset(tmp_path / "d", [_episode(3, 0)], INFO)
+    steps, manifest = load_dataset(tmp_path / "d")
+    with pytest.raises(DatasetError, match="belief"):
+        RowDataset(steps, manifest, "beacon", ["obs", "belief"])
