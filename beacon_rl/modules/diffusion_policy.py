@@ -1,0 +1,171 @@
+"""The diffusion policy: a TensorDictModule that denoises an action chunk conditioned on the observation window."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from beacon_rl.modules.condition_encoder import CONDITION_ENCODERS
+from beacon_rl.modules.noise_schedules import DDIMSchedule, DDPMSchedule
+from beacon_rl.modules.normalizer import MinMaxNormalizer
+from beacon_rl.modules.unet1d import ConditionalUnet1D
+
+SAMPLERS = ("ddpm", "ddim")
+
+
+@dataclass
+class DiffusionPolicyConfig:
+    """Everything that defines a policy's shapes, network and sampler (stored in every checkpoint).
+
+    action_low / action_high: the bounds sampled actions are clipped to after unnormalization
+    (e.g. the env's action spec); empty means the training data's per-dimension range.
+    condition / condition_kwargs: which `CONDITION_ENCODERS` entry builds the condition vector.
+    """
+
+    obs_dim: int
+    action_dim: int
+    obs_horizon: int = 2
+    pred_horizon: int = 4
+    action_horizon: int = 4
+    down_dims: tuple[int, ...] = (32, 64, 128)
+    kernel_size: int = 5
+    n_groups: int = 8
+    step_embed_dim: int = 64
+    num_train_steps: int = 100
+    sampler: str = "ddpm"
+    num_inference_steps: int = 10
+    clip_sample: bool = True
+    action_low: tuple[float, ...] = ()
+    action_high: tuple[float, ...] = ()
+    condition: str = "observation_window"
+    condition_kwargs: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.down_dims = tuple(int(d) for d in self.down_dims)
+        self.action_low = tuple(float(v) for v in self.action_low)
+        self.action_high = tuple(float(v) for v in self.action_high)
+        if self.sampler not in SAMPLERS:
+            raise ValueError(f"sampler must be one of {SAMPLERS}, got {self.sampler!r}")
+        if self.condition not in CONDITION_ENCODERS:
+            raise ValueError(f"unknown condition encoder {self.condition!r}; known: {sorted(CONDITION_ENCODERS)}")
+        if not 1 <= self.action_horizon <= self.pred_horizon:
+            raise ValueError(
+                f"action_horizon must be in [1, pred_horizon={self.pred_horizon}], got {self.action_horizon}"
+            )
+        if len(self.action_low) != len(self.action_high) or len(self.action_low) not in (0, self.action_dim):
+            raise ValueError(
+                f"action_low/action_high must both be empty or both have action_dim={self.action_dim} entries, "
+                f"got {len(self.action_low)} and {len(self.action_high)}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> DiffusionPolicyConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown DiffusionPolicyConfig fields: {unknown}")
+        return cls(**d)
+
+
+class DiffusionPolicy(TensorDictModuleBase):
+    """epsilon-prediction diffusion policy (Chi et al.) as a TensorDict module.
+
+    Reads the encoder's keys ("observation": the [T_o, obs_dim] window by default) and writes
+    "action_chunk" [T_p, act_dim] (unnormalized, clipped to the action bounds) and "action"
+    (the chunk's first action). `loss(sample_td)` is the DDPM training objective.
+    Sampling draws from `self.generator` when one is set (`set_seed`), so a seed fixes the actions.
+    """
+
+    def __init__(self, config: DiffusionPolicyConfig):
+        super().__init__()
+        self.config = config
+        self.condition_encoder = CONDITION_ENCODERS[config.condition](
+            obs_dim=config.obs_dim, obs_horizon=config.obs_horizon, **config.condition_kwargs
+        )
+        self.in_keys = list(self.condition_encoder.in_keys)
+        self.out_keys = ["action_chunk", "action"]
+        self.action_normalizer = MinMaxNormalizer(config.action_dim)
+        self.noise_net = ConditionalUnet1D(
+            action_dim=config.action_dim,
+            cond_dim=self.condition_encoder.out_dim,
+            horizon=config.pred_horizon,
+            down_dims=config.down_dims,
+            kernel_size=config.kernel_size,
+            n_groups=config.n_groups,
+            step_embed_dim=config.step_embed_dim,
+        )
+        self.train_schedule = DDPMSchedule(config.num_train_steps, config.clip_sample)
+        self.sample_schedule = (
+            self.train_schedule
+            if config.sampler == "ddpm"
+            else DDIMSchedule(config.num_train_steps, config.num_inference_steps, config.clip_sample)
+        )
+        bounds = bool(config.action_low)
+        self.register_buffer("action_low", torch.tensor(config.action_low) if bounds else torch.empty(0))
+        self.register_buffer("action_high", torch.tensor(config.action_high) if bounds else torch.empty(0))
+        self.generator: torch.Generator | None = None
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def set_seed(self, seed: int) -> DiffusionPolicy:
+        """Draw all sampling noise from a private generator seeded with `seed`."""
+        device = next(self.parameters()).device
+        self.generator = torch.Generator(device=device).manual_seed(seed)
+        return self
+
+    @torch.no_grad()
+    def fit_normalizers(self, train_td: TensorDictBase) -> None:
+        """Fit the condition and action normalizers on the training split (never on validation)."""
+        self.condition_encoder.fit(train_td)
+        self.action_normalizer.fit(train_td.get("action"))
+
+    def _check_action(self, action: torch.Tensor) -> None:
+        expected = (self.config.pred_horizon, self.config.action_dim)
+        if tuple(action.shape[-2:]) != expected:
+            raise ValueError(f"'action' must be a chunk [b, T_p={expected[0]}, {expected[1]}], got {tuple(action.shape)}")
+
+    def loss(self, sample_td: TensorDictBase, generator: torch.Generator | None = None) -> torch.Tensor:
+        """MSE(eps, eps_theta(sqrt(abar_k) a0 + sqrt(1 - abar_k) eps, k, cond)), k ~ U{0..T-1}."""
+        action = sample_td.get("action")
+        self._check_action(action)
+        x0 = self.action_normalizer.normalize(action)
+        cond = self.condition_encoder(sample_td)
+        b = x0.shape[0]
+        noise = torch.randn(x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
+        k = torch.randint(self.config.num_train_steps, (b,), generator=generator, device=x0.device)
+        x_k = self.train_schedule.add_noise(x0, noise, k)
+        return torch.nn.functional.mse_loss(self.noise_net(x_k, k, cond), noise)
+
+    @torch.no_grad()
+    def sample_chunk(self, td: TensorDictBase, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Denoise pure Gaussian noise into an unnormalized action chunk [*batch, T_p, act_dim]."""
+        generator = generator if generator is not None else self.generator
+        batch = td.batch_size
+        cond = self.condition_encoder(td.reshape(-1))
+        shape = (cond.shape[0], self.config.pred_horizon, self.config.action_dim)
+        x = torch.randn(shape, generator=generator, device=cond.device, dtype=cond.dtype)
+        for t in self.sample_schedule.timesteps():
+            k = torch.full((1,), t, device=cond.device, dtype=torch.long)
+            x = self.sample_schedule.step(self.noise_net(x, k, cond), t, x, generator)
+        action = self.action_normalizer.unnormalize(x.clamp(-1, 1))
+        if self.action_low.numel():
+            low, high = self.action_low, self.action_high
+        else:
+            low, high = self.action_normalizer.data_min, self.action_normalizer.data_max
+        action = torch.maximum(torch.minimum(action, high), low)
+        return action.reshape(*batch, *shape[1:])
+
+    def forward(self, tensordict: TensorDictBase, generator: torch.Generator | None = None) -> TensorDictBase:
+        chunk = self.sample_chunk(tensordict, generator)
+        tensordict.set("action_chunk", chunk)
+        tensordict.set("action", chunk[..., 0, :])
+        return tensordict
