@@ -11,7 +11,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from beacon_rl.envs import STALK_ALIGN_GYM_ID, StalkAlignConfig, StalkAlignEnv, render_stalk
-from beacon_rl.envs.geometry import capsule_gripper_distance, gripper_segments
+from beacon_rl.envs.geometry import capsule_axis, capsule_gripper_distance, gripper_segments
 from beacon_rl.envs.stalk_align import PymunkContact, stalk_clearance
 
 
@@ -62,8 +62,9 @@ def test_contact_labels_on_hand_built_poses(name, state, expected):
     pose = torch.zeros(3)
     obs = env.place(truth_state=state[None], pose=pose[None])
     segments = gripper_segments(pose, env.config.gripper)
+    axis = torch.stack(capsule_axis(state.double())).numpy()
     assert obs["contact"].item() == expected
-    assert PymunkContact(env.config.contact_tolerance).label(state.double().numpy(), segments.double().numpy()) == expected
+    assert PymunkContact(env.config.contact_tolerance).label(axis, state[5].item(), segments.double().numpy()) == expected
 
 
 def test_contact_matches_pymunk_and_geometry_on_random_near_poses():
@@ -97,7 +98,8 @@ def test_contact_matches_pymunk_and_geometry_on_random_near_poses():
     env = StalkAlignEnv(num_envs=len(truth), seed=0)
     labels = env.place(truth_state=truth, pose=pose)["contact"][:, 0]
     probe = PymunkContact(tol)
-    direct = torch.tensor([probe.label(s, q) for s, q in zip(truth.double().numpy(), segments.double().numpy())])
+    axes = torch.stack(capsule_axis(truth.double()), dim=1).numpy()
+    direct = torch.tensor([probe.label(a, s[5].item(), q) for a, s, q in zip(axes, truth, segments.double().numpy())])
     gap = dist - truth[:, 5:6]
     touching = gap.amin(-1) <= tol
     assert (labels == direct).all()

@@ -135,20 +135,22 @@ class PymunkContact:
         self.tolerance = tolerance
         self.space = pymunk.Space()
         self.stalk: pymunk.Segment | None = None
-        self.gripper_body = pymunk.Body(body_type=pymunk.Body.STATIC)  # outside the space: probes only
+        self.probe_body = pymunk.Body(body_type=pymunk.Body.STATIC)  # outside the space: probes are queried only
 
-    def label(self, stalk_state: np.ndarray, segments: np.ndarray) -> int:
-        """Contact label in {-1, 0, 1, 2} for one stalk [6] and gripper segments [3, 2, 2]."""
-        a0, a1 = capsule_axis(torch.as_tensor(stalk_state, dtype=torch.float64))
+    def label(self, axis: np.ndarray, radius: float, segments: np.ndarray) -> int:
+        """Contact label in {-1, 0, 1, 2} for one stalk (axis endpoints [2, 2], radius) and gripper segments [3, 2, 2].
+
+        Exact ties (the shared palm/finger corner) go to the lower index. Shapes are made
+        afresh per query: pymunk's unsafe_set_* setters left stale collision data here.
+        """
         if self.stalk is not None:
             self.space.remove(self.stalk)
-        self.stalk = pymunk.Segment(
-            self.space.static_body, tuple(a0.tolist()), tuple(a1.tolist()), float(stalk_state[5]) + self.tolerance
-        )
+        (ax, ay), (bx, by) = axis.tolist()
+        self.stalk = pymunk.Segment(self.space.static_body, (ax, ay), (bx, by), float(radius) + self.tolerance)
         self.space.add(self.stalk)
         best, best_depth = NO_CONTACT, math.inf
         for k, (p, q) in enumerate(segments.tolist()):
-            probe = pymunk.Segment(self.gripper_body, tuple(p), tuple(q), 0.0)
+            probe = pymunk.Segment(self.probe_body, tuple(p), tuple(q), 0.0)
             probe.cache_bb()
             for hit in self.space.shape_query(probe):
                 depth = min(pt.distance for pt in hit.contact_point_set.points)
@@ -342,21 +344,29 @@ class StalkAlignEnv(EnvBase):
         cos, sin = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
         target_xy = (pose[:, :2] + rotate(motion[:, :2], cos, sin)).clamp(-c.workspace_half_size, c.workspace_half_size)
         delta = torch.cat((target_xy - pose[:, :2], motion[:, 2:3]), dim=-1)
-        at = lambda f: pose[:, None] + f[..., None] * delta[:, None]  # noqa: E731  pose at fractions f [B, S]
-        penetrates = lambda f: (stalk_clearance(truth[:, None], at(f), c.gripper).amin(-1) < 0)  # noqa: E731
+
+        def at(rows, f):  # poses [R, S, 3] of the given rows at fractions f [R, S]
+            return pose[rows, None] + f[..., None] * delta[rows, None]
+
+        def penetrates(rows, f):
+            return stalk_clearance(truth[rows, None], at(rows, f), c.gripper).amin(-1) < 0
+
         B = pose.shape[0]
+        every = torch.arange(B, device=self.device)
         fractions = torch.linspace(1.0 / c.motion_samples, 1.0, c.motion_samples, device=self.device).expand(B, -1)
-        hit = penetrates(fractions)
-        blocked = hit.any(1)
-        first = hit.int().argmax(1)
-        hi = fractions.gather(1, first[:, None])
-        lo = torch.where(first[:, None] > 0, fractions.gather(1, (first[:, None] - 1).clamp_min(0)), 0.0)
-        for _ in range(c.bisection_steps):
-            mid = 0.5 * (lo + hi)
-            inside = penetrates(mid)
-            hi, lo = torch.where(inside, mid, hi), torch.where(inside, lo, mid)
-        f = torch.where(blocked[:, None], lo, 1.0)
-        return at(f)[:, 0]
+        hit = penetrates(every, fractions)
+        f = torch.ones(B, 1, device=self.device)
+        rows = hit.any(1).nonzero().flatten()  # only blocked moves are bisected
+        if rows.numel():
+            first = hit[rows].int().argmax(1, keepdim=True)
+            hi = fractions[rows].gather(1, first)
+            lo = torch.where(first > 0, fractions[rows].gather(1, (first - 1).clamp_min(0)), 0.0)
+            for _ in range(c.bisection_steps):
+                mid = 0.5 * (lo + hi)
+                inside = penetrates(rows, mid)
+                hi, lo = torch.where(inside, mid, hi), torch.where(inside, lo, mid)
+            f[rows] = lo
+        return at(every, f)[:, 0]
 
     # ------------------------------------------------------- contact, metrics
     def _contact_label(self, truth: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
@@ -366,9 +376,11 @@ class StalkAlignEnv(EnvBase):
         label = torch.full(near.shape, NO_CONTACT, dtype=torch.int64, device=self.device)
         idx = near.nonzero().flatten()
         if idx.numel():
-            states = truth[idx].double().cpu().numpy()
+            a0, a1 = capsule_axis(truth[idx].double())
+            axes = torch.stack((a0, a1), dim=1).cpu().numpy()
+            radii = truth[idx, 5].tolist()
             segs = segments[idx].double().cpu().numpy()
-            found = [self._contact_probe.label(s, g) for s, g in zip(states, segs)]
+            found = [self._contact_probe.label(a, r, g) for a, r, g in zip(axes, radii, segs)]
             label[idx] = torch.tensor(found, dtype=torch.int64, device=self.device)
         return label
 
