@@ -38,6 +38,13 @@ class DDPMSchedule:
         self.alphas_cumprod = torch.cumprod(self.alphas, dim=0)
         # abar_{t-1}, with abar_{-1} = 1 (x_0 itself)
         self.alphas_cumprod_prev = torch.cat([torch.ones(1, dtype=torch.float64), self.alphas_cumprod[:-1]])
+        self.sqrt_abar = self.alphas_cumprod.sqrt()
+        self.sqrt_one_minus_abar = (1 - self.alphas_cumprod).sqrt()
+        # posterior coefficients in float64: at t = 0, 1 - abar_0 = beta_0 ~ 1e-4 loses digits in float32
+        denom = 1 - self.alphas_cumprod
+        self.posterior_coef_x0 = self.alphas_cumprod_prev.sqrt() * self.betas / denom
+        self.posterior_coef_xt = self.alphas.sqrt() * (1 - self.alphas_cumprod_prev) / denom
+        self.posterior_variance = ((1 - self.alphas_cumprod_prev) / denom * self.betas).clamp(min=1e-20)
 
     def _at(self, values: torch.Tensor, t: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
         """values[t] reshaped to broadcast against `like` ([b, ...]) in its dtype."""
@@ -47,13 +54,11 @@ class DDPMSchedule:
 
     def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """x_t = sqrt(abar_t) x_0 + sqrt(1 - abar_t) eps, t of shape [b]."""
-        abar = self._at(self.alphas_cumprod, t, x0)
-        return abar.sqrt() * x0 + (1 - abar).sqrt() * noise
+        return self._at(self.sqrt_abar, t, x0) * x0 + self._at(self.sqrt_one_minus_abar, t, x0) * noise
 
     def predict_x0(self, x_t: torch.Tensor, eps: torch.Tensor, t: torch.Tensor | int) -> torch.Tensor:
         """x_0 = (x_t - sqrt(1 - abar_t) eps) / sqrt(abar_t), clipped to [-1, 1] when clip_sample."""
-        abar = self._at(self.alphas_cumprod, t, x_t)
-        x0 = (x_t - (1 - abar).sqrt() * eps) / abar.sqrt()
+        x0 = (x_t - self._at(self.sqrt_one_minus_abar, t, x_t) * eps) / self._at(self.sqrt_abar, t, x_t)
         return x0.clamp(-1, 1) if self.clip_sample else x0
 
     def posterior_mean_variance(
@@ -62,12 +67,8 @@ class DDPMSchedule:
         """Mean and variance of q(x_{t-1} | x_t, x_0):
         mean = sqrt(abar_{t-1}) beta_t / (1 - abar_t) x_0 + sqrt(alpha_t) (1 - abar_{t-1}) / (1 - abar_t) x_t,
         var = (1 - abar_{t-1}) / (1 - abar_t) beta_t."""
-        abar = self._at(self.alphas_cumprod, t, x_t)
-        abar_prev = self._at(self.alphas_cumprod_prev, t, x_t)
-        beta = self._at(self.betas, t, x_t)
-        alpha = self._at(self.alphas, t, x_t)
-        mean = abar_prev.sqrt() * beta / (1 - abar) * x0 + alpha.sqrt() * (1 - abar_prev) / (1 - abar) * x_t
-        var = ((1 - abar_prev) / (1 - abar) * beta).clamp(min=1e-20)
+        mean = self._at(self.posterior_coef_x0, t, x_t) * x0 + self._at(self.posterior_coef_xt, t, x_t) * x_t
+        var = self._at(self.posterior_variance, t, x_t)
         return mean, var
 
     def timesteps(self) -> list[int]:
