@@ -105,3 +105,21 @@ def test_replans_every_t_a_steps_and_only_for_reset_envs():
     env_t = rollout["observation"][..., -1, 1]
     assert torch.equal(actions[..., 0], env_t)
     assert torch.equal(actions[..., 1], torch.arange(3.0)[:, None].expand(3, 10))
+
+
+def test_diffusion_policy_runs_chunked_on_the_batched_env():
+    from beacon_rl.data.synthetic import synthetic_row_dataset
+    from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+
+    ds = synthetic_row_dataset(episodes=2, steps_per_episode=8, obs_dim=OBS_DIM, action_dim=ACT_DIM)
+    cfg = DiffusionPolicyConfig(obs_dim=OBS_DIM, action_dim=ACT_DIM, down_dims=(16, 32), n_groups=4,
+                                step_embed_dim=16, sampler="ddim", num_inference_steps=3,
+                                action_low=(-1.0, -1.0), action_high=(1.0, 1.0))
+    policy = DiffusionPolicy(cfg)
+    policy.fit_normalizers(ds[torch.arange(len(ds))])
+    policy.set_seed(0)
+    rollout = make_env([5, 3]).rollout(6, chunked_policy(policy.eval(), T_A, T_P), break_when_any_done=False)
+    assert rollout["action"].shape == (2, 6, ACT_DIM)
+    assert (rollout["action"].abs() <= 1).all()
+    # within a chunk the executed actions are the cached chunk's entries in order
+    torch.testing.assert_close(rollout["action"][0, :4], rollout["action_chunk"][0, 3])

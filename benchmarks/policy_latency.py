@@ -1,0 +1,116 @@
+"""Policy query latency (DDPM-100 vs DDIM-10, batch 1 and 64) and training throughput, in one run.
+
+Prints the machine, per-row medians and parameter counts, and last `ddim_speedup: <ratio>x`
+(DDPM-100 over DDIM-10 at batch 64, default network), the baseline being measured in the same run.
+Targets: DDIM-10 at batch 64 under 100 ms with the default network; DDIM-10 >= 8x faster than DDPM-100.
+Rows are network variants: add one to `ROWS` (e.g. the particle-set encoder's condition) to time it
+against the same baseline.
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/policy_latency.py [--threads N] [--reps R]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+
+from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+from beacon_rl.modules.noise_schedules import DDIMSchedule
+from beacon_rl.trainers.diffusion_trainer import TrainerConfig
+
+OBS_DIM, ACTION_DIM = 32, 4  # the paper's Gaussian-belief observation and action
+
+# name -> policy config overrides; "default" is the shipped network
+ROWS: dict[str, dict] = {
+    "default": {},
+    "wide (64,128,256)": {"down_dims": (64, 128, 256)},
+}
+
+
+def cpu_model() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def median_seconds(fn, reps: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def make_policy(overrides: dict) -> tuple[DiffusionPolicy, TensorDict]:
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(DiffusionPolicyConfig(obs_dim=OBS_DIM, action_dim=ACTION_DIM, **overrides))
+    data = TensorDict(observation=torch.randn(4096, 2, OBS_DIM), action=torch.rand(4096, 4, ACTION_DIM) * 2 - 1,
+                      batch_size=[4096])
+    policy.fit_normalizers(data)
+    return policy.eval(), data
+
+
+def time_row(name: str, overrides: dict, reps: int, train_reps: int) -> dict[str, float]:
+    policy, data = make_policy(overrides)
+    schedules = {"DDPM-100": policy.train_schedule, "DDIM-10": DDIMSchedule(100, 10, clip_sample=True)}
+    result = {}
+    for label, schedule in schedules.items():
+        policy.sample_schedule = schedule
+        for batch in (1, 64):
+            obs = data[:batch].select("observation")
+            g = torch.Generator().manual_seed(0)
+            result[f"{label} b{batch}"] = median_seconds(lambda: policy.sample_chunk(obs, g), reps)
+    batch_size = TrainerConfig().batch_size
+    policy.train()
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    g = torch.Generator().manual_seed(0)
+
+    def train_step():
+        batch = data[torch.randint(len(data), (batch_size,), generator=g)]
+        loss = policy.loss(batch, g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    result["train_steps_per_s"] = 1 / median_seconds(train_step, train_reps)
+    result["parameters"] = policy.num_parameters()
+    print(f"{name}: {result['parameters']:,} parameters, down_dims {policy.config.down_dims}")
+    for label in schedules:
+        print(f"  {label:9s} batch 1: {result[f'{label} b1'] * 1e3:8.1f} ms   batch 64: {result[f'{label} b64'] * 1e3:8.1f} ms")
+    print(f"  training: {result['train_steps_per_s']:.1f} steps/s at batch {batch_size}")
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    parser.add_argument("--reps", type=int, default=5, help="timed repetitions per query (median)")
+    parser.add_argument("--train-reps", type=int, default=10)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(f"machine: {cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+          f"{torch.get_num_threads()} threads")
+    results = {name: time_row(name, overrides, args.reps, args.train_reps) for name, overrides in ROWS.items()}
+    default = results["default"]
+    ok_latency = default["DDIM-10 b64"] < 0.100
+    speedup = default["DDPM-100 b64"] / default["DDIM-10 b64"]
+    print(f"target DDIM-10 batch 64 < 100 ms (default): {'met' if ok_latency else 'MISSED'}; "
+          f"target speedup >= 8x: {'met' if speedup >= 8 else 'MISSED'}")
+    print(f"ddim_speedup: {speedup:.1f}x")
+
+
+if __name__ == "__main__":
+    main()
