@@ -43,7 +43,7 @@ class DoorProbe:
         h = self.half
         p_ccw_latch = belief[:, h : 2 * h].sum(-1)
         p_ccw_handle = belief[:, 3 * h :].sum(-1)
-        sign = lambda p: torch.where(p >= 0.5, 1.0, -1.0)  # noqa: E731
+        sign = lambda p: torch.where(p >= 0.5 - 1e-4, 1.0, -1.0)  # noqa: E731  (a tie, up to rounding, turns CCW)
         side = torch.sign(handle)
         p_side = torch.where(side > 0, p_ccw_handle, 1.0 - p_ccw_handle)
         handle_dir = torch.where((side != 0) & (p_side > COMMIT), side, sign(p_ccw_handle))

@@ -14,12 +14,18 @@ handle belief from o_D at the handle angle on steps with a pull attempt. If an
 observation has zero likelihood under every bin with mass (only possible with eps = 0 and
 a threshold inside a bin) the prior is kept rather than dividing by zero.
 
-The belief lives in the TensorDict ("belief", the latch then the handle distribution,
-[2 n_bins]), so it survives SerialEnv/ParallelEnv and replay; ("belief_info", "entropy")
-[1] is the sum of the two Shannon entropies in nats.
+The filter state is the log belief, ("belief_info", "log_belief") [2 n_bins]: repeated
+failures multiply a bin by eps each time, which underflows float32 probabilities after
+~40 slips (eps = 0.1) and would erase the true bin for good; in log space a bin only
+leaves when its likelihood is exactly 0. "belief" [2 n_bins] (the latch then the handle
+distribution) is its normalised exponential, ("belief_info", "entropy") [1] the sum of
+the two Shannon entropies in nats. Both live in the TensorDict, so the filter survives
+SerialEnv/ParallelEnv and replay.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from tensordict import TensorDictBase
@@ -39,6 +45,7 @@ class CategoricalBelief(Transform):
         threshold_range: tuple[float, float] = (60.0, 90.0),
         out_key: str = "belief",
         entropy_key=("belief_info", "entropy"),
+        log_belief_key=("belief_info", "log_belief"),
     ):
         if isinstance(n_bins, bool) or not isinstance(n_bins, int) or n_bins < 2 or n_bins % 2:
             raise ValueError(
@@ -51,10 +58,10 @@ class CategoricalBelief(Transform):
             raise ValueError(f"threshold_range must satisfy 0 < low < high, got {threshold_range}")
         super().__init__(
             in_keys=["latch_angle", "o_H", "attempt_H", "handle_angle", "o_D", "attempt_D"],
-            out_keys=[out_key, entropy_key],
+            out_keys=[out_key, entropy_key, log_belief_key],
         )
         self.n_bins, self.epsilon = n_bins, float(epsilon)
-        self.out_key, self.entropy_key = out_key, entropy_key
+        self.out_key, self.entropy_key, self.log_belief_key = out_key, entropy_key, log_belief_key
         half = n_bins // 2
         edges = torch.linspace(low, high, half + 1)
         inner, centre = edges[:-1], 0.5 * (edges[:-1] + edges[1:])
@@ -69,39 +76,42 @@ class CategoricalBelief(Transform):
         p_success = unlocked * (1.0 - self.epsilon)
         return torch.where(outcome, p_success, 1.0 - p_success)
 
-    def update(self, prior: torch.Tensor, angle: torch.Tensor, outcome: torch.Tensor, attempted: torch.Tensor) -> torch.Tensor:
-        """Posterior [B, n_bins]; rows without an attempt (or with impossible evidence) keep the prior."""
-        posterior = prior * self.likelihood(angle, outcome)
-        total = posterior.sum(-1, keepdim=True)
-        keep = ~attempted | (total <= 0)
-        return torch.where(keep, prior, posterior / total.clamp_min(torch.finfo(prior.dtype).tiny))
+    def update(self, log_prior: torch.Tensor, angle: torch.Tensor, outcome: torch.Tensor, attempted: torch.Tensor) -> torch.Tensor:
+        """Normalised log posterior [B, n_bins]; rows without an attempt (or with impossible evidence) keep the prior."""
+        log_posterior = log_prior + torch.log(self.likelihood(angle, outcome))
+        log_total = torch.logsumexp(log_posterior, dim=-1, keepdim=True)
+        keep = ~attempted | torch.isneginf(log_total)
+        return torch.where(keep, log_prior, log_posterior - log_total)
 
     @staticmethod
     def entropy(distribution: torch.Tensor) -> torch.Tensor:
         """Shannon entropy in nats over the last dim, 0 log 0 = 0."""
         return -torch.special.xlogy(distribution, distribution).sum(-1)
 
-    def _write(self, tensordict: TensorDictBase, latch: torch.Tensor, handle: torch.Tensor) -> TensorDictBase:
+    def _write(self, tensordict: TensorDictBase, log_latch: torch.Tensor, log_handle: torch.Tensor) -> TensorDictBase:
+        latch, handle = log_latch.softmax(-1), log_handle.softmax(-1)
+        tensordict.set(self.log_belief_key, torch.cat((log_latch, log_handle), dim=-1))
         tensordict.set(self.out_key, torch.cat((latch, handle), dim=-1))
         tensordict.set(self.entropy_key, (self.entropy(latch) + self.entropy(handle))[..., None])
         return tensordict
 
-    def _uniform(self, like: torch.Tensor) -> torch.Tensor:
-        return torch.full((*like.shape[:-1], self.n_bins), 1.0 / self.n_bins, dtype=torch.float32, device=like.device)
+    def _log_uniform(self, like: torch.Tensor) -> torch.Tensor:
+        value = -math.log(self.n_bins)
+        return torch.full((*like.shape[:-1], self.n_bins), value, dtype=torch.float32, device=like.device)
 
     # ---------------------------------------------------------------- Transform hooks
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        uniform = self._uniform(tensordict_reset.get("latch_angle"))
+        uniform = self._log_uniform(tensordict_reset.get("latch_angle"))
         latch, handle = uniform, uniform
         reset = tensordict.get("_reset", None) if tensordict is not None else None
-        previous = tensordict.get(self.out_key, None) if tensordict is not None else None
+        previous = tensordict.get(self.log_belief_key, None) if tensordict is not None else None
         if reset is not None and previous is not None:
             latch = torch.where(reset, uniform, previous[..., : self.n_bins])
             handle = torch.where(reset, uniform, previous[..., self.n_bins :])
         return self._write(tensordict_reset, latch, handle)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        prior = tensordict.get(self.out_key)
+        prior = tensordict.get(self.log_belief_key)
         latch = self.update(
             prior[..., : self.n_bins],
             next_tensordict.get("latch_angle"),
@@ -121,4 +131,5 @@ class CategoricalBelief(Transform):
         device = observation_spec.device
         observation_spec[self.out_key] = Bounded(0.0, 1.0, shape=(*batch, 2 * self.n_bins), device=device)
         observation_spec[self.entropy_key] = Unbounded(shape=(*batch, 1), device=device)
+        observation_spec[self.log_belief_key] = Unbounded(shape=(*batch, 2 * self.n_bins), device=device)
         return observation_spec

@@ -48,7 +48,7 @@ def door_row_transforms(row: str, epsilon: float = 0.1, n_bins: int = 12, window
         features.append(DoorAttemptHistory(window))
     if "B" in row:
         features.append(CategoricalBelief(n_bins, epsilon))
-    concat = CatTensors([_KEYS[group] for group in row], out_key="observation", del_keys=False)
+    concat = CatTensors([_KEYS[group] for group in row], out_key="observation", del_keys=False, sort=False)
     return Compose(*features, concat)
 
 

@@ -1,0 +1,78 @@
+"""Table 2 rows as transform stacks: specs, documented sizes, layout, the attempt history."""
+
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from beacon_rl.envs.latched_door import LatchedDoorConfig
+from beacon_rl.transforms.door_features import DoorAttemptHistory
+from beacon_rl.transforms.door_stacks import DOOR_ROWS, door_row_observation_size, make_door_row_env
+
+DOCUMENTED = {"P": 4, "PTH": 34, "PTHB": 58, "PTHBO": 60, "PTHO": 36}
+CONFIG = LatchedDoorConfig()
+
+
+@pytest.mark.parametrize("row", DOOR_ROWS)
+@pytest.mark.parametrize("batch", [1, 4])
+def test_row_passes_specs_with_documented_size(row, batch):
+    env = make_door_row_env(row, batch, seed=0)
+    check_env_specs(env, seed=0)
+    td = env.rollout(3)
+    assert td["next", "observation"].shape == (batch, 3, DOCUMENTED[row]) == (batch, 3, door_row_observation_size(row))
+    assert td["next", "observation"].dtype == torch.float32
+
+
+def test_sizes_follow_bins_and_window():
+    assert door_row_observation_size("PTHB", n_bins=8, window=2) == 4 + 6 + 12 + 16
+    env = make_door_row_env("PTHBO", 2, seed=0, n_bins=8, window=2)
+    assert env.reset()["observation"].shape == (2, 4 + 6 + 12 + 16 + 2)
+
+
+def test_observation_layout_is_the_row_order():
+    env = make_door_row_env("PTHBO", 3, seed=0)
+    td = env.rollout(4)["next"]
+    obs = td["observation"]
+    torch.testing.assert_close(obs[..., :4], td["proprio"])
+    torch.testing.assert_close(obs[..., 4:10], td["tactile"])
+    torch.testing.assert_close(obs[..., 10:34], td["attempt_history"])
+    torch.testing.assert_close(obs[..., 34:58], td["belief"])
+    torch.testing.assert_close(obs[..., 58:], td["truth", "thresholds"])
+    p_only = make_door_row_env("P", 3, seed=0).reset()
+    assert "belief" not in p_only.keys() and "tactile" not in p_only.keys()
+
+
+def _step(env, td, dx=0.0, dy=0.0, dpsi=0.0, grip=-1.0, pull=0.0):
+    B = env.batch_size[0]
+    action = torch.tensor([dx, dy, dpsi, grip, pull]).expand(B, 5).clone()
+    return env.step(td.set("action", action))["next"]
+
+
+def test_tactile_and_history_record_attempts_only():
+    env = make_door_row_env("PTH", 2, seed=0, window=2)
+    td = env.reset()
+    base = env.base_env
+    base.ee = torch.tensor(CONFIG.handle_pos).expand(2, 2).clone()  # start at the handle
+    base.latch_angle = base.thresholds[:, 0].sign() * torch.tensor([95.0, 0.0])  # env 0 unlocked
+    td = _step(env, td, grip=1.0)  # grasp: no attempt, nothing recorded
+    assert td["tactile"][:, 4:].tolist() == [[0.0, 1.0], [0.0, 1.0]]
+    assert (td["attempt_history"] == 0).all()
+    td = _step(env, td, dpsi=5.0, grip=1.0, pull=1.0)  # handle turn + pull
+    latch = base.latch_angle
+    first = torch.stack([torch.tensor([1.0, 1.0, 1.0, 0.0, latch[0], 5.0]), torch.tensor([1.0, 0.0, 1.0, 0.0, 0.0, 0.0])])
+    torch.testing.assert_close(td["attempt_history"][:, :6], first)
+    torch.testing.assert_close(td["tactile"][:, :4], first[:, [1, 3, 0, 2]])
+    td = _step(env, td, grip=1.0)  # no attempt: the window does not move
+    torch.testing.assert_close(td["attempt_history"][:, :6], first)
+    assert (td["tactile"][:, :4] == 0).all()
+    td = _step(env, td, grip=1.0, pull=1.0)  # a pull only: shifts the window
+    torch.testing.assert_close(td["attempt_history"][:, 6:], first)
+    assert td["attempt_history"][:, 2].tolist() == [1.0, 1.0] and td["attempt_history"][:, 0].tolist() == [0.0, 0.0]
+    td = env.reset(td.set("_reset", torch.tensor([[True], [False]])))
+    assert (td["attempt_history"][0] == 0).all() and (td["attempt_history"][1] != 0).any()
+
+
+def test_bad_row_and_window_are_clear_errors():
+    with pytest.raises(ValueError, match="PTHB"):
+        make_door_row_env("PB")
+    with pytest.raises(ValueError, match="window"):
+        DoorAttemptHistory(0)
