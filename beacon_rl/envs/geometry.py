@@ -115,3 +115,118 @@ def point_line_distance(point: torch.Tensor, origin: torch.Tensor, direction: to
     """Distance [...] from point to the infinite line origin + t * direction (unit)."""
     rel = point - origin
     return (rel[..., 0] * direction[..., 1] - rel[..., 1] * direction[..., 0]).abs()
+
+
+def stalk_params(state: torch.Tensor) -> torch.Tensor:
+    """(c_x, c_y, d, phi, r) [..., 5] from the 6D encoding s = (c_x, c_y, d, cos 2phi, sin 2phi, r).
+
+    The 5D form is where Gaussian noise is drawn (prior, particle spread); phi in (-pi/2, pi/2].
+    """
+    return torch.stack((state[..., 0], state[..., 1], state[..., 2], stalk_angle(state), state[..., 5]), dim=-1)
+
+
+def stalk_state(params: torch.Tensor) -> torch.Tensor:
+    """The 6D encoding [..., 6] of (c_x, c_y, d, phi, r) [..., 5]; d and r are clamped to >= 0."""
+    phi = params[..., 3]
+    return torch.stack(
+        (
+            params[..., 0],
+            params[..., 1],
+            params[..., 2].clamp_min(0.0),
+            torch.cos(2 * phi),
+            torch.sin(2 * phi),
+            params[..., 4].clamp_min(0.0),
+        ),
+        dim=-1,
+    )
+
+
+def capsule_touching_segment(state: torch.Tensor, segment: torch.Tensor) -> torch.Tensor:
+    """Translate capsules [..., 6] along the contact normal until their surface just touches segment [..., 2, 2].
+
+    Afterwards the axis-to-segment distance equals r (the contact manifold of that segment):
+    a separated or shallowly penetrating capsule moves along the normal of its closest-point
+    pair, which is exact for convex shapes. An axis that crosses the segment (distance 0, no
+    normal) is first pushed out along the segment's normal, to the side of the capsule
+    centre, until both axis ends clear the segment's line by r; the exact step then follows.
+    Orientation, length and radius are kept.
+    """
+    q0, q1 = segment[..., 0, :], segment[..., 1, :]
+    r = state[..., 5]
+    u = q1 - q0
+    seg_normal = torch.stack((-u[..., 1], u[..., 0]), dim=-1) / u.norm(dim=-1, keepdim=True).clamp_min(_EPS)
+    side = torch.where(((state[..., :2] - q0) * seg_normal).sum(-1) < 0, -1.0, 1.0).to(state.dtype)
+    seg_normal = seg_normal * side[..., None]
+
+    a0, a1 = capsule_axis(state)
+    dist, _, _ = closest_points_segments(a0, a1, q0, q1)
+    depth = torch.minimum(((a0 - q0) * seg_normal).sum(-1), ((a1 - q0) * seg_normal).sum(-1))
+    crossing = dist <= 1e-6
+    push = torch.where(crossing, r - depth, torch.zeros_like(r))[..., None] * seg_normal
+    centre = state[..., :2] + push
+
+    a0, a1 = a0 + push, a1 + push
+    dist, cp, cq = closest_points_segments(a0, a1, q0, q1)
+    normal = (cp - cq) / dist.clamp_min(_EPS)[..., None]
+    step = torch.where(dist > _EPS, r - dist, torch.zeros_like(r))[..., None] * normal
+    return torch.cat((centre + step, state[..., 2:]), dim=-1)
+
+
+def capsule_gripper_sq_distance_local(
+    state: torch.Tensor, gripper: torch.Tensor, geometry: GripperGeometry
+) -> torch.Tensor:
+    """capsule_gripper_distance(state, gripper_segments(pose))^2 [3, ...], fast, for the particle filter's hot path.
+
+    Squared, and with the segment index first (a contiguous [...] slice per segment): the
+    caller takes one sqrt of the minimum instead of three.
+
+    gripper [..., 4] = (g_x, g_y, cos theta, sin theta) broadcasts against state [..., 6],
+    whose (cos 2phi, sin 2phi) pair must be a unit vector (as every encoded state is).
+    In the gripper frame the three segments are axis-aligned and share four corners, so a
+    segment's distance is the minimum of the axis-end-to-segment and corner-to-axis
+    distances, or 0 where the axis properly crosses it (the axis line separates the
+    segment's two corners and the segment's line separates the axis ends). Only
+    arithmetic, min/max and sqrt: boolean masks and transcendental functions cost several
+    times more per element on CPU.
+    """
+    w, length = geometry.palm_width / 2, geometry.finger_length
+    ct, st = gripper[..., 2], gripper[..., 3]
+    cos2 = state[..., 3]
+    cphi = ((1 + cos2) * 0.5).clamp_min(0.0).sqrt()
+    sphi = torch.copysign(((1 - cos2) * 0.5).clamp_min(0.0).sqrt(), state[..., 4])
+    dx, dy = state[..., 0] - gripper[..., 0], state[..., 1] - gripper[..., 1]
+    cx, cy = ct * dx + st * dy, ct * dy - st * dx  # capsule centre in the gripper frame
+    ux, uy = ct * cphi + st * sphi, ct * sphi - st * cphi  # unit axis direction
+    half = 0.5 * state[..., 2].clamp_min(0.0)
+    hx, hy = half * ux, half * uy
+    a0x, a0y, a1x, a1y = cx - hx, cy - hy, cx + hx, cy + hy
+
+    def ends_sq(px, py):  # squared distances of an axis end to (left, palm, right)
+        along = (px - px.clamp(0.0, length)).square()
+        return along + (py - w).square(), px.square() + (py.abs() - w).clamp_min(0.0).square(), along + (py + w).square()
+
+    # corner q: coordinate along the axis from a0, t = q.u - a0.u, and across it, e = q.n - c.n
+    a0u = cx * ux + cy * uy - half
+    cn = cy * ux - cx * uy
+    wu, wn, lu, ln = w * uy, w * ux, length * ux, -length * uy
+
+    def corner_sq(along, across):
+        t = along - a0u
+        return (t - torch.minimum(t.clamp_min(0.0), 2 * half)).square() + across.square()
+
+    e_pl, e_pr, e_fl, e_fr = wn - cn, -wn - cn, ln + wn - cn, ln - wn - cn
+    c_pl, c_pr = corner_sq(wu, e_pl), corner_sq(-wu, e_pr)
+    c_fl, c_fr = corner_sq(lu + wu, e_fl), corner_sq(lu - wu, e_fr)
+
+    def apart(p, q):  # 1 where the segment's corners and the axis ends both lie strictly on opposite sides
+        return torch.maximum(p, q).neg().sign().relu()
+
+    left0, palm0, right0 = ends_sq(a0x, a0y)
+    left1, palm1, right1 = ends_sq(a1x, a1y)
+    left = torch.minimum(torch.minimum(left0, left1), torch.minimum(c_pl, c_fl))
+    palm = torch.minimum(torch.minimum(palm0, palm1), torch.minimum(c_pl, c_pr))
+    right = torch.minimum(torch.minimum(right0, right1), torch.minimum(c_pr, c_fr))
+    left = left * (1 - apart(e_pl * e_fl, (a0y - w) * (a1y - w)))
+    palm = palm * (1 - apart(e_pl * e_pr, a0x * a1x))
+    right = right * (1 - apart(e_pr * e_fr, (a0y + w) * (a1y + w)))
+    return torch.stack((left, palm, right))

@@ -1,0 +1,368 @@
+"""The paper's particle filter over the hidden stalk (eq. 1-2) with manifold sampling, as a TorchRL Transform.
+
+The belief is a weighted particle set per env, kept in the TensorDict as
+("particles", "states") [B, N, 6] and ("particles", "weights") [B, N], so it survives
+SerialEnv/ParallelEnv, is recorded in demonstrations, and is read back each step.
+Every update is one batched torch computation over [B, N]: no loop over envs or particles.
+
+One filter update on the observation z (the contact label of the new gripper pose):
+
+1. Likelihood, eq. 1-2, in log space: alpha = sigmoid((r - d_min) / sigma_c) with d_min the
+   capsule-axis distance to the nearest gripper segment k_hat; P(none) = 1 - alpha,
+   P(z = k) = alpha if k_hat == k else alpha * epsilon.
+2. Manifold particle filter (Koval et al. 2013), on contact rows only: M = round(f N) of
+   the particles with the lowest posterior weight are replaced by particles drawn from the
+   belief before this observation (systematic sampling) and translated along the contact
+   normal until they just touch the touching segment. Weights: the new particles are
+   samples of a mixture component of the prior, prior' = (1 - f) * belief + f * manifold,
+   so a kept particle's prior weight is (1 - f) w_i / sum_kept w, a manifold particle's is
+   f / M, and every posterior weight is that prior weight times its eq. 1-2 likelihood,
+   renormalised. When the belief predicted the contact the manifold keeps about a share f;
+   when it did not, the manifold (likelihood ~ 1/2) takes nearly all the mass.
+3. Recovery: if the belief gave the observation an evidence sum_i w_i P(z | s_i) below
+   `min_evidence` (or a non-finite one), the set is re-drawn from the prior (the env's
+   initial estimate and std), placed on the contact manifold for a contact, and weighted
+   by eq. 1-2 (uniform if even that underflows); ("belief_info", "recovered") says so.
+4. Systematic resampling when the effective sample size 1 / sum w^2 falls under
+   `resample_below * N`, then roughening: Gaussian noise with std `roughening` times the
+   weighted std of each of the 6 coordinates, the (cos 2phi, sin 2phi) pair projected back
+   onto the unit circle, d and r clamped to >= 0.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from torchrl.data import Binary, Bounded, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from beacon_rl.envs.geometry import (
+    GripperGeometry,
+    capsule_gripper_sq_distance_local,
+    capsule_touching_segment,
+    gripper_segments,
+    stalk_params,
+    stalk_state,
+)
+
+ESS_KEY = ("belief_info", "ess")
+RECOVERED_KEY = ("belief_info", "recovered")
+ESTIMATE_KEY = ("prior", "estimate")
+PRIOR_STD_KEY = ("prior", "std")
+
+
+def contact_log_likelihood(
+    states: torch.Tensor,
+    gripper: torch.Tensor,
+    contact: torch.Tensor,
+    geometry: GripperGeometry,
+    sigma_c: float,
+    epsilon: float,
+) -> torch.Tensor:
+    """log P(z | s), eq. 1-2, for particles states [B, N, 6], grippers [B, 4], contact z [B] -> [B, N].
+
+    z = -1 is no contact, z = k in {0, 1, 2} contact on gripper segment k; k_hat = argmin_k
+    of the axis distances, and a particle equidistant to two segments counts as a match.
+    """
+    sq = capsule_gripper_sq_distance_local(states, gripper[:, None], geometry)  # [3, B, N]
+    sq_min = torch.minimum(torch.minimum(sq[0], sq[1]), sq[2])
+    x = (states[..., 5] - sq_min.sqrt()) / sigma_c
+    log_alpha = F.logsigmoid(x)
+    z = contact.long()
+    touching = (z >= 0).to(states.dtype)[:, None]
+    sq_z = sq[z.clamp_min(0), torch.arange(z.shape[0], device=z.device)]
+    mismatch = torch.sign(sq_z - sq_min)  # 0 where segment z is the nearest, else 1
+    log_mismatch = mismatch * math.log(epsilon) if epsilon > 0 else torch.log1p(-mismatch)
+    # none: log(1 - alpha) = log(alpha) - x; contact: log(alpha) (+ log epsilon on a mismatch)
+    return log_alpha - (1 - touching) * x + touching * log_mismatch
+
+
+def effective_sample_size(weights: torch.Tensor) -> torch.Tensor:
+    """1 / sum w^2 [B] of normalised weights [B, N]."""
+    return 1.0 / weights.square().sum(-1)
+
+
+def systematic_resample(weights: torch.Tensor, num: int, generator: torch.Generator | None) -> torch.Tensor:
+    """Indices [B, num] drawn from weights [B, N] with one uniform offset per row (low variance).
+
+    Particle i is drawn once for every u_j = (offset + j) / num in [cdf_(i-1), cdf_i): the
+    counts come from the cdf directly, then repeat_interleave lays the indices out.
+    """
+    rows, n = weights.shape
+    cdf = weights.cumsum(-1)
+    offset = torch.rand(rows, 1, generator=generator, device=weights.device, dtype=weights.dtype)
+    below = (cdf * (num / cdf[:, -1:]) - offset).ceil().clamp(0, num).long()
+    below[:, -1] = num
+    counts = torch.diff(below, dim=-1, prepend=torch.zeros_like(below[:, :1]))
+    flat = torch.repeat_interleave(torch.arange(rows * n, device=weights.device), counts.flatten(), output_size=rows * num)
+    return flat.view(rows, num) - torch.arange(rows, device=weights.device)[:, None] * n
+
+
+def draw_around(
+    estimate: torch.Tensor, std: torch.Tensor, num: int, generator: torch.Generator | None
+) -> torch.Tensor:
+    """num particles [B, num, 6] around estimate [B, 6], Gaussian with std [B, 5] in (c_x, c_y, d, phi, r)."""
+    noise = torch.randn(
+        (*estimate.shape[:-1], num, 5), generator=generator, device=estimate.device, dtype=estimate.dtype
+    )
+    return stalk_state(stalk_params(estimate)[..., None, :] + std[..., None, :] * noise)
+
+
+def _gather_particles(states: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    return states.gather(1, index[..., None].expand(-1, -1, states.shape[-1]))
+
+
+def _normalise_log(log_w: torch.Tensor) -> torch.Tensor:
+    return log_w - torch.logsumexp(log_w, dim=-1, keepdim=True)
+
+
+def _pose(gripper: torch.Tensor) -> torch.Tensor:
+    return torch.stack((gripper[..., 0], gripper[..., 1], torch.atan2(gripper[..., 3], gripper[..., 2])), dim=-1)
+
+
+@dataclass(frozen=True)
+class ParticleFilter:
+    """The filter's parameters and its batched update; the Transform below moves its state through TensorDicts.
+
+    num_particles: N per env (the paper: 1000).
+    sigma_c: sharpness of the contact sigmoid, cm (eq. 1).
+    epsilon: likelihood factor for a contact on another segment than the nearest (eq. 2).
+    manifold_fraction: share f of the set re-drawn on the contact manifold on each contact.
+    resample_below: resample when ESS < resample_below * N.
+    roughening: std of the post-resampling jitter, as a fraction of the weighted std.
+    min_evidence: below this marginal likelihood of an observation the set is re-drawn.
+    gripper: the gripper's segments (must match the env's).
+    """
+
+    num_particles: int = 1000
+    sigma_c: float = 0.1
+    epsilon: float = 0.1
+    manifold_fraction: float = 0.1
+    resample_below: float = 0.5
+    roughening: float = 0.1
+    min_evidence: float = 1e-6
+    gripper: GripperGeometry = GripperGeometry()
+
+    def __post_init__(self):
+        if isinstance(self.num_particles, bool) or not isinstance(self.num_particles, int) or self.num_particles < 1:
+            raise ValueError(f"num_particles must be an integer >= 1, got {self.num_particles!r}")
+        if not self.sigma_c > 0:
+            raise ValueError(f"sigma_c must be > 0 (cm), got {self.sigma_c!r}")
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise ValueError(f"epsilon must lie in [0, 1], got {self.epsilon!r}")
+        if not 0.0 <= self.manifold_fraction <= 1.0:
+            raise ValueError(f"manifold_fraction must lie in [0, 1], got {self.manifold_fraction!r}")
+        if not 0.0 <= self.resample_below <= 1.0:
+            raise ValueError(f"resample_below must lie in [0, 1], got {self.resample_below!r}")
+        if not self.roughening >= 0:
+            raise ValueError(f"roughening must be >= 0, got {self.roughening!r}")
+        if not 0.0 <= self.min_evidence < 1.0:
+            raise ValueError(f"min_evidence must lie in [0, 1), got {self.min_evidence!r}")
+
+    @property
+    def num_manifold(self) -> int:
+        return round(self.manifold_fraction * self.num_particles)
+
+    def log_likelihood(self, states: torch.Tensor, gripper: torch.Tensor, contact: torch.Tensor) -> torch.Tensor:
+        return contact_log_likelihood(states, gripper, contact, self.gripper, self.sigma_c, self.epsilon)
+
+    def initial(
+        self, estimate: torch.Tensor, std: torch.Tensor, generator: torch.Generator | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(states [B, N, 6], uniform weights [B, N]) drawn around the prior estimate."""
+        states = draw_around(estimate, std, self.num_particles, generator)
+        return states, torch.full(states.shape[:-1], 1.0 / self.num_particles, dtype=states.dtype, device=states.device)
+
+    def update(
+        self,
+        states: torch.Tensor,
+        weights: torch.Tensor,
+        gripper: torch.Tensor,
+        contact: torch.Tensor,
+        estimate: torch.Tensor,
+        std: torch.Tensor,
+        generator: torch.Generator | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One step on observation contact [B] at gripper [B, 4]: (states, weights, ess [B], recovered [B]).
+
+        ess is that of the posterior weights before any resampling of this step. Steps 2-4
+        of the module docstring run on the rows that need them, gathered by index.
+        """
+        contact = contact.long()
+        log_prior = weights.log()
+        log_lik = self.log_likelihood(states, gripper, contact)
+        log_evidence = torch.logsumexp(log_prior + log_lik, dim=-1)
+        recovered = ~(log_evidence >= math.log(max(self.min_evidence, 1e-300)))
+
+        rows = (contact >= 0).nonzero().squeeze(-1)
+        if self.num_manifold > 0 and rows.numel() > 0:
+            states, log_prior, log_lik = _on_rows(
+                rows, self._add_manifold, (states, log_prior, log_lik), weights, gripper, contact, generator
+            )
+        log_post = log_prior + log_lik
+        recovered = recovered | ~torch.isfinite(torch.logsumexp(log_post, -1))
+        log_post = _normalise_log(log_post)
+
+        rows = recovered.nonzero().squeeze(-1)
+        if rows.numel() > 0:
+            states, log_post = _on_rows(rows, self._reseed, (states, log_post), estimate, std, gripper, contact, generator)
+
+        weights = log_post.exp()
+        ess = effective_sample_size(weights)
+        rows = (ess < self.resample_below * self.num_particles).nonzero().squeeze(-1)
+        if rows.numel() > 0:
+            states, weights = _on_rows(rows, self._resample_roughened, (states, weights), generator)
+        return states, weights, ess, recovered
+
+    def _add_manifold(self, states, log_prior, log_lik, weights, gripper, contact, generator):
+        """Replace the M lowest-posterior particles by belief samples moved onto segment z's contact manifold."""
+        m, n = self.num_manifold, self.num_particles
+        segment = gripper_segments(_pose(gripper), self.gripper)[torch.arange(contact.shape[0]), contact]
+        ancestors = systematic_resample(weights, m, generator)
+        on_manifold = capsule_touching_segment(_gather_particles(states, ancestors), segment[:, None])
+        replace = torch.topk(log_prior + log_lik, m, dim=-1, largest=False).indices
+        kept_mass = (1.0 - weights.gather(1, replace).sum(-1, keepdim=True)).clamp_min(1e-30)
+        f = m / n
+        log_mix = log_prior - kept_mass.log() + (math.log1p(-f) if f < 1 else -math.inf)
+        log_mix = log_mix.scatter(1, replace, math.log(f / m))
+        states = states.scatter(1, replace[..., None].expand(-1, -1, 6), on_manifold)
+        log_lik = log_lik.scatter(1, replace, self.log_likelihood(on_manifold, gripper, contact))
+        return states, log_mix, log_lik
+
+    def _reseed(self, _states, _log_post, estimate, std, gripper, contact, generator):
+        """A fresh set (replacing _states, _log_post) from the prior, on the contact manifold for contacts,
+        weighted by eq. 1-2 (uniform if even that underflows)."""
+        fresh = draw_around(estimate, std, self.num_particles, generator)
+        segment = gripper_segments(_pose(gripper), self.gripper)[torch.arange(contact.shape[0]), contact.clamp_min(0)]
+        touching = (contact >= 0)[:, None, None]
+        fresh = torch.where(touching, capsule_touching_segment(fresh, segment[:, None]), fresh)
+        log_post = _normalise_log(self.log_likelihood(fresh, gripper, contact))
+        uniform = torch.full_like(log_post, -math.log(self.num_particles))
+        return fresh, torch.where(torch.isfinite(log_post).all(-1, keepdim=True), log_post, uniform)
+
+    def _resample_roughened(self, states, weights, generator):
+        """Systematic resampling plus Gaussian roughening scaled by the weighted std of each coordinate."""
+        rows, n = weights.shape
+        w = weights[:, None, :]
+        mean = torch.bmm(w, states)
+        spread = (torch.bmm(w, states.square()) - mean.square()).clamp_min(0.0).sqrt()
+        flat = (systematic_resample(weights, n, generator) + torch.arange(rows, device=weights.device)[:, None] * n).flatten()
+        moved = states.reshape(-1, 6).index_select(0, flat).view(rows, n, 6)
+        noise = torch.randn(moved.shape, generator=generator, device=moved.device, dtype=moved.dtype)
+        moved = torch.addcmul(moved, self.roughening * spread, noise)
+        moved[..., 2].clamp_(min=0.0)
+        moved[..., 5].clamp_(min=0.0)
+        moved[..., 3:5] *= (moved[..., 3].square() + moved[..., 4].square()).clamp_min(1e-18).rsqrt()[..., None]
+        return moved, torch.full_like(weights, 1.0 / n)
+
+
+def _on_rows(rows: torch.Tensor, fn, tensors: tuple[torch.Tensor, ...], *row_args):
+    """Apply fn(*tensors[rows], *row_args[rows]) and put its results back into copies of tensors on those rows.
+
+    The rows needing manifold sampling, recovery or resampling are gathered by index so the
+    others cost nothing; when every row needs it, no gathering happens at all.
+    """
+    if rows.numel() == tensors[0].shape[0]:
+        return fn(*tensors, *row_args)
+    results = fn(*(t[rows] for t in tensors), *(a[rows] if isinstance(a, torch.Tensor) else a for a in row_args))
+    out = []
+    for full, part in zip(tensors, results):
+        full = full.clone()
+        full[rows] = part
+        out.append(full)
+    return tuple(out)
+
+
+def ensure_composite(spec: Composite, key: str) -> Composite:
+    """The sub-Composite spec[key], created empty if absent (several transforms share "belief_info")."""
+    if key not in spec.keys():
+        spec[key] = Composite(shape=spec.shape, device=spec.device)
+    return spec[key]
+
+
+class ParticleBelief(Transform):
+    """Keeps the particle belief of every env in the TensorDict; see the module docstring for one update.
+
+    Reads "gripper", "contact", ("prior", "estimate") and ("prior", "std") (the env's k
+    already scales that std, so one k governs estimate noise and particle spread); writes
+    ("particles", "states"), ("particles", "weights"), ("belief_info", "ess") and
+    ("belief_info", "recovered"); `out_key` names the particle group. `seed` seeds the transform's own generator, so one
+    seed reproduces the particle rollout; `gripper` must match the env's geometry.
+    """
+
+    def __init__(
+        self,
+        num_particles: int = 1000,
+        *,
+        seed: int = 0,
+        out_key: str = "particles",
+        **filter_params,
+    ):
+        """filter_params: the other ParticleFilter fields (sigma_c, epsilon, ..., gripper), documented there."""
+        self.filter = ParticleFilter(num_particles, **filter_params)
+        self.states_key, self.weights_key = (out_key, "states"), (out_key, "weights")
+        super().__init__(
+            in_keys=["gripper", "contact", ESTIMATE_KEY, PRIOR_STD_KEY],
+            out_keys=[self.states_key, self.weights_key, ESS_KEY, RECOVERED_KEY],
+        )
+        self.seed = seed
+        self._generator: torch.Generator | None = None
+
+    def _rng(self, device: torch.device) -> torch.Generator:
+        if self._generator is None or self._generator.device != torch.device(device):
+            self._generator = torch.Generator(device=device).manual_seed(self.seed)
+        return self._generator
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        # rows outside "_reset" are restored from the input by EnvBase after this returns
+        estimate = tensordict_reset.get(ESTIMATE_KEY)
+        std = tensordict_reset.get(PRIOR_STD_KEY).to(estimate.dtype)
+        batch = estimate.shape[:-1]
+        flat_est, flat_std = estimate.reshape(-1, 6), std.reshape(-1, 5)
+        states, weights = self.filter.initial(flat_est, flat_std, self._rng(estimate.device))
+        self._write(tensordict_reset, batch, states, weights, torch.full_like(weights[:, 0], float(weights.shape[-1])),
+                    torch.zeros_like(weights[:, 0], dtype=torch.bool))
+        return tensordict_reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        states = tensordict.get(self.states_key)
+        batch = states.shape[:-2]
+        n = states.shape[-2]
+        gripper = next_tensordict.get("gripper").reshape(-1, 4).to(states.dtype)
+        estimate = next_tensordict.get(ESTIMATE_KEY, None)
+        estimate = tensordict.get(ESTIMATE_KEY) if estimate is None else estimate
+        std = next_tensordict.get(PRIOR_STD_KEY, None)
+        std = tensordict.get(PRIOR_STD_KEY) if std is None else std
+        out = self.filter.update(
+            states.reshape(-1, n, 6),
+            tensordict.get(self.weights_key).reshape(-1, n),
+            gripper,
+            next_tensordict.get("contact").reshape(-1),
+            estimate.reshape(-1, 6).to(states.dtype),
+            std.reshape(-1, 5).to(states.dtype),
+            self._rng(states.device),
+        )
+        self._write(next_tensordict, batch, *out)
+        return next_tensordict
+
+    def _write(self, td, batch, states, weights, ess, recovered):
+        n = states.shape[-2]
+        td.set(self.states_key, states.reshape(*batch, n, 6))
+        td.set(self.weights_key, weights.reshape(*batch, n))
+        td.set(ESS_KEY, ess.reshape(*batch, 1))
+        td.set(RECOVERED_KEY, recovered.reshape(*batch, 1))
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        batch, device, n = observation_spec.shape, observation_spec.device, self.filter.num_particles
+        dtype = observation_spec["gripper"].dtype
+        particles = ensure_composite(observation_spec, self.states_key[0])
+        particles["states"] = Unbounded(shape=(*batch, n, 6), dtype=dtype, device=device)
+        particles["weights"] = Bounded(0.0, 1.0, shape=(*batch, n), dtype=dtype, device=device)
+        info = ensure_composite(observation_spec, "belief_info")
+        info["ess"] = Unbounded(shape=(*batch, 1), dtype=dtype, device=device)
+        info["recovered"] = Binary(n=1, shape=(*batch, 1), dtype=torch.bool, device=device)
+        return observation_spec

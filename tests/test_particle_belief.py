@@ -1,0 +1,238 @@
+"""The stalk particle filter: eq. 1-2 by hand, manifold sampling, recovery, convergence, TorchRL plumbing."""
+
+import math
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.envs import Compose, TransformedEnv
+
+from beacon_rl.envs import StalkAlignConfig, StalkAlignEnv
+from beacon_rl.envs.geometry import (
+    GripperGeometry,
+    capsule_gripper_distance,
+    gripper_segments,
+    stalk_params,
+    stalk_state,
+)
+from beacon_rl.transforms import ParticleBelief, ParticleFilter, contact_log_likelihood
+from beacon_rl.transforms.particle_belief import effective_sample_size, systematic_resample
+
+GEO = GripperGeometry(palm_width=6.0, finger_length=5.0)
+AT_ORIGIN = torch.tensor([[0.0, 0.0, 1.0, 0.0]])  # gripper at (0, 0) facing +x: palm x = 0, fingers y = +-3
+
+
+def _capsule(cx, cy, d, phi, r):
+    return stalk_state(torch.tensor([cx, cy, d, phi, r]))
+
+
+def _gripper(x, y, theta):
+    return torch.tensor([[x, y, math.cos(theta), math.sin(theta)]])
+
+
+def _sigmoid(x):
+    return 1.0 / (1.0 + math.exp(-x))
+
+
+# particles with known nearest segment and axis distance (sigma_c = 0.1):
+HAND_SET = torch.stack(
+    [
+        _capsule(1.0, 0.0, 0.0, 0.0, 1.0),  # circle touching the palm: d_min = 1 = r, k_hat = 1
+        _capsule(1.2, 0.0, 0.0, 0.0, 1.0),  # 0.2 cm clear of the palm: d_min = 1.2
+        _capsule(2.5, 2.1, 0.0, 0.0, 1.0),  # 0.1 cm into the left finger (y = 3): d_min = 0.9, k_hat = 0
+        _capsule(0.0, 0.0, 2.0, 0.0, 0.5),  # axis (-1, 0)-(1, 0) crosses the palm: d_min = 0
+        _capsule(3.0, 0.0, 2.0, 0.0, 0.5),  # axis (2, 0)-(4, 0): 2 cm from the palm, 3 from the fingers
+    ]
+)
+ALPHA = [_sigmoid(0.0), _sigmoid(-2.0), _sigmoid(1.0), _sigmoid(5.0), _sigmoid(-15.0)]
+K_HAT = [1, 1, 0, 1, 1]
+
+
+@pytest.mark.parametrize("z", [-1, 0, 1, 2])
+def test_likelihood_eq_1_2_by_hand(z):
+    eps = 0.1
+    expected = [
+        1 - a if z < 0 else (a if k == z else a * eps) for a, k in zip(ALPHA, K_HAT)
+    ]  # alpha: 0.5, 0.1192, 0.7311, 0.9933, 3.06e-7
+    log_lik = contact_log_likelihood(HAND_SET[None], AT_ORIGIN, torch.tensor([z]), GEO, 0.1, eps)
+    assert log_lik.shape == (1, 5)
+    assert torch.allclose(log_lik.exp()[0], torch.tensor(expected), rtol=1e-4, atol=1e-9)
+
+
+def test_likelihood_is_batched_per_env_and_handles_epsilon_zero():
+    states = HAND_SET.expand(3, 5, 6)
+    grippers = torch.cat((AT_ORIGIN, AT_ORIGIN, _gripper(-20.0, 0.0, 0.0)))  # env 2: gripper 20 cm away
+    log_lik = contact_log_likelihood(states, grippers, torch.tensor([1, 0, -1]), GEO, 0.1, 0.0)
+    lik = log_lik.exp()
+    assert torch.allclose(lik[0], torch.tensor([ALPHA[0], ALPHA[1], 0.0, ALPHA[3], ALPHA[4]]), rtol=1e-4, atol=1e-9)
+    assert torch.allclose(lik[1], torch.tensor([0.0, 0.0, ALPHA[2], 0.0, 0.0]), rtol=1e-4, atol=1e-9)
+    assert torch.allclose(lik[2], torch.ones(5), atol=1e-6)
+    assert not torch.isnan(log_lik).any()
+
+
+def test_systematic_resampling_counts():
+    weights = torch.tensor([[0.5, 0.25, 0.25, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    for seed in range(5):
+        idx = systematic_resample(weights, 4, torch.Generator().manual_seed(seed))
+        assert idx[0].tolist() == [0, 0, 1, 2]  # one offset per row: exactly N w_i copies when N w_i is whole
+        assert idx[1].tolist() == [3, 3, 3, 3]
+    assert torch.allclose(effective_sample_size(weights), torch.tensor([1 / 0.375, 1.0]))
+
+
+def _truth():
+    return _capsule(1.0, -0.5, 2.0, math.radians(80.0), 1.2)
+
+
+def _touch_sequence():
+    """Gripper poses and contacts of straight approaches from several directions until first contact."""
+    truth = _truth()[None]
+    poses = []
+    for angle_deg in (0.0, 180.0, 20.0, 160.0, -15.0, 195.0, 90.0, -90.0):
+        a = math.radians(angle_deg)
+        heading = torch.tensor([math.cos(a), math.sin(a)])
+        for lateral in (-1.5, 1.5):
+            start = truth[0, :2] - 9.0 * heading + lateral * torch.tensor([-heading[1], heading[0]])
+            for step in range(60):
+                xy = start + 0.25 * step * heading
+                g = torch.tensor([[xy[0], xy[1], math.cos(a), math.sin(a)]])
+                pose = torch.tensor([[xy[0], xy[1], a]])
+                dist = capsule_gripper_distance(truth, gripper_segments(pose, GEO))
+                d_min, k = dist.min(-1)
+                contact = torch.where(d_min <= truth[:, 5], k, -1)
+                poses.append((g, contact))
+                if contact.item() >= 0:
+                    break
+    return poses
+
+
+def test_filter_converges_on_a_known_stalk_and_keeps_the_truth():
+    pf = ParticleFilter(400, gripper=GEO)
+    gen = torch.Generator().manual_seed(0)
+    truth = _truth()[None]
+    std = torch.tensor([[1.5, 1.5, 0.5, math.radians(20.0), 0.25]])
+    estimate = stalk_state(stalk_params(truth) + torch.tensor([[1.2, -1.0, 0.4, 0.2, 0.15]]))
+    states, weights = pf.initial(estimate, std, gen)
+
+    def centre_error(states, weights):
+        mean = (weights[..., None] * states).sum(1)
+        return (mean[0, :2] - truth[0, :2]).norm().item()
+
+    prior_error = centre_error(states, weights)
+    contacts = 0
+    for gripper, contact in _touch_sequence():
+        states, weights, ess, recovered = pf.update(states, weights, gripper, contact, estimate, std, gen)
+        contacts += int(contact.item() >= 0)
+        assert torch.isclose(weights.sum(), torch.tensor(1.0), atol=1e-4) and torch.isfinite(weights).all()
+        # the truth stays inside the cloud: within 4 sigma of the weighted centre, in each axis
+        mean = (weights[..., None] * states).sum(1)
+        sd = (weights[..., None] * (states - mean[:, None]).square()).sum(1).sqrt()
+        assert ((truth[0, :2] - mean[0, :2]).abs() < 4 * sd[0, :2] + 0.05).all()
+    assert contacts == 16
+    assert centre_error(states, weights) < prior_error / 4, (prior_error, centre_error(states, weights))
+
+
+def test_manifold_particles_touch_the_segment_and_keep_the_filter_fed():
+    pf = ParticleFilter(200, manifold_fraction=0.25, resample_below=0.0, gripper=GEO)
+    gen = torch.Generator().manual_seed(1)
+    estimate = _capsule(6.0, 0.0, 2.0, math.radians(90.0), 1.0)[None]  # belief centred 6 cm ahead of the palm
+    std = torch.tensor([[0.3, 0.3, 0.1, 0.05, 0.05]])
+    states, weights = pf.initial(estimate, std, gen)
+    contact = torch.tensor([1])  # yet the palm touches: almost no particle predicts it
+    new, new_w, _, recovered = pf.update(states, weights, AT_ORIGIN, contact, estimate, std, gen)
+    moved = ~(new == states).all(-1)[0]
+    assert moved.sum() == 50
+    segments = gripper_segments(torch.tensor([0.0, 0.0, 0.0]), GEO)
+    to_palm = capsule_gripper_distance(new[0, moved], segments)[:, 1]
+    assert torch.allclose(to_palm, new[0, moved, 5], atol=1e-4)  # their surface just touches the palm
+    # mixture weights: the manifold component explains the contact, so it takes nearly all the mass
+    assert new_w[0, moved].sum() > 0.99
+    assert not recovered.item()  # the belief gave the contact an evidence of ~8e-5 > min_evidence
+
+
+def test_adversarial_contact_recovers_with_finite_normalised_weights():
+    pf = ParticleFilter(100, manifold_fraction=0.0, gripper=GEO)
+    gen = torch.Generator().manual_seed(2)
+    estimate = _capsule(20.0, 20.0, 4.0, 0.0, 2.0)[None].expand(2, 6)  # every particle ~25 cm away
+    std = torch.full((2, 5), 0.1)
+    states, weights = pf.initial(estimate, std, gen)
+    # env 1: the palm crosses every particle's axis, P(none) ~ sigmoid(-20)
+    grippers = torch.cat((AT_ORIGIN, _gripper(20.0, 20.0, 0.0)))
+    contact = torch.tensor([1, -1])  # env 0: palm contact nobody predicts; env 1: "none" nobody predicts
+    new, new_w, ess, recovered = pf.update(states, weights, grippers, contact, estimate, std, gen)
+    assert recovered.tolist() == [True, True]
+    assert torch.isfinite(new).all() and torch.isfinite(new_w).all()
+    assert torch.allclose(new_w.sum(-1), torch.ones(2), atol=1e-5)
+    assert torch.isfinite(ess).all()
+    # env 0 was re-seeded on the palm's contact manifold
+    to_palm = capsule_gripper_distance(new[0], gripper_segments(torch.tensor([0.0, 0.0, 0.0]), GEO))[:, 1]
+    assert torch.allclose(to_palm, new[0, :, 5], atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"num_particles": 0}, "num_particles"),
+        ({"sigma_c": 0.0}, "sigma_c"),
+        ({"sigma_c": -1.0}, "sigma_c"),
+        ({"epsilon": 1.5}, "epsilon"),
+        ({"epsilon": -0.1}, "epsilon"),
+        ({"manifold_fraction": 2.0}, "manifold_fraction"),
+        ({"resample_below": -0.5}, "resample_below"),
+        ({"roughening": -1.0}, "roughening"),
+        ({"min_evidence": 1.0}, "min_evidence"),
+    ],
+)
+def test_bad_parameters_raise(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        ParticleBelief(**kwargs)
+
+
+def _env(batch, n=64, seed=0, k=1.0):
+    base = StalkAlignEnv(StalkAlignConfig(k=k), batch_size=[batch], seed=seed)
+    return TransformedEnv(base, Compose(ParticleBelief(n, gripper=base.config.gripper, seed=seed)))
+
+
+def test_partial_reset_changes_only_the_reset_env():
+    env = _env(4)
+    td = env.reset()
+    before = td.get(("particles", "states")).clone()
+    td.set("_reset", torch.tensor([[False], [True], [False], [False]]))
+    after = env.reset(td).get(("particles", "states"))
+    assert torch.equal(after[[0, 2, 3]], before[[0, 2, 3]])
+    assert not torch.equal(after[1], before[1])
+
+
+def _probe_actions(steps, batch):
+    return [torch.tensor([[0.8, 0.3 * ((t % 5) - 2), 0.0, 0.0]]).expand(batch, 4) for t in range(steps)]
+
+
+def _rollout(seed):
+    env = _env(2, seed=seed)
+    td = env.reset()
+    clouds = [td.get(("particles", "states")).clone()]
+    for action in _probe_actions(12, 2):
+        td.set("action", action)
+        td = env.step(td)["next"].clone()
+        clouds.append(td.get(("particles", "states")))
+    return torch.stack(clouds)
+
+
+def test_same_seed_same_particles():
+    assert torch.equal(_rollout(3), _rollout(3))
+    assert not torch.equal(_rollout(3), _rollout(4))
+
+
+def test_transform_writes_declared_keys_each_step():
+    env = _env(3, n=32)
+    forward = TensorDictModule(lambda g: torch.tensor([0.8, 0.0, 0.0, 0.0]).expand(g.shape[0], 4), ["gripper"], ["action"])
+    td = env.rollout(15, forward)
+    for key, shape in [
+        (("next", "particles", "states"), (3, 15, 32, 6)),
+        (("next", "particles", "weights"), (3, 15, 32)),
+        (("next", "belief_info", "ess"), (3, 15, 1)),
+        (("next", "belief_info", "recovered"), (3, 15, 1)),
+    ]:
+        assert td.get(key).shape == shape
+    w = td.get(("next", "particles", "weights"))
+    assert torch.allclose(w.sum(-1), torch.ones(3, 15), atol=1e-4)
+    assert td.get(("next", "contact")).ge(0).any()  # the probe touched the stalk at least once
