@@ -8,6 +8,7 @@ import importlib
 # subcommand -> module with `HELP: str`, `add_arguments(parser)` and `run(args) -> int | None`
 COMMANDS = {
     "demo": "beacon_rl.experiments.demo",
+    "collect": "beacon_rl.experiments.collect",
     "train": "beacon_rl.trainers.train_cli",
 }
 

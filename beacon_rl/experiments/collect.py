@@ -1,0 +1,157 @@
+"""`beacon collect`: record scripted demonstrations of one domain into a dataset folder.
+
+Episodes run in batches of B envs through the recording stack (recording_stacks.py); every
+env contributes its first episode (rollouts.first_episodes), so kept episodes are not
+biased towards short ones. Batch i seeds its env, its particle filter and its demonstrator
+from (seed, i), so one seed reproduces the dataset byte for byte. Episodes are taken in
+(batch, env) order; by default only successful ones are kept, until N are, and the failed
+ones before the N-th success are counted as discarded (in the manifest). With
+`--keep-failed` the first N episodes are kept whatever their outcome.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from beacon_rl.data.demo_store import MANIFEST, write_dataset
+from beacon_rl.experiments.recording_stacks import (
+    DOMAINS,
+    env_config,
+    make_recording_env,
+    parse_k,
+    record_keys,
+    record_next_keys,
+)
+from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
+from beacon_rl.experts import make_demonstrator
+
+HELP = "record scripted demonstrations (one domain, one demonstrator) into a dataset folder"
+MAX_RUNS_PER_EPISODE = 10  # give up when the demonstrator needs more than this many runs per kept episode
+
+
+def derive_seed(seed: int, batch: int, stream: int) -> int:
+    """Independent 32-bit seed for one stream (0 env, 1 filter, 2 demonstrator) of one batch."""
+    return int(np.random.SeedSequence([seed, batch, stream]).generate_state(1)[0])
+
+
+def collect(
+    domain: str,
+    demonstrator: str,
+    episodes: int,
+    seed: int,
+    out,
+    k: str | None = None,
+    envs: int = 50,
+    keep_failed: bool = False,
+    particles: int = 1000,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict:
+    """Record the episodes, write the dataset and return its manifest (with the run statistics)."""
+    if domain not in DOMAINS:
+        raise ValueError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAINS)}")
+    if episodes < 1 or envs < 1 or particles < 1:
+        raise ValueError(f"--episodes, --envs and --particles must be >= 1, got {episodes}, {envs}, {particles}")
+    out = Path(out)
+    if (out / MANIFEST).exists() and not overwrite:
+        raise ValueError(f"{out} already holds a dataset; pass --overwrite to replace it")
+    k_value = parse_k(k, domain)
+    config = env_config(domain, k_value)
+    make_demonstrator(domain, demonstrator, config)  # an unknown name fails before any episode runs
+
+    kept, outcomes, lengths, discarded, batch = [], [], [], 0, 0
+    bar = tqdm(total=episodes, desc=f"collect {domain}/{demonstrator}", unit="ep", disable=not progress)
+    while len(kept) < episodes:
+        if len(outcomes) >= MAX_RUNS_PER_EPISODE * episodes:
+            bar.close()
+            raise RuntimeError(
+                f"demonstrator {demonstrator!r} succeeded in {len(kept)} of {len(outcomes)} episodes; "
+                f"stopped before reaching {episodes} successful ones (try --keep-failed)"
+            )
+        size = min(envs, episodes - len(kept))
+        env = make_recording_env(domain, size, config, derive_seed(seed, batch, 0), derive_seed(seed, batch, 1), particles)
+        policy = make_demonstrator(domain, demonstrator, config, derive_seed(seed, batch, 2))
+        with torch.no_grad():
+            run = first_episodes(env, policy, keys=record_keys(domain), next_keys=record_next_keys(domain), progress=bar)
+        env.close()
+        for episode in run:
+            success = bool(episode.get(("next", "metrics", "success"))[-1])
+            outcomes.append(episode_outcomes([episode])[0])
+            lengths.append(episode.shape[0])
+            if success or keep_failed:
+                kept.append(episode)
+            else:
+                discarded += 1
+            if len(kept) == episodes:
+                break
+        bar.total = bar.n + episodes - len(kept)
+        bar.refresh()
+        batch += 1
+    bar.close()
+
+    stats = run_statistics(torch.stack(outcomes), torch.tensor(lengths))
+    info = {
+        "domain": domain,
+        "demonstrator": demonstrator,
+        "source": "scripted",
+        "seed": seed,
+        "k": None if domain == "door" else (k or "1.0"),
+        "envs": envs,
+        "keep_failed": keep_failed,
+        "discarded": discarded,
+        "episodes_run": len(outcomes),
+        **({"particles": particles} if domain == "stalk" else {}),
+        "expert": stats,
+    }
+    return write_dataset(out, kept, info)
+
+
+def run_statistics(outcomes, lengths: torch.Tensor) -> dict:
+    """Success rate, mean episode length, and mean grasps (door) or contacts (stalk) of the episodes run."""
+    metrics = outcomes.get("metrics")
+    stats = {
+        "success_rate": float(metrics.get("success").float().mean()),
+        "mean_steps": float(lengths.float().mean()),
+    }
+    if "n_grasp" in metrics.keys():
+        stats["mean_n_grasp"] = float(metrics.get("n_grasp").float().mean())
+    if "contacts" in outcomes.keys():
+        stats["mean_contacts"] = float(outcomes.get("contacts").float().mean())
+    return stats
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--domain", choices=DOMAINS, required=True)
+    parser.add_argument("--demonstrator", required=True, help="belief | privileged (stalk), belief (door)")
+    parser.add_argument("--episodes", type=int, required=True, help="N episodes to store")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--k", default=None, help='stalk estimate noise scale: "1.0" or a range "0:1" (default 1.0)')
+    parser.add_argument("--out", required=True, help="dataset folder to write")
+    parser.add_argument("--envs", type=int, default=50, help="batch size B of the env")
+    parser.add_argument("--keep-failed", action="store_true", help="also store failed episodes")
+    parser.add_argument("--particles", type=int, default=1000, help="particles N of the stalk filter")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
+
+
+def run(args: argparse.Namespace) -> int:
+    manifest = collect(
+        args.domain, args.demonstrator, args.episodes, args.seed, args.out, k=args.k, envs=args.envs,
+        keep_failed=args.keep_failed, particles=args.particles, overwrite=args.overwrite,
+    )
+    s = manifest["expert"]
+    extra = "".join(
+        f", {label} {s[key]:.2f}" for key, label in (("mean_n_grasp", "mean n_grasp"), ("mean_contacts", "mean contacts"))
+        if key in s
+    )
+    print(
+        f"{manifest['domain']}/{manifest['demonstrator']}: success {s['success_rate']:.1%} over "
+        f"{manifest['episodes_run']} episodes, mean length {s['mean_steps']:.1f} steps{extra}; "
+        f"stored {manifest['episodes']} episodes ({manifest['steps']} steps), discarded {manifest['discarded']} "
+        f"-> {args.out}"
+    )
+    return 0

@@ -1,0 +1,64 @@
+"""Episode collection shared by `beacon collect` and evaluation: each env's first episode, unbiased.
+
+A TorchRL `Collector` steps the batched env in chunks of `chunk` steps per env. Keeping the
+first N episodes to finish would over-represent short episodes (the evaluation trap), so
+every env contributes exactly its first episode, whatever its length, and the collector
+stops as soon as the last of them ends: at most `chunk - 1` steps per env are run past it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.envs import EnvBase
+
+DEFAULT_NEXT_KEYS = ("reward", "done", "terminated", "truncated", "metrics")
+
+
+def first_episodes(
+    env: EnvBase,
+    policy,
+    chunk: int = 16,
+    keys: Sequence | None = None,
+    next_keys: Sequence = DEFAULT_NEXT_KEYS,
+    progress=None,
+) -> list[TensorDictBase]:
+    """Each env's first episode as a [T_i] TensorDict, in env order.
+
+    A step holds the `keys` at t (all of them when None; "action" is always kept) and
+    ("next", k) for k in `next_keys` (reward, done and the metrics at t + 1 by default),
+    so large t + 1 observations (particle clouds) are not stored twice. `progress` (a
+    tqdm bar, optional) is advanced by one per finished episode.
+    """
+    if chunk < 1:
+        raise ValueError(f"chunk (steps per env per collector batch) must be >= 1, got {chunk}")
+    if len(env.batch_size) != 1:
+        raise ValueError(f"first_episodes needs an env with batch_size [B], got {list(env.batch_size)}")
+    num_envs = env.batch_size[0]
+    collector = Collector(env, policy, frames_per_batch=num_envs * chunk, total_frames=-1)
+    pieces, ends, elapsed = [], torch.full((num_envs,), -1, dtype=torch.long), 0
+    try:
+        for batch in collector:  # [B, chunk]
+            done = batch.get(("next", "done")).reshape(num_envs, chunk)
+            step = batch.exclude("next", "collector") if keys is None else batch.select(*keys, "action")
+            step.set("next", batch.get("next").select(*next_keys))
+            pieces.append(step)
+            newly = (ends < 0) & done.any(1)
+            ends = torch.where(newly, elapsed + done.long().argmax(1), ends)
+            elapsed += chunk
+            if progress is not None and newly.any():
+                progress.update(int(newly.sum()))
+            if bool((ends >= 0).all()):
+                break
+    finally:
+        collector.shutdown()
+    steps = torch.cat(pieces, 1)
+    return [steps[b, : int(ends[b]) + 1].clone() for b in range(num_envs)]
+
+
+def episode_outcomes(episodes: Sequence[TensorDictBase]) -> TensorDictBase:
+    """The last ("next", ...) entries of each episode (final metrics, done flags, ...), stacked to [E]."""
+    return torch.stack([ep.get("next")[-1] for ep in episodes], 0)
