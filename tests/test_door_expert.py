@@ -1,0 +1,100 @@
+"""The belief-reading door demonstrator: how far it turns, when it switches direction, and that it opens doors."""
+
+import torch
+from tensordict import TensorDict
+
+from beacon_rl.envs.latched_door import HANDLE, LATCH, NONE, LatchedDoorConfig
+from beacon_rl.experiments.recording_stacks import make_recording_env
+from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
+from beacon_rl.experts.door_belief import BeliefDoorExpert
+
+CONFIG = LatchedDoorConfig()
+H = 6  # bins per direction with the default 12: inner edges 60, 65, ..., 85, outer edges 65, ..., 90
+
+
+def _obs(held, latch_belief, handle_belief=None, latch=0.0, handle=0.0, ee=None, closed=None, is_init=False):
+    b = len(held)
+    uniform = torch.full((b, 2 * H), 1 / (2 * H))
+    held_t = torch.tensor(held)
+    parts = {LATCH: CONFIG.latch_pos, HANDLE: CONFIG.handle_pos, NONE: (-12.0, 0.0)}
+    xy = torch.tensor([parts[h] for h in held]) if ee is None else torch.tensor(ee)
+    closed_t = (held_t != NONE).float() if closed is None else torch.tensor(closed)
+    return TensorDict(
+        {
+            "proprio": torch.cat((xy, torch.zeros(b, 1), closed_t[:, None]), -1),
+            "grasp": held_t[:, None],
+            "latch_angle": torch.full((b, 1), latch),
+            "handle_angle": torch.full((b, 1), handle),
+            "belief": torch.cat((latch_belief, uniform if handle_belief is None else handle_belief), -1),
+            "is_init": torch.full((b, 1), is_init),
+        },
+        [b],
+    )
+
+
+def _side(ccw: float, b: int = 1) -> torch.Tensor:
+    """A part belief with probability `ccw` spread evenly on the CCW bins, the rest on the CW bins."""
+    return torch.cat((torch.full((b, H), (1 - ccw) / H), torch.full((b, H), ccw / H)), -1)
+
+
+def test_cover_is_the_outer_edge_of_the_farthest_bin_with_mass():
+    expert = BeliefDoorExpert(CONFIG)
+    belief = torch.zeros(3, 2 * H)
+    belief[0, H + 0], belief[0, H + 2] = 0.5, 0.5  # CCW [60, 65) and [70, 75): turn to 75
+    belief[1, H - 1], belief[1, H + 5] = 0.5, 0.5  # CW [-65, -60) and CCW [85, 90); CW side: 65
+    belief[2, :H] = 1 / H  # nothing CCW: the whole range, 90
+    cover = expert.cover(belief, torch.tensor([1.0, -1.0, 1.0]))
+    assert cover.tolist() == [75.0, 65.0, 90.0]
+
+
+def test_turns_the_latch_the_more_likely_way_until_the_mass_is_covered():
+    expert = BeliefDoorExpert(CONFIG, seed=0)
+    td = expert(_obs([LATCH, LATCH, LATCH], torch.cat((_side(0.2), _side(0.8), _side(0.8))), latch=0.0, is_init=True))
+    # most likely CW / CCW: full rotation steps of 7.5 deg; the grip stays closed on the latch
+    assert td["action"][:, 2].tolist() == [-7.5, 7.5, 7.5] and td["action"][:, 3].tolist() == [1.0, 1.0, 1.0]
+    td = expert(_obs([LATCH], _side(0.8), latch=87.0))
+    assert td["action"][0, 2].item() == 3.0  # the last 3 degrees to 90
+
+
+def test_a_failed_attempt_switches_direction_and_a_tie_keeps_it():
+    expert = BeliefDoorExpert(CONFIG, seed=0)
+    expert(_obs([LATCH], _side(0.8), is_init=True))  # commits to CCW
+    # a tie (e.g. one failure on each side) keeps the committed direction
+    assert expert(_obs([LATCH], _side(0.5), latch=30.0))["action"][0, 2].item() == 7.5
+    # latch at +90, a failed handle turn: P(CCW) = 0.05 / 0.55; the expert releases the handle and heads back
+    td = expert(_obs([HANDLE], _side(0.05 / 0.55), latch=90.0))
+    assert td["action"][0, 3].item() == -1.0 and td["action"][0, 1].item() == 2.0  # open, move up towards the latch
+    assert expert(_obs([LATCH], _side(0.05 / 0.55), latch=90.0))["action"][0, 2].item() == -7.5
+
+
+def test_handle_turn_pull_and_approach():
+    expert = BeliefDoorExpert(CONFIG, seed=0)
+    latch_ccw = _side(1.0)
+    expert(_obs([HANDLE], latch_ccw, _side(1.0), latch=90.0, is_init=True))
+    td = expert(_obs([HANDLE, HANDLE, NONE], latch_ccw.expand(3, -1), _side(1.0, 3), latch=90.0, handle=89.5,
+                     ee=[CONFIG.handle_pos, CONFIG.handle_pos, (-12.0, 0.0)], closed=[1.0, 1.0, 0.0]))
+    # a handle turn is an attempt only from 1 degree on: the last 0.5 degree is turned as 1
+    assert td["action"][0, 2].item() == 1.0 and td["action"][0, 4].item() == 0.0
+    # env 2 is free and far from the handle: open gripper, full-speed step towards it
+    assert td["action"][2].tolist() == [2.0, -2.0, 0.0, -1.0, 0.0]
+    td = expert(_obs([HANDLE], latch_ccw, _side(1.0), latch=90.0, handle=90.0))
+    assert td["action"][0].tolist() == [0.0, 0.0, 0.0, 1.0, 1.0]  # covered: hold and pull
+
+
+def test_is_init_redraws_the_tie_break():
+    expert = BeliefDoorExpert(CONFIG, seed=1)
+    firsts = []
+    for _ in range(8):
+        firsts.append(expert(_obs([LATCH] * 16, _side(0.5, 16), is_init=True))["action"][:, 2].sign())
+    draws = torch.stack(firsts)
+    assert set(draws.unique().tolist()) == {-1.0, 1.0} and not (draws == draws[0]).all()
+
+
+def test_opens_at_least_95_percent_of_a_seeded_batch():
+    env = make_recording_env("door", 64, CONFIG, seed=123)
+    with torch.no_grad():
+        episodes = first_episodes(env, BeliefDoorExpert(CONFIG, seed=7))
+    metrics = episode_outcomes(episodes).get("metrics")
+    assert len(episodes) == 64
+    assert metrics["success"].float().mean() >= 0.95
+    assert metrics["steps"].max() < CONFIG.max_steps
