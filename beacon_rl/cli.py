@@ -9,6 +9,7 @@ import importlib
 COMMANDS = {
     "demo": "beacon_rl.experiments.demo",
     "collect": "beacon_rl.experiments.collect",
+    "teleop": "beacon_rl.experts.teleop_cli",
     "train": "beacon_rl.trainers.train_cli",
 }
 

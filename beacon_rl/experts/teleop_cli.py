@@ -1,0 +1,63 @@
+"""`beacon teleop`: record human demonstrations with the keyboard GUI (experts/teleop.py).
+
+pygame is imported only when the command runs, so the other commands never load it.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from beacon_rl.experiments.recording_stacks import DOMAINS
+from beacon_rl.experts.teleop_keys import key_help
+
+HELP = "record human demonstrations with a keyboard teleoperation window (stalk or door)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--domain", choices=DOMAINS, required=True)
+    parser.add_argument("--out", required=True, help="dataset folder; finished episodes are appended to it")
+    parser.add_argument("--seed", type=int, default=0, help="seeds the scenes and the filter (use a new one per session)")
+    parser.add_argument("--k", default=None, help='stalk estimate noise scale: "1.0" or a range "0:1" (default 1.0)')
+    parser.add_argument("--particles", type=int, default=1000, help="particles N of the stalk filter")
+    parser.add_argument("--show-truth", action="store_true", help="draw the hidden stalk / the door's unlock state")
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = "\n".join(
+        f"keys ({domain}):\n" + "\n".join("  " + line for line in key_help(domain)) for domain in DOMAINS
+    )
+
+
+def make_session(domain: str, out, seed: int = 0, k: str | None = None, particles: int = 1000, show_truth: bool = False):
+    """A TeleopSession on the recording stack of `beacon collect` (one env)."""
+    from beacon_rl.experiments.collect import derive_seed
+    from beacon_rl.experiments.recording_stacks import env_config, make_recording_env, parse_k
+    from beacon_rl.experts.teleop import TeleopSession
+
+    if particles < 1:
+        raise ValueError(f"--particles must be >= 1, got {particles}")
+    config = env_config(domain, parse_k(k, domain))
+    env = make_recording_env(domain, 1, config, derive_seed(seed, 0, 0), derive_seed(seed, 0, 1), particles)
+    info = {"seed": seed, "k": None if domain == "door" else (k or "1.0")}
+    if domain == "stalk":
+        info["particles"] = particles
+    return TeleopSession(env, domain, out, info, show_truth=show_truth)
+
+
+def run(args: argparse.Namespace) -> int:
+    import pygame
+
+    from beacon_rl.experts.teleop import WINDOW_SIZE, pygame_events
+
+    session = make_session(args.domain, args.out, args.seed, args.k, args.particles, args.show_truth)
+    screen = pygame.display.set_mode(WINDOW_SIZE)
+    pygame.display.set_caption(f"beacon teleop: {args.domain} -> {args.out}")
+    pygame.key.set_repeat(300, 80)  # a held key keeps stepping
+    interrupted = False
+    try:
+        session.run(pygame_events(), screen)
+    except KeyboardInterrupt:  # Ctrl-C: the finished episodes are already on disk
+        interrupted = True
+    finally:
+        pygame.display.quit()
+    how = "interrupted; " if interrupted else ""
+    print(f"teleop {args.domain}: {how}saved {session.saved} episodes, discarded {session.discarded} -> {args.out}")
+    return 130 if interrupted else 0
