@@ -31,6 +31,7 @@ One filter update on the observation z (the contact label of the new gripper pos
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -79,6 +80,11 @@ def contact_log_likelihood(
     log_mismatch = mismatch * math.log(epsilon) if epsilon > 0 else torch.log1p(-mismatch)
     # none: log(1 - alpha) = log(alpha) - x; contact: log(alpha) (+ log epsilon on a mismatch)
     return log_alpha - (1 - touching) * x + touching * log_mismatch
+
+
+@functools.cache
+def _compiled(fn):
+    return torch.compile(fn, dynamic=False)
 
 
 def effective_sample_size(weights: torch.Tensor) -> torch.Tensor:
@@ -136,6 +142,9 @@ class ParticleFilter:
     roughening: std of the post-resampling jitter, as a fraction of the weighted std.
     min_evidence: below this marginal likelihood of an observation the set is re-drawn.
     gripper: the gripper's segments (must match the env's).
+    compile: run eq. 1-2 and the manifold projection through torch.compile (fused loops,
+        ~10x faster on CPU for B x N = 64 x 1000; the first call compiles, ~10-50 s, later
+        processes reuse the on-disk cache).
     """
 
     num_particles: int = 1000
@@ -146,6 +155,7 @@ class ParticleFilter:
     roughening: float = 0.1
     min_evidence: float = 1e-6
     gripper: GripperGeometry = GripperGeometry()
+    compile: bool = False
 
     def __post_init__(self):
         if isinstance(self.num_particles, bool) or not isinstance(self.num_particles, int) or self.num_particles < 1:
@@ -168,7 +178,12 @@ class ParticleFilter:
         return round(self.manifold_fraction * self.num_particles)
 
     def log_likelihood(self, states: torch.Tensor, gripper: torch.Tensor, contact: torch.Tensor) -> torch.Tensor:
-        return contact_log_likelihood(states, gripper, contact, self.gripper, self.sigma_c, self.epsilon)
+        fn = _compiled(contact_log_likelihood) if self.compile else contact_log_likelihood
+        return fn(states, gripper, contact, self.gripper, self.sigma_c, self.epsilon)
+
+    def touching(self, states: torch.Tensor, segment: torch.Tensor) -> torch.Tensor:
+        fn = _compiled(capsule_touching_segment) if self.compile else capsule_touching_segment
+        return fn(states, segment)
 
     def initial(
         self, estimate: torch.Tensor, std: torch.Tensor, generator: torch.Generator | None
@@ -223,7 +238,7 @@ class ParticleFilter:
         m, n = self.num_manifold, self.num_particles
         segment = gripper_segments(_pose(gripper), self.gripper)[torch.arange(contact.shape[0]), contact]
         ancestors = systematic_resample(weights, m, generator)
-        on_manifold = capsule_touching_segment(_gather_particles(states, ancestors), segment[:, None])
+        on_manifold = self.touching(_gather_particles(states, ancestors), segment[:, None])
         replace = torch.topk(log_prior + log_lik, m, dim=-1, largest=False).indices
         kept_mass = (1.0 - weights.gather(1, replace).sum(-1, keepdim=True)).clamp_min(1e-30)
         f = m / n
@@ -239,7 +254,7 @@ class ParticleFilter:
         fresh = draw_around(estimate, std, self.num_particles, generator)
         segment = gripper_segments(_pose(gripper), self.gripper)[torch.arange(contact.shape[0]), contact.clamp_min(0)]
         touching = (contact >= 0)[:, None, None]
-        fresh = torch.where(touching, capsule_touching_segment(fresh, segment[:, None]), fresh)
+        fresh = torch.where(touching, self.touching(fresh, segment[:, None]), fresh)
         log_post = _normalise_log(self.log_likelihood(fresh, gripper, contact))
         uniform = torch.full_like(log_post, -math.log(self.num_particles))
         return fresh, torch.where(torch.isfinite(log_post).all(-1, keepdim=True), log_post, uniform)

@@ -1,0 +1,241 @@
+"""One particle-filter update (eq. 1-2 likelihood + manifold sampling + resampling), batched torch vs per-particle NumPy.
+
+Scene: B = 64 envs x N = 1000 particles drawn around a noisy estimate of an env-like stalk
+(StalkAlignConfig's prior std), every gripper touching its stalk with the palm, so each
+env runs the likelihood, the manifold step (M = 100) and, with resample_below = 1, a
+systematic resampling with roughening. The reference is the same algorithm written
+straightforwardly: Python loops over envs and particles, math/NumPy scalar code. It runs
+on a subset of the envs and its time is scaled to B (it is linear in B), as printed.
+The batched update is timed eager and with ParticleFilter(compile=True); the final
+speedup line is the compiled one against the reference.
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/belief_update.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from beacon_rl.envs import StalkAlignConfig
+from beacon_rl.envs.geometry import GripperGeometry, capsule_touching_segment, gripper_segments, stalk_params, stalk_state
+from beacon_rl.transforms import ParticleFilter
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def make_scene(batch: int, n: int, seed: int = 0):
+    """States, weights, grippers (touching the truth with the palm), contacts, estimate, std."""
+    config = StalkAlignConfig()
+    g = torch.Generator().manual_seed(seed)
+    truth = stalk_state(
+        torch.stack(
+            (
+                torch.rand(batch, generator=g) * 10 - 5,
+                torch.rand(batch, generator=g) * 10 - 5,
+                1 + 2 * torch.rand(batch, generator=g),
+                (torch.rand(batch, generator=g) - 0.5) * math.pi,
+                1 + torch.rand(batch, generator=g),
+            ),
+            -1,
+        )
+    )
+    std = torch.tensor(config.prior_std).expand(batch, 5)
+    estimate = stalk_state(stalk_params(truth) + std * torch.randn(batch, 5, generator=g))
+    pf = ParticleFilter(n, gripper=config.gripper)
+    states, weights = pf.initial(estimate, std, g)
+    # gripper facing the stalk along its normal, palm centre on the surface
+    phi = stalk_params(truth)[:, 3]
+    normal = torch.stack((torch.sin(phi), -torch.cos(phi)), -1)
+    xy = truth[:, :2] + normal * truth[:, 5:6]
+    theta = torch.atan2(-normal[:, 1], -normal[:, 0])
+    gripper = torch.stack((xy[:, 0], xy[:, 1], torch.cos(theta), torch.sin(theta)), -1)
+    contact = torch.ones(batch, dtype=torch.long)
+    return states, weights, gripper, contact, estimate, std, config.gripper
+
+
+# ---------------------------------------------------------------- the NumPy reference
+def _segment_distance(p0, p1, q0, q1):
+    """Closest points of two 2D segments (Ericson 5.1.9), plain scalar code: (distance, cp, cq)."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a, e, f = float(d1 @ d1), float(d2 @ d2), float(d2 @ r)
+    if a <= 1e-9 and e <= 1e-9:
+        s = t = 0.0
+    elif a <= 1e-9:
+        s, t = 0.0, min(max(f / e, 0.0), 1.0)
+    else:
+        c = float(d1 @ r)
+        if e <= 1e-9:
+            t, s = 0.0, min(max(-c / a, 0.0), 1.0)
+        else:
+            b = float(d1 @ d2)
+            denom = a * e - b * b
+            s = min(max((b * f - c * e) / denom, 0.0), 1.0) if denom > 1e-9 else 0.0
+            t = (b * s + f) / e
+            if t < 0.0:
+                t, s = 0.0, min(max(-c / a, 0.0), 1.0)
+            elif t > 1.0:
+                t, s = 1.0, min(max((b - c) / a, 0.0), 1.0)
+    cp, cq = p0 + d1 * s, q0 + d2 * t
+    return float(np.linalg.norm(cp - cq)), cp, cq
+
+
+def _axis(s):
+    phi = 0.5 * math.atan2(s[4], s[3])
+    half = 0.5 * max(s[2], 0.0)
+    off = np.array([math.cos(phi), math.sin(phi)]) * half
+    return s[:2] - off, s[:2] + off
+
+
+def _likelihood(s, segments, z, sigma_c, eps):
+    a0, a1 = _axis(s)
+    dists = [_segment_distance(a0, a1, seg[0], seg[1])[0] for seg in segments]
+    d_min = min(dists)
+    alpha = 1.0 / (1.0 + math.exp(-(s[5] - d_min) / sigma_c))
+    if z < 0:
+        return 1.0 - alpha
+    return alpha if dists[z] <= d_min + 1e-9 else alpha * eps  # k_hat == z; ties (an axis through a corner) match
+
+
+def _touch(s, seg):
+    """Move capsule s along the contact normal until its surface touches seg (the same two steps as the torch code)."""
+    s = s.copy()
+    a0, a1 = _axis(s)
+    dist, cp, cq = _segment_distance(a0, a1, seg[0], seg[1])
+    if dist <= 1e-6:
+        u = seg[1] - seg[0]
+        n = np.array([-u[1], u[0]]) / max(np.linalg.norm(u), 1e-9)
+        if (s[:2] - seg[0]) @ n < 0:
+            n = -n
+        depth = min((a0 - seg[0]) @ n, (a1 - seg[0]) @ n)
+        s[:2] += (s[5] - depth) * n
+        a0, a1 = _axis(s)
+        dist, cp, cq = _segment_distance(a0, a1, seg[0], seg[1])
+    if dist > 1e-9:
+        s[:2] += (s[5] - dist) * (cp - cq) / dist
+    return s
+
+
+def _systematic(weights, num, rng):
+    cdf, out, i = np.cumsum(weights), [], 0
+    u0 = rng.random()
+    for j in range(num):
+        u = (u0 + j) / num
+        while i < len(cdf) - 1 and cdf[i] <= u * cdf[-1]:
+            i += 1
+        out.append(i)
+    return out
+
+
+def reference_update(states, weights, segments, z, pf: ParticleFilter, rng):
+    """One env's update, particle by particle."""
+    n, m = len(states), pf.num_manifold
+    lik = np.array([_likelihood(s, segments, z, pf.sigma_c, pf.epsilon) for s in states])
+    prior = weights.copy()
+    states = states.copy()
+    if z >= 0 and m > 0:
+        ancestors = _systematic(prior, m, rng)
+        post = prior * lik
+        replace = sorted(range(n), key=lambda i: post[i])[:m]
+        kept_mass = max(1.0 - sum(prior[i] for i in replace), 1e-30)
+        f = m / n
+        prior = prior * (1 - f) / kept_mass
+        for i, a in zip(replace, ancestors):
+            states[i] = _touch(states[a], segments[z])
+            prior[i] = f / m
+            lik[i] = _likelihood(states[i], segments, z, pf.sigma_c, pf.epsilon)
+    post = prior * lik
+    post = post / post.sum()
+    ess = 1.0 / float((post**2).sum())
+    if ess < pf.resample_below * n:
+        mean = (post[:, None] * states).sum(0)
+        spread = np.sqrt(np.maximum((post[:, None] * states**2).sum(0) - mean**2, 0.0))
+        new = []
+        for i in _systematic(post, n, rng):
+            s = states[i] + pf.roughening * spread * rng.normal(size=6)
+            s[2], s[5] = max(s[2], 0.0), max(s[5], 0.0)
+            s[3:5] /= max(math.hypot(s[3], s[4]), 1e-9)
+            new.append(s)
+        states, post = np.array(new), np.full(n, 1.0 / n)
+    return states, post, ess
+
+
+# -------------------------------------------------------------------------- timing
+def median_time(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", type=int, default=64)
+    parser.add_argument("--particles", type=int, default=1000)
+    parser.add_argument("--reference-envs", type=int, default=2, help="envs the NumPy loop runs (scaled to --envs)")
+    parser.add_argument("--repeats", type=int, default=30)
+    args = parser.parse_args(argv)
+
+    print(f"machine: {cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+          f"torch threads {torch.get_num_threads()}, numpy {np.__version__}")
+    states, weights, gripper, contact, estimate, std, geometry = make_scene(args.envs, args.particles)
+    pf = ParticleFilter(args.particles, resample_below=1.0, gripper=geometry)
+    gen = torch.Generator().manual_seed(1)
+    t_eager = median_time(lambda: pf.update(states, weights, gripper, contact, estimate, std, gen), args.repeats)
+    compiled = ParticleFilter(args.particles, resample_below=1.0, gripper=geometry, compile=True)
+    t0 = time.perf_counter()
+    compiled.update(states, weights, gripper, contact, estimate, std, gen)
+    t_compile = time.perf_counter() - t0
+    t_torch = median_time(lambda: compiled.update(states, weights, gripper, contact, estimate, std, gen), args.repeats)
+
+    sub = min(args.reference_envs, args.envs)
+    pose = torch.stack((gripper[:, 0], gripper[:, 1], torch.atan2(gripper[:, 3], gripper[:, 2])), -1)
+    segments = gripper_segments(pose.double(), geometry).numpy()
+    s_np, w_np = states.double().numpy(), weights.double().numpy()
+    rng = np.random.default_rng(1)
+
+    def reference():
+        for b in range(sub):
+            reference_update(s_np[b], w_np[b], segments[b], int(contact[b]), pf, rng)
+
+    t_ref = median_time(reference, 3) * args.envs / sub
+
+    # same numbers: eq. 1-2 from both on env 0
+    lik_torch = pf.log_likelihood(states[:1], gripper[:1], contact[:1]).exp()[0].double()
+    lik_ref = torch.tensor([_likelihood(s, segments[0], int(contact[0]), pf.sigma_c, pf.epsilon) for s in s_np[0]])
+    moved = capsule_touching_segment(states[0, :200].double(), torch.as_tensor(segments[0, 1]))
+    moved_ref = torch.tensor(np.array([_touch(s, segments[0, 1]) for s in s_np[0, :200]]))
+    print(f"check: eq. 1-2 likelihoods agree to {float((lik_torch - lik_ref).abs().max()):.1e}, "
+          f"manifold projections to {float((moved - moved_ref).abs().max()):.1e} cm")
+    print(f"scene: B={args.envs} envs x N={args.particles} particles, palm contact in every env, "
+          f"M={pf.num_manifold} manifold particles, resampling every row")
+    print(f"batched torch, eager:  median {t_eager * 1e3:8.2f} ms ({args.repeats} runs), "
+          f"{t_ref / t_eager:.0f}x the reference")
+    print(f"batched torch, compile=True (eq. 1-2 and projection fused; first call {t_compile:.1f} s):  "
+          f"median {t_torch * 1e3:8.2f} ms ({args.repeats} runs)")
+    print(f"NumPy per-particle:    median {t_ref * 1e3:8.2f} ms (loop over {sub} of {args.envs} envs, 3 runs, "
+          f"scaled x{args.envs / sub:g})")
+    print(f"speedup: {t_ref / t_torch:.0f}x")  # compiled batched torch vs the NumPy loop
+
+
+if __name__ == "__main__":
+    main()
