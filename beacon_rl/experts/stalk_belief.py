@@ -115,7 +115,7 @@ class BeliefStalkExpert(TensorDictModuleBase):
         return {"phase": zeros(torch.long), "committed": zeros(torch.bool), "side": zeros(torch.float32),
                 "dir": zeros(torch.float32), "legs": zeros(torch.long), "travel": zeros(torch.float32),
                 "retreat": zeros(torch.long), "steps": zeros(torch.long), "kind": zeros(torch.long),
-                "count": zeros(torch.long)}
+                "count": zeros(torch.long), "aim": torch.zeros(B, 6, device=device)}
 
     def _restart(self, starts: torch.Tensor) -> dict[str, torch.Tensor]:
         B, device = starts.shape[0], starts.device
@@ -128,7 +128,7 @@ class BeliefStalkExpert(TensorDictModuleBase):
         first = torch.randint(len(ANGLE_PROBES), (B,), generator=self._rng).to(device)
         fresh = self._fresh_state(B, device)
         fresh["side"], fresh["dir"], fresh["count"] = side, side, first
-        self._state = {k: torch.where(starts, fresh[k], v) for k, v in self._state.items()}
+        self._state = {k: torch.where(starts.view(-1, *[1] * (v.dim() - 1)), fresh[k], v) for k, v in self._state.items()}
         return self._state
 
     # ----------------------------------------------------------- forward
@@ -138,6 +138,11 @@ class BeliefStalkExpert(TensorDictModuleBase):
         touch with slides (PALM_SLIDE), which finds the ends and so the midpoint."""
         phi_first = m["std_phi"] / self.max_std_phi >= m["std_along"] / self.max_std_along
         return torch.where(phi_first, ANGLE_PROBES.to(count.device)[count % len(ANGLE_PROBES)], PALM_SLIDE)
+
+    def _draw_particle(self, states: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """One particle [B, 6] per env drawn by weight (for every row, so the random stream is fixed)."""
+        index = torch.multinomial(weights.cpu().float().clamp_min(0) + 1e-30, 1, generator=self._rng).to(states.device)
+        return states.gather(1, index[..., None].expand(-1, -1, 6))[:, 0]
 
     def _probe_frame(self, kind, u, axis):
         """(u, axis, lateral, reach) [B] of a probe: the approach frame, rotated for tilted probes; the palm
@@ -167,9 +172,11 @@ class BeliefStalkExpert(TensorDictModuleBase):
             m["std_phi"] < self.max_std_phi
         )
         committed = s["committed"] | confident | (s["steps"] >= self.commit_after)
-        u, axis = facing_frame(m["centre"], m["phi"], pose)
+        drawn = self._draw_particle(states, tensordict.get(WEIGHTS_KEY).reshape(states.shape[:2]).to(pose.dtype))
+        aim = torch.where(starts[:, None], drawn, s["aim"])
+        u, axis = facing_frame(aim[:, :2], stalk_angle(aim), pose)
         heading = torch.stack((torch.cos(pose[:, 2]), torch.sin(pose[:, 2])), -1)
-        gap = ((m["centre"] - pose[:, :2]) * heading).sum(-1) - m["radius"]  # palm to the mean surface, ahead
+        gap = ((aim[:, :2] - pose[:, :2]) * heading).sum(-1) - aim[:, 5]  # palm to the aimed surface, ahead
         mean_state = torch.stack(
             (m["centre"][:, 0], m["centre"][:, 1], m["length"], torch.cos(2 * m["phi"]), torch.sin(2 * m["phi"]),
              m["radius"]), -1)
@@ -181,9 +188,9 @@ class BeliefStalkExpert(TensorDictModuleBase):
         # transitions, from the observation of this step
         nxt = phase.clone()
         kind = torch.where(starts, self._probe_kind(m, count), kind)
-        standoff = m["radius"] + c.gripper.finger_length + PRE_APPROACH_CLEARANCE + 2 * m["std_across"]
+        standoff = aim[:, 5] + c.gripper.finger_length + PRE_APPROACH_CLEARANCE + 2 * m["std_across"]
         pu, paxis, lateral, reach = self._probe_frame(kind, u, axis)
-        pre = pose_on_line(m["centre"], pu, paxis, lateral, standoff)
+        pre = pose_on_line(aim[:, :2], pu, paxis, lateral, standoff)
         reached = ((pre[:, :2] - pose[:, :2]).norm(dim=-1) < 0.3) & (wrap_angle(pre[:, 2] - pose[:, 2]).abs() < 0.05)
         nxt = torch.where((phase == ALIGN) & reached, ADVANCE, nxt)
         nxt = torch.where((phase == ALIGN) & touching, RETREAT, nxt)
@@ -209,8 +216,11 @@ class BeliefStalkExpert(TensorDictModuleBase):
         probing = (nxt == ADVANCE) | (nxt == BACKOFF) | (nxt == SLIDE)
         nxt = torch.where(committed & probing, RETREAT, nxt)
         nxt = torch.where(committed & (nxt == ALIGN), COMMIT, nxt)
+        aim = torch.where(realign[:, None], drawn, aim)
+        standoff = aim[:, 5] + c.gripper.finger_length + PRE_APPROACH_CLEARANCE + 2 * m["std_across"]
+        u, axis = facing_frame(aim[:, :2], stalk_angle(aim), pose)
         pu, paxis, lateral, _ = self._probe_frame(kind, u, axis)
-        pre = pose_on_line(m["centre"], pu, paxis, lateral, standoff)
+        pre = pose_on_line(aim[:, :2], pu, paxis, lateral, standoff)
 
         # the action of the new phase
         B = pose.shape[0]
@@ -228,6 +238,7 @@ class BeliefStalkExpert(TensorDictModuleBase):
 
         travel = travel + (nxt == SLIDE).float() * c.max_translation
         self._state = {"phase": nxt, "committed": committed, "side": s["side"], "dir": direction, "legs": legs,
-                       "travel": travel, "retreat": retreat, "steps": s["steps"] + 1, "kind": kind, "count": count}
+                       "travel": travel, "retreat": retreat, "steps": s["steps"] + 1, "kind": kind, "count": count,
+                       "aim": aim}
         tensordict.set("action", action.reshape(*tensordict.batch_size, 4))
         return tensordict
