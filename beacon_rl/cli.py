@@ -11,6 +11,8 @@ COMMANDS = {
     "collect": "beacon_rl.experiments.collect",
     "teleop": "beacon_rl.experts.teleop_cli",
     "train": "beacon_rl.trainers.train_cli",
+    "eval": "beacon_rl.experiments.evaluate",
+    "reproduce": "beacon_rl.experiments.reproduce",
 }
 
 

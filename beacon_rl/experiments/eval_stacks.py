@@ -1,0 +1,81 @@
+"""The evaluation env stack of a row: the domain's recording stack plus the policy's input window.
+
+Evaluation runs the very stack the demonstrations were recorded with (recording_stacks), so
+every row of a domain meets the same seeded episodes and the same filter, and then adds:
+- the stalk's contact label cast to float (the dataset casts it the same way);
+- CatTensors(row.observation_keys_at_eval -> "observation"), in the row's key order (as the
+  dataset concatenates them; `privileged_on_init_estimate` swaps the truth for the estimate here);
+- the T_o observation window, and for rows that read per-step clouds (`window_keys`) a window of
+  each under ("window", *key): the particle filter reads its own last cloud at the next step,
+  so the cloud keys themselves must stay single-step; `PolicyInputs` hands the policy the windows;
+- the chunk executor's InitTracker and primer (action_chunks.chunk_executor_transforms).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.envs import CatFrames, CatTensors, DTypeCastTransform, TransformedEnv, UnsqueezeTransform
+
+from beacon_rl.experiments.recording_stacks import make_recording_env
+from beacon_rl.experiments.rows import RowSpec
+from beacon_rl.modules.action_chunks import chunk_executor_transforms, chunked_policy, observation_window_transforms
+
+WINDOW = "window"
+
+
+def window_key(key: NestedKey) -> tuple:
+    """Where the eval stack keeps the T_o window of a per-step key."""
+    return (WINDOW, *((key,) if isinstance(key, str) else key))
+
+
+def make_eval_env(
+    row: RowSpec,
+    num_envs: int,
+    config,
+    seed: int,
+    obs_horizon: int,
+    pred_horizon: int,
+    action_dim: int,
+    particles: int = 1000,
+    filter_seed: int = 0,
+) -> TransformedEnv:
+    """The batched evaluation env of `row` (see the module docstring); `config` is the base env's."""
+    env = make_recording_env(row.domain, num_envs, config, seed, filter_seed=filter_seed, particles=particles)
+    if row.domain == "stalk":
+        env.append_transform(DTypeCastTransform(torch.int64, torch.float32, in_keys=["contact"]))
+    env.append_transform(CatTensors(list(row.observation_keys_at_eval), "observation", del_keys=False, sort=False))
+    for transform in observation_window_transforms(obs_horizon):
+        env.append_transform(transform)
+    for key in row.window_keys:
+        dims = env.observation_spec[key].ndim - 1  # per-env dims of the key
+        env.append_transform(UnsqueezeTransform(-dims - 1, in_keys=[key], out_keys=[window_key(key)]))
+        env.append_transform(CatFrames(N=obs_horizon, dim=-dims - 1, in_keys=[window_key(key)], out_keys=[window_key(key)]))
+    for transform in chunk_executor_transforms(pred_horizon, action_dim):
+        env.append_transform(transform)
+    return env
+
+
+class PolicyInputs(TensorDictModuleBase):
+    """Runs `policy` on its input keys, reading each of `window_keys` from its ("window", ...) copy."""
+
+    def __init__(self, policy: TensorDictModuleBase, window_keys=()):
+        super().__init__()
+        self.policy, self.window_keys = policy, tuple(window_keys)
+        self.in_keys = [window_key(k) if k in self.window_keys else k for k in policy.in_keys]
+        self.out_keys = list(policy.out_keys)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        inputs = tensordict.select(*(k for k in self.policy.in_keys if k not in self.window_keys))
+        for key in self.window_keys:
+            inputs.set(key, tensordict.get(window_key(key)))
+        out = self.policy(inputs)
+        return tensordict.update(out.select(*self.out_keys))
+
+
+def eval_policy(policy, row: RowSpec) -> TensorDictModuleBase:
+    """The per-step policy of a trained diffusion policy on the row's eval env: chunks replayed T_a steps."""
+    c = policy.config
+    return chunked_policy(PolicyInputs(policy, row.window_keys), c.action_horizon, c.pred_horizon)

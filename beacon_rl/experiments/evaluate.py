@@ -1,0 +1,251 @@
+"""`beacon eval`: evaluate a trained row on seeded episodes, each counted exactly once.
+
+Episodes run in batches of B envs (the row's eval stack, eval_stacks.py) through a TorchRL
+Collector; every env contributes its first episode, whatever its length (rollouts.first_episodes),
+so the rates are over all N episodes, not over the first ones to finish. Batch i seeds its env,
+its particle filter and the policy's sampling noise from (seed, i) on streams of their own, so
+one seed gives every row the same N initial states (for a given B), never those of the
+demonstrations recorded with that seed.
+
+Metrics (metrics.json), over the N episodes, at each one's last step:
+- stalk: success and insertion rates with 95% Wilson intervals, steps, the final dist_cm and
+  align_deg (of every episode, deployed or not), contact onsets, and the belief entropy
+  (GaussianSummary's h): its per-step mean over the episodes still running (index 0 = reset)
+  and its mean at each episode's end;
+- door: success rate with its interval, steps (T_exec), final dtheta_H / dtheta_L, n_grasp.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from beacon_rl.experiments.collect import derive_seed
+from beacon_rl.experiments.eval_stacks import eval_policy, make_eval_env
+from beacon_rl.experiments.recording_stacks import env_config, parse_k, record_next_keys
+from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
+from beacon_rl.experiments.rows import RowSpec, get_row
+from beacon_rl.experiments.stats import rate_with_interval, running_mean_std
+
+HELP = "evaluate a trained row's checkpoint on N seeded episodes (each counted once): metrics.json, videos"
+
+ENTROPY = ("belief_info", "entropy")
+STALK_METRICS = ("episodes", "success_rate", "success_ci95", "insertion_rate", "insertion_ci95", "steps_mean",
+                 "dist_cm_mean", "align_deg_mean", "contacts_mean", "entropy_per_step", "entropy_final_mean")
+DOOR_METRICS = ("episodes", "success_rate", "success_ci95", "steps_mean", "dtheta_H_mean", "dtheta_L_mean",
+                "n_grasp_mean")
+# seed streams of an evaluation batch (collect.derive_seed uses 0-2 for the demonstrations)
+ENV_STREAM, FILTER_STREAM, POLICY_STREAM, SHOWCASE_STREAM = 3, 4, 5, 6
+
+
+def run_first_episodes(
+    make_env: Callable, make_policy: Callable, episodes: int, num_envs: int, seed: int,
+    keys=None, next_keys=(), desc: str = "eval", progress: bool = True,
+) -> list:
+    """N first episodes over ceil(N / B) seeded batches: make_env(size, env_seed, filter_seed), make_policy(seed)."""
+    if episodes < 1 or num_envs < 1:
+        raise ValueError(f"episodes and envs must be >= 1, got {episodes} and {num_envs}")
+    out = []
+    bar = tqdm(total=episodes, desc=desc, unit="ep", disable=not progress)
+    for batch in range(math.ceil(episodes / num_envs)):
+        size = min(num_envs, episodes - len(out))
+        env = make_env(size, derive_seed(seed, batch, ENV_STREAM), derive_seed(seed, batch, FILTER_STREAM))
+        with torch.no_grad():
+            out += first_episodes(env, make_policy(derive_seed(seed, batch, POLICY_STREAM)), keys=keys,
+                                  next_keys=next_keys, progress=bar)
+        env.close()
+    bar.close()
+    return out
+
+
+def entropy_trace(episode) -> torch.Tensor:
+    """The belief entropy [T + 1] of an episode: at reset, then after each of its T steps."""
+    return torch.cat((episode.get(ENTROPY)[:1, 0], episode.get(("next", *ENTROPY))[:, 0]))
+
+
+def _mean(x: torch.Tensor) -> float:
+    return float(x.double().mean())
+
+
+def stalk_metrics(episodes: list) -> dict:
+    """The stalk metrics of STALK_METRICS over the episodes (see the module docstring)."""
+    final = episode_outcomes(episodes)
+    metrics = final.get("metrics")
+    success, success_ci = rate_with_interval(metrics.get("success"))
+    inserted, inserted_ci = rate_with_interval(metrics.get("inserted"))
+    entropy_mean, _, _ = running_mean_std([entropy_trace(ep) for ep in episodes])
+    return {
+        "episodes": len(episodes), "success_rate": success, "success_ci95": success_ci,
+        "insertion_rate": inserted, "insertion_ci95": inserted_ci,
+        "steps_mean": _mean(torch.tensor([ep.shape[0] for ep in episodes])),
+        "dist_cm_mean": _mean(metrics.get("dist_cm")), "align_deg_mean": _mean(metrics.get("align_deg")),
+        "contacts_mean": _mean(final.get("contacts")), "entropy_per_step": entropy_mean.tolist(),
+        "entropy_final_mean": _mean(final.get(ENTROPY)),
+    }
+
+
+def door_metrics(episodes: list) -> dict:
+    """The door metrics of DOOR_METRICS over the episodes."""
+    final = episode_outcomes(episodes).get("metrics")
+    success, success_ci = rate_with_interval(final.get("success"))
+    return {
+        "episodes": len(episodes), "success_rate": success, "success_ci95": success_ci,
+        "steps_mean": _mean(torch.tensor([ep.shape[0] for ep in episodes])),
+        "dtheta_H_mean": _mean(final.get("dtheta_H")), "dtheta_L_mean": _mean(final.get("dtheta_L")),
+        "n_grasp_mean": _mean(final.get("n_grasp")),
+    }
+
+
+METRICS = {"stalk": stalk_metrics, "door": door_metrics}
+
+
+def eval_env_factory(row: RowSpec, policy, config, particles: int = 1000) -> Callable:
+    """make_env(size, env_seed, filter_seed) building the row's eval stack (base env `config`) for `policy`."""
+    c = policy.config
+
+    def make_env(size, env_seed, filter_seed):
+        return make_eval_env(row, size, config, env_seed, c.obs_horizon, c.pred_horizon, c.action_dim,
+                             particles=particles, filter_seed=filter_seed)
+
+    return make_env
+
+
+@dataclass
+class Evaluation:
+    """metrics: METRICS[domain] over the N episodes; episodes: those N (light keys); showcase: the
+    extra episodes recorded with every key (particle clouds, beliefs) for videos and figures."""
+
+    metrics: dict
+    episodes: list
+    showcase: list
+
+
+def evaluate_policy(
+    row: RowSpec, policy, episodes: int, seed: int, config=None, num_envs: int = 50, particles: int = 1000,
+    showcase: int = 0, progress: bool = True,
+) -> Evaluation:
+    """Evaluate a trained diffusion policy of `row` on N seeded episodes of the base env `config`
+    (default: the domain's, k = 1.0), plus `showcase` episodes of a batch of their own."""
+    config = env_config(row.domain) if config is None else config
+    make_env = eval_env_factory(row, policy, config, particles)
+    step_policy = eval_policy(policy, row)
+
+    def make_policy(policy_seed):
+        policy.set_seed(policy_seed)
+        return step_policy
+
+    next_keys = (*record_next_keys(row.domain), ENTROPY)
+    run = run_first_episodes(make_env, make_policy, episodes, num_envs, seed, keys=[ENTROPY], next_keys=next_keys,
+                             desc=f"eval {row.name}", progress=progress)
+    shown = []
+    if showcase > 0:
+        shown = run_first_episodes(make_env, make_policy, showcase, showcase, derive_seed(seed, 0, SHOWCASE_STREAM),
+                                   keys=None, next_keys=next_keys, progress=False)
+    return Evaluation(METRICS[row.domain](run), run, shown)
+
+
+def save_videos(row: RowSpec, episodes: list, out, config, size: int = 256, fps: int = 10) -> list[Path]:
+    """One GIF per episode (stalk: particles drawn; door: with its belief panel) under out/."""
+    from beacon_rl.experiments.episode_videos import door_frames, save_gif, stalk_frames
+
+    draw = stalk_frames if row.domain == "stalk" else door_frames
+    return [save_gif(draw(ep, config, size=size), Path(out) / f"{row.name}_episode{i}.gif", fps)
+            for i, ep in enumerate(episodes)]
+
+
+def log_run(logger, config: dict, metrics: dict, media: dict[str, Path] | None = None) -> None:
+    """Config, scalar metrics and media files (PNG plots, GIFs) of a run to a torchrl logger (None: nothing)."""
+    if logger is None:
+        return
+    logger.log_hparams({k: json.dumps(v) if isinstance(v, (list, tuple, dict)) else v for k, v in config.items()})
+    for name, value in metrics.items():
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            logger.log_scalar(f"eval/{name}", float(value))
+    for name, path in (media or {}).items():
+        path = Path(path)
+        if type(logger).__name__ == "WandbLogger":
+            import wandb
+
+            item = wandb.Video(str(path), format="gif") if path.suffix == ".gif" else wandb.Image(str(path))
+            logger.experiment.log({name: item})
+        else:  # CSV: the file stays in the run folder, the log records where
+            logger.experiment.add_text(name, str(path))
+
+
+def format_table(rows: dict[str, dict]) -> str:
+    """A short fixed-width table of rows -> metrics (rates with their 95% interval and trial count)."""
+    lines = []
+    for name, m in rows.items():
+        parts = [f"{name:<28}", f"SR {m['success_rate']:6.1%} [{m['success_ci95'][0]:.2f}, {m['success_ci95'][1]:.2f}]"]
+        if "insertion_rate" in m:
+            parts += [f"Ins {m['insertion_rate']:6.1%}", f"steps {m['steps_mean']:6.1f}", f"dist {m['dist_cm_mean']:5.2f} cm",
+                      f"align {m['align_deg_mean']:5.1f} deg", f"contacts {m['contacts_mean']:5.2f}",
+                      f"H_end {m['entropy_final_mean']:6.2f}"]
+        else:
+            parts += [f"T_exec {m['steps_mean']:6.1f}", f"dH/dL {m['dtheta_H_mean']:.1f}/{m['dtheta_L_mean']:.1f} deg",
+                      f"N_grasp {m['n_grasp_mean']:.2f}"]
+        lines.append("  ".join(parts) + f"  (n={m['episodes']})")
+    return "\n".join(lines)
+
+
+def checkpoint_particles(state: dict) -> int:
+    """The filter size the row's demonstrations were recorded with (1000 if the manifest does not say)."""
+    return int(state.get("manifest", {}).get("particles", 1000))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from beacon_rl.modules.diffusion_policy import SAMPLERS
+    from beacon_rl.trainers.diffusion_trainer import LOGGERS
+
+    parser.add_argument("--checkpoint", required=True, help="best.pt / latest.pt written by `beacon train`")
+    parser.add_argument("--episodes", type=int, default=100, help="N evaluation episodes (each counted once)")
+    parser.add_argument("--seed", type=int, default=0, help="seeds the N initial states (same for every row)")
+    parser.add_argument("--k", default=None, help="stalk initial-estimate noise scale (default 1.0); none for the door")
+    parser.add_argument("--out", required=True, help="run folder: metrics.json, config.json, videos")
+    parser.add_argument("--envs", type=int, default=50, help="batch size B of the env")
+    parser.add_argument("--sampler", choices=SAMPLERS, default=None, help="override the stored sampler")
+    parser.add_argument("--inference-steps", type=int, default=None, help="override the stored DDIM step count")
+    parser.add_argument("--particles", type=int, default=None, help="filter particles N (default: the demos')")
+    parser.add_argument("--max-steps", type=int, default=None, help="cap episodes at this many steps (default: the env's)")
+    parser.add_argument("--videos", type=int, default=0, help="V extra episodes saved as GIFs with the belief")
+    parser.add_argument("--logger", choices=LOGGERS, default="csv")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
+    from beacon_rl.trainers.diffusion_trainer import make_logger
+
+    state = read_checkpoint(args.checkpoint)
+    row = get_row(state["row"])
+    k = parse_k(args.k, row.domain)
+    policy = load_policy(args.checkpoint, sampler=args.sampler, num_inference_steps=args.inference_steps)
+    particles = args.particles if args.particles is not None else checkpoint_particles(state)
+    config = env_config(row.domain, k)
+    if args.max_steps is not None:
+        if args.max_steps < 1:
+            raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
+        config = dataclasses.replace(config, max_steps=args.max_steps)
+    result = evaluate_policy(row, policy, args.episodes, args.seed, config, num_envs=args.envs, particles=particles,
+                             showcase=args.videos, progress=not args.no_progress)
+    metrics = result.metrics
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    run_config = {"checkpoint": str(args.checkpoint), "row": row.name, "episodes": args.episodes, "seed": args.seed,
+              "k": k, "max_steps": config.max_steps, "envs": args.envs, "particles": particles, "sampler": policy.config.sampler,
+              "inference_steps": policy.config.num_inference_steps}
+    (out / "config.json").write_text(json.dumps(run_config, indent=2))
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    videos = save_videos(row, result.showcase, out / "videos", config)
+    log_run(make_logger(args.logger, out, f"eval_{row.name}"), run_config, metrics, {p.stem: p for p in videos})
+    print(format_table({row.name: metrics}))
+    print(f"wrote {out / 'metrics.json'}" + (f" and {len(videos)} GIF(s) in {out / 'videos'}" if videos else ""))
+    return 0

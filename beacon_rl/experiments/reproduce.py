@@ -1,0 +1,286 @@
+"""`beacon reproduce`: the paper's experiment of one domain, end to end, into one folder.
+
+Stages (each skipped or resumed when its output is already there, so an interrupted run continues):
+1. demonstrations: every set of rows.DEMO_SETS of the domain, via collect.collect -> DIR/demos/SET;
+2. training: every row of the domain's table via DiffusionTrainer -> DIR/rows/ROW/train (resumed
+   from latest.pt when present); the EMA weights of best.pt (lowest validation loss) are evaluated;
+3. evaluation: every row on the same seeded episodes (evaluate.evaluate_policy) at k = 1.0, with
+   a few GIFs; stalk: the BEACON policy also at k = 0.1 and 0.5 (its k = 1.0 run is the row's own),
+   and the billiard search baseline on the same initial states for the entropy figure; door: the
+   latch / handle belief over a PTHB episode;
+4. DIR/results.md (the paper's table layout, our figures beside the paper's, rates with their 95%
+   Wilson interval and trial count), DIR/results.json, DIR/*.png, one logger run per row under
+   DIR/logs (wandb: grouped by the reproduction, offline unless wandb is configured).
+
+Presets (`PRESETS`): "full" is the paper's protocol (50 demos per set, >= 100 eval episodes per
+row); "quick" finishes in under 15 minutes on 2 cores; "tiny" is the test's smoke run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from beacon_rl.data.demo_store import MANIFEST
+from beacon_rl.experiments.billiard import BilliardSearch
+from beacon_rl.experiments.collect import collect
+from beacon_rl.experiments.evaluate import ENTROPY, entropy_trace, evaluate_policy, format_table, log_run, run_first_episodes, save_videos
+from beacon_rl.experiments.recording_stacks import env_config, make_recording_env, parse_k
+from beacon_rl.experiments.rows import DEMO_SETS, DOOR_ROWS, ROWS, STALK_ROWS
+
+HELP = "run a domain's whole experiment: collect demos, train and evaluate every row, write results.md/json and plots"
+DOMAIN_ROWS = {"stalk": STALK_ROWS, "door": DOOR_ROWS}
+ABLATION_K = ("0.1", "0.5", "1.0")
+LOGGERS = ("csv", "wandb", "none")
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Sizes of one reproduction. eval_max_steps caps evaluation episodes (None: the env's own cap,
+    400 stalk / 500 door steps); showcase: GIF episodes per row."""
+
+    demos: int
+    steps: int
+    episodes: int
+    envs: int
+    particles: int
+    batch_size: int
+    down_dims: tuple = (32, 64, 128)
+    sampler: str = "ddpm"
+    inference_steps: int = 10
+    encoder: dict = dataclasses.field(default_factory=dict)  # particle-set encoder kwargs
+    showcase: int = 2
+    eval_max_steps: int | None = None
+    keep_failed: bool = False
+
+
+PRESETS = {
+    # the paper: 50 demos per setting, DDPM sampling; >= 100 eval episodes per row (ablation: 100 per k)
+    "full": Preset(demos=50, steps=5000, episodes=100, envs=50, particles=1000, batch_size=256),
+    # < 15 min on 2 cores: 20 demos, 1500 steps, 20 episodes, 200 particles, DDIM-10, small U-Net
+    "quick": Preset(demos=20, steps=1500, episodes=20, envs=20, particles=200, batch_size=64, down_dims=(16, 32),
+                    sampler="ddim", encoder={"latent_dim": 32, "embed_dim": 32, "num_particles": 64}, showcase=1),
+    # the end-to-end test: everything tiny, episodes capped at 30 steps
+    "tiny": Preset(demos=2, steps=2, episodes=2, envs=2, particles=16, batch_size=8, down_dims=(8, 16),
+                   sampler="ddim", inference_steps=2, encoder={"latent_dim": 8, "embed_dim": 8, "num_heads": 2,
+                   "num_particles": 8}, showcase=1, eval_max_steps=30, keep_failed=True),
+}
+
+
+def make_row_logger(kind: str, out: Path, row: str, group: str):
+    """The row's logger run: CSV under out/logs/ROW, or a wandb run in the reproduction's group."""
+    if kind not in LOGGERS:
+        raise ValueError(f"logger must be one of {LOGGERS}, got {kind!r}")
+    if kind == "none":
+        return None
+    if kind == "csv":
+        from torchrl.record.loggers.csv import CSVLogger
+
+        return CSVLogger(exp_name=row, log_dir=str(out / "logs"))
+    from torchrl.record.loggers.wandb import WandbLogger
+
+    from beacon_rl.trainers.diffusion_trainer import wandb_offline
+
+    return WandbLogger(f"{group}/{row}", offline=wandb_offline(os.environ), save_dir=str(out / "logs"),
+                       project="beacon_rl", group=group, log_env_packages=False)
+
+
+def collect_demos(domain: str, out: Path, preset: Preset, seed: int, progress: bool) -> dict[str, Path]:
+    """Every demonstration set of the domain (kept if already written), by name -> folder."""
+    folders = {}
+    for i, (name, (set_domain, demonstrator, k)) in enumerate(DEMO_SETS.items()):
+        if set_domain != domain:
+            continue
+        folder = out / "demos" / name
+        if not (folder / MANIFEST).exists():
+            collect(domain, demonstrator, preset.demos, seed + 1000 * i, folder, k=k, envs=min(preset.demos, 50),
+                    keep_failed=preset.keep_failed, particles=preset.particles, progress=progress)
+        folders[name] = folder
+    return folders
+
+
+def train_row(row, data: Path, out: Path, preset: Preset, seed: int, logger, progress: bool) -> Path:
+    """Train (or resume) the row's policy; returns its best.pt."""
+    from beacon_rl.data.row_dataset import load_row_dataset
+    from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
+    from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer, TrainerConfig
+
+    dataset = load_row_dataset(data, row.name)
+    sample = dataset[dataset.episode_index.new_zeros(1)]
+    policy_config = DiffusionPolicyConfig(
+        obs_dim=sample["observation"].shape[-1], action_dim=sample["action"].shape[-1], down_dims=preset.down_dims,
+        sampler=preset.sampler, num_inference_steps=preset.inference_steps, condition=row.condition,
+        condition_kwargs=dict(preset.encoder) if row.condition == "particle_set" else {},
+    )
+    steps = preset.steps
+    trainer_config = TrainerConfig(steps=steps, batch_size=preset.batch_size, warmup_steps=max(1, min(200, steps // 10)),
+                                   val_every=min(250, steps), checkpoint_every=min(500, steps), seed=seed)
+    trainer = DiffusionTrainer(dataset, policy_config, trainer_config, out, logger)
+    if (out / "latest.pt").exists():
+        trainer.resume(out / "latest.pt")
+    trainer.fit(progress=progress)
+    return out / "best.pt"
+
+
+def _config(domain: str, preset: Preset, k: str | None = None):
+    config = env_config(domain, parse_k(k, domain))
+    return config if preset.eval_max_steps is None else dataclasses.replace(config, max_steps=preset.eval_max_steps)
+
+
+def billiard_traces(preset: Preset, seed: int, progress: bool) -> list[torch.Tensor]:
+    """Entropy traces of the billiard search on the stalk's evaluation episodes (k = 1.0, same seeds)."""
+    config = _config("stalk", preset, "1.0")
+
+    def make_env(size, env_seed, filter_seed):
+        return make_recording_env("stalk", size, config, env_seed, filter_seed=filter_seed, particles=preset.particles)
+
+    run = run_first_episodes(make_env, lambda s: BilliardSearch(speed=config.max_translation, seed=s), preset.episodes,
+                             preset.envs, seed, keys=[ENTROPY], next_keys=("done", ENTROPY), desc="billiard",
+                             progress=progress)
+    return [entropy_trace(ep) for ep in run]
+
+
+def _cell(ours: float, paper, fmt: str = "{:.1f}") -> str:
+    return f"{fmt.format(ours)} ({'-' if paper is None else paper})"
+
+
+def _rate(m: dict, rate: str, ci: str, paper) -> str:
+    lo, hi = m[ci]
+    return f"{100 * m[rate]:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] n={m['episodes']} ({paper})"
+
+
+def results_markdown(domain: str, results: dict, preset_name: str) -> str:
+    """results.md: the paper's table with our figures, each cell 'ours (paper)'."""
+    rows = results["rows"]
+    lines = [f"# BEACON reproduction: {domain} ({preset_name} preset)", "",
+             "Each cell: our figure (the paper's). Rates in %, with their 95% Wilson interval and trial count n.", ""]
+    if domain == "stalk":
+        lines += ["| Train -> Infer | SR % | Ins % | Steps | Dist (cm) | Align (deg) |", "|---|---|---|---|---|---|"]
+        for name, m in rows.items():
+            p = ROWS[name].paper
+            lines.append(f"| {ROWS[name].label} (`{name}`) | {_rate(m, 'success_rate', 'success_ci95', p['SR'])} | "
+                         f"{_rate(m, 'insertion_rate', 'insertion_ci95', p['Ins'])} | {_cell(m['steps_mean'], p['Steps'])} | "
+                         f"{_cell(m['dist_cm_mean'], p['Dist'], '{:.2f}')} | {_cell(m['align_deg_mean'], p['Align'])} |")
+        lines += ["", "## Ablation: the BEACON policy at initial belief spread k", "",
+                  "| k | episodes | steps (mean) | contacts (mean) |", "|---|---|---|---|"]
+        for k, a in results["ablation"].items():
+            lines.append(f"| {k} | {a['episodes']} | {a['steps_mean']:.1f} | {a['contacts_mean']:.2f} |")
+        e = results["entropy"]
+        lines += ["", "## Belief entropy at the episode end (k = 1.0), nats", "",
+                  f"BEACON: {e['beacon_final_mean']:.2f}; billiard random search: {e['billiard_final_mean']:.2f}",
+                  "", "Figures: ablation.png, entropy.png; videos/ holds GIFs with the particle belief drawn."]
+    else:
+        lines += ["| Model | Features | SR % | T_exec | dtheta_H / dtheta_L (deg) | N_grasp |", "|---|---|---|---|---|---|"]
+        for name, m in rows.items():
+            p = ROWS[name].paper
+            lines.append(f"| {ROWS[name].label} | {name} | {_rate(m, 'success_rate', 'success_ci95', p['SR'])} | "
+                         f"{_cell(m['steps_mean'], p['T_exec'])} | {m['dtheta_H_mean']:.1f} / {m['dtheta_L_mean']:.1f} "
+                         f"({p['dtheta_H']} / {p['dtheta_L']}) | {_cell(m['n_grasp_mean'], p['N_grasp'], '{:.2f}')} |")
+        lines += ["", "Figure: door_belief.png (latch and handle beliefs over a PTHB episode); videos/ holds GIFs."]
+    return "\n".join(lines) + "\n"
+
+
+def reproduce(domain: str, out, preset: Preset, seed: int = 0, logger: str = "csv", preset_name: str = "custom",
+              progress: bool = True) -> dict:
+    """Run the domain's whole experiment into `out`; returns results.json's content."""
+    from beacon_rl.experiments import plots
+    from beacon_rl.trainers.checkpoint import load_policy
+
+    if domain not in DOMAIN_ROWS:
+        raise ValueError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAIN_ROWS)}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    group = f"reproduce_{domain}_{out.resolve().name}"
+    started = time.perf_counter()
+    (out / "preset.json").write_text(json.dumps({"domain": domain, "seed": seed, "preset": preset_name,
+                                                 **dataclasses.asdict(preset)}, indent=2))
+    demos = collect_demos(domain, out, preset, seed, progress)
+    config = _config(domain, preset, "1.0" if domain == "stalk" else None)
+    results = {"domain": domain, "rows": {}}
+    evaluations = {}
+    for name in DOMAIN_ROWS[domain]:
+        row = ROWS[name]
+        row_dir = out / "rows" / name
+        run_logger = make_row_logger(logger, out, name, group)
+        best = train_row(row, demos[row.demos], row_dir / "train", preset, seed, run_logger, progress)
+        policy = load_policy(best, row=name)
+        ev = evaluate_policy(row, policy, preset.episodes, seed, config, num_envs=preset.envs,
+                             particles=preset.particles, showcase=preset.showcase, progress=progress)
+        (row_dir / "metrics.json").write_text(json.dumps(ev.metrics, indent=2))
+        videos = save_videos(row, ev.showcase, out / "videos", config)
+        log_run(run_logger, {"row": name, "demos": row.demos, "seed": seed, **dataclasses.asdict(preset)},
+                ev.metrics, {p.stem: p for p in videos})
+        results["rows"][name], evaluations[name] = ev.metrics, (policy, ev)
+        if run_logger is not None and hasattr(run_logger, "experiment") and hasattr(run_logger.experiment, "finish"):
+            run_logger.experiment.finish()
+    figures = {}
+    if domain == "stalk":
+        policy, beacon = evaluations["beacon"]
+        per_k, results["ablation"] = {}, {}
+        for k in ABLATION_K:
+            ev = beacon if k == "1.0" else evaluate_policy(
+                ROWS["beacon"], policy, preset.episodes, seed, _config("stalk", preset, k), num_envs=preset.envs,
+                particles=preset.particles, progress=progress)
+            per_k[k] = {"steps": torch.tensor([ep.shape[0] for ep in ev.episodes]),
+                        "contacts": torch.stack([ep.get(("next", "contacts"))[-1, 0] for ep in ev.episodes])}
+            results["ablation"][k] = {"steps_mean": ev.metrics["steps_mean"], "contacts_mean": ev.metrics["contacts_mean"],
+                                      "episodes": ev.metrics["episodes"]}
+        billiard = billiard_traces(preset, seed, progress)
+        beacon_traces = [entropy_trace(ep) for ep in beacon.episodes]
+        results["entropy"] = {"beacon_final_mean": beacon.metrics["entropy_final_mean"],
+                              "billiard_final_mean": float(torch.stack([t[-1] for t in billiard]).double().mean())}
+        figures["ablation"] = plots.ablation_bars(per_k, out / "ablation.png")
+        figures["entropy"] = plots.entropy_curves({"BEACON": beacon_traces, "billiard search": billiard},
+                                                  out / "entropy.png")
+    else:
+        from beacon_rl.transforms.categorical_belief import CategoricalBelief
+
+        _, pthb = evaluations["PTHB"]
+        if pthb.showcase:
+            episode = pthb.showcase[0]
+            centres = CategoricalBelief(episode.get("belief").shape[-1] // 2, config.epsilon).bin_centres
+            figures["door_belief"] = plots.door_belief(episode.get("belief"), centres,
+                                                       episode.get(("truth", "thresholds"))[0], out / "door_belief.png")
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    (out / "results.md").write_text(results_markdown(domain, results, preset_name))
+    summary_logger = make_row_logger(logger, out, "figures", group)
+    log_run(summary_logger, {"domain": domain, "preset": preset_name, "seed": seed}, {}, figures)
+    print(format_table(results["rows"]))
+    print(f"reproduction of {domain} ({preset_name}) took {time.perf_counter() - started:.0f} s -> {out / 'results.md'}")
+    return results
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--domain", choices=sorted(DOMAIN_ROWS), required=True)
+    parser.add_argument("--quick", action="store_true", help="the quick preset (< 15 min on 2 cores); see README")
+    parser.add_argument("--out", required=True, help="reproduction folder")
+    parser.add_argument("--demos", type=int, default=None, help="demonstrations per set (full: 50)")
+    parser.add_argument("--episodes", type=int, default=None, help="evaluation episodes per row (full: 100)")
+    parser.add_argument("--steps", type=int, default=None, help="training steps per row (full: 5000)")
+    parser.add_argument("--envs", type=int, default=None, help="batch size B of the eval env")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--logger", choices=LOGGERS, default="csv")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def preset_from_args(args: argparse.Namespace) -> tuple[str, Preset]:
+    name = "quick" if args.quick else "full"
+    overrides = {f: getattr(args, f) for f in ("demos", "episodes", "steps", "envs") if getattr(args, f) is not None}
+    for field, value in overrides.items():
+        if value < 1:
+            raise ValueError(f"--{field} must be >= 1, got {value}")
+    return (name if not overrides else f"{name}+overrides"), dataclasses.replace(PRESETS[name], **overrides)
+
+
+def run(args: argparse.Namespace) -> int:
+    name, preset = preset_from_args(args)
+    reproduce(args.domain, args.out, preset, seed=args.seed, logger=args.logger, preset_name=name,
+              progress=not args.no_progress)
+    return 0

@@ -1,0 +1,54 @@
+"""Statistics of evaluation episodes: Wilson intervals for rates, means over episodes still running.
+
+Rates over a few dozen trials are reported with the Wilson score interval, which (unlike the
+normal approximation p +- z sqrt(p(1-p)/n)) stays inside [0, 1] and is not degenerate at 0 or
+n successes: with p = k/n,
+    centre = (p + z^2 / 2n) / (1 + z^2 / n),
+    half   = z sqrt(p (1 - p) / n + z^2 / 4n^2) / (1 + z^2 / n).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+
+Z95 = 1.959963984540054  # two-sided 95% standard normal quantile
+
+
+def wilson_interval(successes: int, trials: int, z: float = Z95) -> tuple[float, float]:
+    """(lo, hi) Wilson score interval of `successes` out of `trials` (default 95%)."""
+    if trials < 1:
+        raise ValueError(f"a rate needs at least one trial, got trials={trials}")
+    if not 0 <= successes <= trials:
+        raise ValueError(f"successes must lie in [0, trials={trials}], got {successes}")
+    p = successes / trials
+    z2n = z * z / trials
+    centre = (p + z2n / 2) / (1 + z2n)
+    half = z * math.sqrt(p * (1 - p) / trials + z2n / (4 * trials)) / (1 + z2n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def rate_with_interval(flags: torch.Tensor) -> tuple[float, list[float]]:
+    """(rate, [lo, hi]) of a boolean tensor of per-episode outcomes, one entry per episode."""
+    flags = flags.reshape(-1).bool()
+    n, k = flags.numel(), int(flags.sum())
+    return k / max(n, 1), list(wilson_interval(k, n))
+
+
+def running_mean_std(traces: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-step (mean, std, count) [T_max] over the traces [T_i] still running at each step.
+
+    Step t averages the episodes with T_i > t only: an episode that ended contributes nothing
+    afterwards (no padding with its last value). The std is the population std (0 for one trace).
+    """
+    if not traces:
+        raise ValueError("running_mean_std needs at least one trace")
+    lengths = torch.tensor([t.numel() for t in traces])
+    padded = torch.nn.utils.rnn.pad_sequence([t.reshape(-1).double() for t in traces], batch_first=True)
+    running = torch.arange(padded.shape[1])[None, :] < lengths[:, None]
+    count = running.sum(0)
+    mean = (padded * running).sum(0) / count
+    var = (((padded - mean) * running) ** 2).sum(0) / count
+    return mean, var.sqrt(), count

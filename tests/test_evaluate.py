@@ -1,0 +1,201 @@
+"""Evaluation: Wilson intervals, every episode counted once, seeded initial states, metrics.json, billiard."""
+
+import json
+from types import SimpleNamespace
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Binary, Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from beacon_rl.experiments.billiard import BilliardSearch
+from beacon_rl.experiments.collect import derive_seed
+from beacon_rl.experiments.evaluate import (
+    DOOR_METRICS, ENV_STREAM, FILTER_STREAM, STALK_METRICS, eval_env_factory, run_first_episodes, stalk_metrics,
+)
+from beacon_rl.experiments.recording_stacks import env_config, make_recording_env
+from beacon_rl.experiments.rows import ROWS
+from beacon_rl.experiments.stats import rate_with_interval, running_mean_std, wilson_interval
+
+
+def test_wilson_interval_matches_hand_computed_values():
+    # 8/10, z = 1.96: centre (0.8 + 0.19208) / 1.38416 = 0.716738, half 1.96 * sqrt(0.025604) / 1.38416 = 0.226582
+    lo, hi = wilson_interval(8, 10, z=1.96)
+    assert lo == pytest.approx(0.490156, abs=1e-5) and hi == pytest.approx(0.943320, abs=1e-5)
+    # 0/10: [0, z^2/n / (1 + z^2/n)] = [0, 0.38416 / 1.38416]
+    assert wilson_interval(0, 10, z=1.96) == pytest.approx((0.0, 0.277540), abs=1e-5)
+    assert wilson_interval(10, 10, z=1.96) == pytest.approx((0.722460, 1.0), abs=1e-5)
+    rate, ci = rate_with_interval(torch.tensor([True, False, True, True]))
+    assert rate == 0.75 and ci == pytest.approx(list(wilson_interval(3, 4)))
+
+
+def test_wilson_interval_rejects_impossible_counts():
+    with pytest.raises(ValueError, match="at least one trial"):
+        wilson_interval(0, 0)
+    with pytest.raises(ValueError, match="successes"):
+        wilson_interval(5, 4)
+
+
+def test_running_mean_averages_only_the_episodes_still_running():
+    mean, std, count = running_mean_std([torch.tensor([1.0, 2.0, 3.0]), torch.tensor([3.0])])
+    assert mean.tolist() == [2.0, 2.0, 3.0] and std.tolist() == [1.0, 0.0, 0.0] and count.tolist() == [2, 1, 1]
+
+
+class LengthsEnv(EnvBase):
+    """Env i's episodes last lengths[i] steps; it reports stalk-like metrics: success iff i is even,
+    dist_cm = i, contacts = t, entropy = -t. Episodes auto-reset, so short envs finish many times."""
+
+    def __init__(self, lengths):
+        b = len(lengths)
+        super().__init__(batch_size=[b])
+        self.lengths, self.t = torch.as_tensor(lengths), torch.zeros(b, dtype=torch.long)
+        one = (b, 1)
+        flag = lambda: Binary(n=1, shape=one, dtype=torch.bool)  # noqa: E731
+        self.observation_spec = Composite(
+            contacts=Unbounded(one, dtype=torch.int64),
+            belief_info=Composite(entropy=Unbounded(one), shape=(b,)),
+            metrics=Composite(success=flag(), inserted=flag(), dist_cm=Unbounded(one), align_deg=Unbounded(one),
+                              shape=(b,)),
+            shape=(b,),
+        )
+        self.action_spec = Bounded(-1.0, 1.0, (b, 1))
+        self.reward_spec = Unbounded(one)
+
+    def _obs(self):
+        b = self.t.shape[0]
+        even = (torch.arange(b) % 2 == 0)[:, None]
+        return TensorDict(
+            contacts=self.t[:, None].clone(), belief_info={"entropy": -self.t[:, None].float()},
+            metrics={"success": even, "inserted": even | True, "dist_cm": torch.arange(b).float()[:, None],
+                     "align_deg": torch.zeros(b, 1)},
+            batch_size=[b],
+        )
+
+    def _reset(self, td):
+        mask = torch.ones(self.batch_size, dtype=torch.bool) if td is None or "_reset" not in td.keys() else td["_reset"].reshape(-1)
+        self.t = torch.where(mask, 0, self.t)
+        out = self._obs()
+        out.set("done", torch.zeros(*self.batch_size, 1, dtype=torch.bool))
+        out.set("terminated", torch.zeros(*self.batch_size, 1, dtype=torch.bool))
+        return out
+
+    def _step(self, td):
+        self.t = self.t + 1
+        done = (self.t >= self.lengths)[:, None]
+        out = self._obs()
+        out.update({"reward": torch.zeros(*self.batch_size, 1), "done": done, "terminated": done.clone()})
+        return out
+
+    def _set_seed(self, seed):
+        return seed
+
+
+def test_every_episode_counts_once_whatever_its_length():
+    lengths = [1, 3, 7, 21]  # env 0 finishes 21 episodes before env 3 finishes one
+    envs = []
+
+    def make_env(size, env_seed, filter_seed):
+        envs.append(LengthsEnv(lengths[:size]))
+        return envs[-1]
+
+    def make_policy(seed):
+        return lambda td: td.set("action", torch.zeros(*td.batch_size, 1))
+
+    episodes = run_first_episodes(make_env, make_policy, 4, 4, seed=0, keys=[("belief_info", "entropy")],
+                                  next_keys=("done", "contacts", "metrics", ("belief_info", "entropy")), progress=False)
+    m = stalk_metrics(episodes)
+    assert tuple(m) == STALK_METRICS
+    assert m["episodes"] == 4
+    assert m["steps_mean"] == pytest.approx(8.0)  # (1 + 3 + 7 + 21) / 4, not the mean of the first 4 to finish
+    assert m["contacts_mean"] == pytest.approx(8.0)
+    assert m["success_rate"] == 0.5 and m["success_ci95"] == pytest.approx(list(wilson_interval(2, 4)))
+    assert m["insertion_rate"] == 1.0
+    assert m["dist_cm_mean"] == pytest.approx(1.5)
+    assert m["entropy_final_mean"] == pytest.approx(-8.0)
+    # h_t = -t averaged over the episodes still running at t (index 0 = reset, all four)
+    assert len(m["entropy_per_step"]) == 22
+    assert m["entropy_per_step"][0] == 0.0 and m["entropy_per_step"][2] == pytest.approx(-2.0)
+    assert m["entropy_per_step"][21] == pytest.approx(-21.0)
+
+
+def test_more_episodes_than_envs_run_in_seeded_batches():
+    sizes = []
+
+    def make_env(size, env_seed, filter_seed):
+        sizes.append(size)
+        return LengthsEnv([2] * size)
+
+    episodes = run_first_episodes(make_env, lambda s: (lambda td: td.set("action", torch.zeros(*td.batch_size, 1))),
+                                  5, 2, seed=0, next_keys=("done",), progress=False)
+    assert len(episodes) == 5 and sizes == [2, 2, 1]
+    with pytest.raises(ValueError, match="episodes and envs"):
+        run_first_episodes(make_env, None, 0, 2, seed=0)
+
+
+def _initial(row_name, seed):
+    shapes = SimpleNamespace(config=SimpleNamespace(obs_horizon=2, pred_horizon=4, action_dim=4))
+    make_env = eval_env_factory(ROWS[row_name], shapes, env_config("stalk", 1.0), particles=32)
+    td = make_env(3, derive_seed(seed, 0, ENV_STREAM), derive_seed(seed, 0, FILTER_STREAM)).reset()
+    return td.select("gripper", ("truth", "state"), ("prior", "estimate"), ("particles", "states"))
+
+
+def test_same_seed_gives_every_row_the_same_initial_states():
+    reference = _initial("beacon", 7)
+    for row in ("init_estimate", "belief_transformer", "privileged_on_init_estimate"):
+        assert (_initial(row, 7) == reference).all(), row
+    assert not torch.equal(_initial("beacon", 8)["truth", "state"], reference["truth", "state"])
+    # never the initial states of the demonstrations recorded with the same seed
+    demo = make_recording_env("stalk", 3, env_config("stalk", 1.0), derive_seed(7, 0, 0), particles=32).reset()
+    assert not torch.equal(demo["truth", "state"], reference["truth", "state"])
+
+
+def test_billiard_reverses_on_contact_and_never_deploys():
+    policy = BilliardSearch(deflect_deg=0.0)
+    td = TensorDict(gripper=torch.tensor([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]),
+                    contact=torch.tensor([[-1.0], [-1.0]]), prior={"estimate": torch.tensor([[10.0, 0, 1, 1, 0, 1]] * 2)},
+                    is_init=torch.tensor([[True], [True]]), batch_size=[2])
+    a0 = policy(td.clone())["action"]
+    # towards the estimate (+x world): env 0 faces +x (local +x), env 1 faces +y (local -y)
+    assert torch.allclose(a0, torch.tensor([[1.0, 0, 0, 0], [0, -1.0, 0, 0]]), atol=1e-6)
+    td["is_init"][:] = False
+    td["contact"] = torch.tensor([[1.0], [-1.0]])
+    a1 = policy(td.clone())["action"]
+    assert torch.allclose(a1, torch.tensor([[-1.0, 0, 0, 0], [0, -1.0, 0, 0]]), atol=1e-6)  # env 0 reversed only
+
+
+def test_billiard_deflects_within_its_angle():
+    policy = BilliardSearch(deflect_deg=30.0, seed=1)
+    b = 64
+    td = TensorDict(gripper=torch.tensor([[0.0, 0.0, 1.0, 0.0]]).expand(b, 4).clone(), contact=torch.full((b, 1), -1.0),
+                    prior={"estimate": torch.tensor([[10.0, 0, 1, 1, 0, 1]]).expand(b, 6).clone()},
+                    is_init=torch.ones(b, 1, dtype=torch.bool), batch_size=[b])
+    before = policy(td.clone())["action"][:, :2]
+    td["is_init"][:] = False
+    td["contact"][:] = 0.0
+    after = policy(td.clone())["action"][:, :2]
+    cos = (after * -before).sum(-1)  # angle to the exact reversal
+    assert (cos >= torch.cos(torch.deg2rad(torch.tensor(30.0))) - 1e-6).all()
+    assert cos.min() < 0.99  # deflected, not only reversed
+    assert (policy(td.clone())["action"][:, 3] == 0).all()
+
+
+def test_beacon_eval_writes_the_listed_metrics(tmp_path):
+    from beacon_rl.cli import main
+    from beacon_rl.experiments.reproduce import PRESETS, collect_demos, train_row
+
+    tiny = PRESETS["tiny"]
+    demos = collect_demos("door", tmp_path, tiny, seed=0, progress=False)
+    best = train_row(ROWS["PTHB"], demos["door_belief"], tmp_path / "train", tiny, 0, None, progress=False)
+    out = tmp_path / "eval"
+    assert main(["eval", "--checkpoint", str(best), "--episodes", "3", "--envs", "2", "--seed", "1", "--out", str(out),
+                 "--max-steps", "12", "--videos", "1", "--logger", "none", "--no-progress"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert list(metrics) == ["episodes", "success_rate", "success_ci95", "steps_mean", "dtheta_H_mean",
+                             "dtheta_L_mean", "n_grasp_mean"] == list(DOOR_METRICS)
+    assert metrics["episodes"] == 3 and len(metrics["success_ci95"]) == 2 and metrics["steps_mean"] <= 12
+    assert (out / "videos" / "PTHB_episode0.gif").stat().st_size > 0
+    with pytest.raises(ValueError, match="k .* stalk setting"):
+        main(["eval", "--checkpoint", str(best), "--k", "0.5", "--out", str(out)])
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        main(["eval", "--checkpoint", str(tmp_path / "missing.pt"), "--out", str(out)])

@@ -1,0 +1,48 @@
+"""`beacon reproduce` end to end on the tiny preset: every row trained and evaluated, results written."""
+
+import json
+
+import pytest
+
+from beacon_rl.experiments.evaluate import DOOR_METRICS, STALK_METRICS
+from beacon_rl.experiments.reproduce import PRESETS, preset_from_args, reproduce
+from beacon_rl.experiments.rows import DOOR_ROWS, ROWS, STALK_ROWS
+
+
+@pytest.mark.parametrize("domain", ["stalk", "door"])
+def test_tiny_reproduction_writes_every_row_and_the_schema(tmp_path, domain):
+    reproduce(domain, tmp_path, PRESETS["tiny"], seed=0, logger="csv", preset_name="tiny", progress=False)
+    results = json.loads((tmp_path / "results.json").read_text())
+    rows, metric_keys = (STALK_ROWS, STALK_METRICS) if domain == "stalk" else (DOOR_ROWS, DOOR_METRICS)
+    assert results["domain"] == domain and list(results["rows"]) == list(rows)
+    for name in rows:
+        assert tuple(results["rows"][name]) == metric_keys
+        assert results["rows"][name]["episodes"] == PRESETS["tiny"].episodes
+        assert (tmp_path / "logs" / name).is_dir()  # one logger run per row, in the reproduction's folder
+    table = (tmp_path / "results.md").read_text()
+    for name in rows:
+        assert ROWS[name].label in table and f"n={PRESETS['tiny'].episodes}" in table
+        assert f"({ROWS[name].paper['SR']})" in table  # the paper's figure beside ours
+    if domain == "stalk":
+        assert list(results) == ["domain", "rows", "ablation", "entropy"]
+        assert list(results["ablation"]) == ["0.1", "0.5", "1.0"]
+        for entry in results["ablation"].values():
+            assert list(entry) == ["steps_mean", "contacts_mean", "episodes"]
+        assert list(results["entropy"]) == ["beacon_final_mean", "billiard_final_mean"]
+        assert (tmp_path / "ablation.png").stat().st_size > 0 and (tmp_path / "entropy.png").stat().st_size > 0
+    else:
+        assert list(results) == ["domain", "rows"]
+        assert (tmp_path / "door_belief.png").stat().st_size > 0
+    assert any((tmp_path / "videos").glob("*.gif"))
+
+
+def test_reproduce_options_are_checked(tmp_path):
+    import argparse
+
+    args = argparse.Namespace(quick=True, demos=0, episodes=None, steps=None, envs=None)
+    with pytest.raises(ValueError, match="--demos must be >= 1"):
+        preset_from_args(args)
+    name, preset = preset_from_args(argparse.Namespace(quick=True, demos=3, episodes=None, steps=None, envs=None))
+    assert name == "quick+overrides" and preset.demos == 3 and preset.steps == PRESETS["quick"].steps
+    with pytest.raises(ValueError, match="unknown domain"):
+        reproduce("kitchen", tmp_path, PRESETS["tiny"])
