@@ -1,7 +1,10 @@
 """Policy query latency (DDPM-100 vs DDIM-10, batch 1 and 64) and training throughput, in one run.
 
-Prints the machine, per-row medians and parameter counts, and last `ddim_speedup: <ratio>x`
-(DDPM-100 over DDIM-10 at batch 64, default network), the baseline being measured in the same run.
+Prints the machine, per-row medians and parameter counts, `encoder_ratio: <ratio>x` (DDIM-10 at
+batch 64 of the particle-set encoder row, N = 1000 particles and its default K, over the
+Gaussian-summary default network; the encoder runs once per query, not per denoising step) and last
+`ddim_speedup: <ratio>x` (DDPM-100 over DDIM-10 at batch 64, default network), the baselines being
+measured in the same run.
 Targets: DDIM-10 at batch 64 under 100 ms with the default network; DDIM-10 >= 8x faster than DDPM-100.
 Rows are network variants: add one to `ROWS` (e.g. the particle-set encoder's condition) to time it
 against the same baseline.
@@ -25,11 +28,16 @@ from beacon_rl.modules.noise_schedules import DDIMSchedule
 from beacon_rl.trainers.diffusion_trainer import TrainerConfig
 
 OBS_DIM, ACTION_DIM = 32, 4  # the paper's Gaussian-belief observation and action
+NUM_PARTICLES = 1000  # the paper's particle count, read by the particle-set encoder rows
+ENCODER_ROW = "particle-set encoder (default K)"
 
-# name -> policy config overrides; "default" is the shipped network
+# name -> policy config overrides; "default" is the shipped network (Gaussian-summary condition)
 ROWS: dict[str, dict] = {
     "default": {},
     "wide (64,128,256)": {"down_dims": (64, 128, 256)},
+    ENCODER_ROW: {"obs_dim": 5, "condition": "particle_set"},
+    "particle-set encoder (all 1000)": {"obs_dim": 5, "condition": "particle_set",
+                                        "condition_kwargs": {"num_particles": None}},
 }
 
 
@@ -55,9 +63,14 @@ def median_seconds(fn, reps: int) -> float:
 
 def make_policy(overrides: dict) -> tuple[DiffusionPolicy, TensorDict]:
     torch.manual_seed(0)
-    policy = DiffusionPolicy(DiffusionPolicyConfig(obs_dim=OBS_DIM, action_dim=ACTION_DIM, **overrides))
-    data = TensorDict(observation=torch.randn(4096, 2, OBS_DIM), action=torch.rand(4096, 4, ACTION_DIM) * 2 - 1,
-                      batch_size=[4096])
+    policy = DiffusionPolicy(DiffusionPolicyConfig(**{"obs_dim": OBS_DIM, "action_dim": ACTION_DIM, **overrides}))
+    m = 512 if policy.config.condition == "particle_set" else 4096  # 512 clouds of 1000 particles: 28 MB
+    data = TensorDict(observation=torch.randn(m, 2, policy.config.obs_dim), action=torch.rand(m, 4, ACTION_DIM) * 2 - 1,
+                      batch_size=[m])
+    if policy.config.condition == "particle_set":
+        weights = torch.rand(m, 2, NUM_PARTICLES)
+        data["particles", "states"] = torch.randn(m, 2, NUM_PARTICLES, 6)
+        data["particles", "weights"] = weights / weights.sum(-1, keepdim=True)
     policy.fit_normalizers(data)
     return policy.eval(), data
 
@@ -69,7 +82,7 @@ def time_row(name: str, overrides: dict, reps: int, train_reps: int) -> dict[str
     for label, schedule in schedules.items():
         policy.sample_schedule = schedule
         for batch in (1, 64):
-            obs = data[:batch].select("observation")
+            obs = data[:batch].select(*policy.in_keys)
             g = torch.Generator().manual_seed(0)
             result[f"{label} b{batch}"] = median_seconds(lambda: policy.sample_chunk(obs, g), reps)
     batch_size = TrainerConfig().batch_size
@@ -86,7 +99,8 @@ def time_row(name: str, overrides: dict, reps: int, train_reps: int) -> dict[str
 
     result["train_steps_per_s"] = 1 / median_seconds(train_step, train_reps)
     result["parameters"] = policy.num_parameters()
-    print(f"{name}: {result['parameters']:,} parameters, down_dims {policy.config.down_dims}")
+    print(f"{name}: {result['parameters']:,} parameters, down_dims {policy.config.down_dims}, "
+          f"condition {policy.config.condition} ({policy.condition_encoder.out_dim}D)")
     for label in schedules:
         print(f"  {label:9s} batch 1: {result[f'{label} b1'] * 1e3:8.1f} ms   batch 64: {result[f'{label} b64'] * 1e3:8.1f} ms")
     print(f"  training: {result['train_steps_per_s']:.1f} steps/s at batch {batch_size}")
@@ -109,6 +123,7 @@ def main() -> None:
     speedup = default["DDPM-100 b64"] / default["DDIM-10 b64"]
     print(f"target DDIM-10 batch 64 < 100 ms (default): {'met' if ok_latency else 'MISSED'}; "
           f"target speedup >= 8x: {'met' if speedup >= 8 else 'MISSED'}")
+    print(f"encoder_ratio: {results[ENCODER_ROW]['DDIM-10 b64'] / default['DDIM-10 b64']:.2f}x")
     print(f"ddim_speedup: {speedup:.1f}x")
 
 

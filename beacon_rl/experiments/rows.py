@@ -26,6 +26,7 @@ class RowSpec:
     paper: dict = field(default_factory=dict)
     eval_keys: tuple | None = None  # None: the train keys
     window_keys: tuple = ()  # per-step keys the policy reads besides "observation" (particle clouds)
+    condition: str = "observation_window"  # the policy's condition encoder (CONDITION_ENCODERS)
 
     @property
     def observation_keys_at_eval(self) -> tuple:
@@ -48,7 +49,8 @@ _STALK = (
     RowSpec("beacon", "stalk", (GRIPPER, CONTACT, GAUSSIAN), "stalk_belief_mixed", "Belief k in [0,1] (BEACON) -> Belief (27D)",
             {"SR": 80, "Ins": 100, "Steps": 139, "Dist": 1.4, "Align": 11.9}),
     RowSpec("belief_transformer", "stalk", (GRIPPER, CONTACT), "stalk_belief_mixed", "Belief (transformer) -> Belief (128D)",
-            {"SR": 80, "Ins": 90, "Steps": 137, "Dist": 2.3, "Align": 17.5}, window_keys=PARTICLES),
+            {"SR": 80, "Ins": 90, "Steps": 137, "Dist": 2.3, "Align": 17.5}, window_keys=PARTICLES,
+            condition="particle_set"),
     RowSpec("privileged", "stalk", (GRIPPER, CONTACT, TRUTH), "stalk_privileged", "Privileged -> Privileged (6D)",
             {"SR": 100, "Ins": 100, "Steps": 73, "Dist": 1.2, "Align": 4.1}),
     RowSpec("privileged_on_init_estimate", "stalk", (GRIPPER, CONTACT, TRUTH), "stalk_privileged",

@@ -51,6 +51,13 @@ def _load_dataset(args: argparse.Namespace):
                                         pred_horizon=args.pred_horizon)
 
 
+def _row_condition(row: str) -> str:
+    """The row's condition encoder; datasets outside the row registry (synthetic ones) use the default."""
+    from beacon_rl.experiments.rows import ROWS
+
+    return ROWS[row].condition if row in ROWS else DiffusionPolicyConfig.condition
+
+
 def run(args: argparse.Namespace) -> int:
     dataset = _load_dataset(args)
     sample = dataset[dataset.episode_index.new_zeros(1)]
@@ -58,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
         obs_dim=sample["observation"].shape[-1], action_dim=sample["action"].shape[-1],
         obs_horizon=args.obs_horizon, pred_horizon=args.pred_horizon, action_horizon=args.action_horizon,
         down_dims=tuple(args.down_dims), sampler=args.sampler, num_inference_steps=args.num_inference_steps,
+        condition=_row_condition(dataset.row),
     )
     trainer_config = TrainerConfig(
         steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
