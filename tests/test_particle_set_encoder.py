@@ -9,7 +9,7 @@ from beacon_rl.data.demo_store import write_dataset
 from beacon_rl.experiments.rows import get_row
 from beacon_rl.modules import ParticleSetEncoder
 from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
-from beacon_rl.modules.particle_set_encoder import systematic_draw
+from beacon_rl.transforms.resampling import systematic_draw
 from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 
 STATES, WEIGHTS = ("particles", "states"), ("particles", "weights")

@@ -17,23 +17,10 @@ from torch import nn
 
 from beacon_rl.modules.condition_encoder import CONDITION_ENCODERS, ObservationWindowEncoder
 from beacon_rl.modules.normalizer import MinMaxNormalizer
+from beacon_rl.transforms.resampling import systematic_draw
 
 STATES, WEIGHTS = ("particles", "states"), ("particles", "weights")
 LOG_WEIGHT_FLOOR = -20.0  # embedding input of negligible particles (zero-weight ones are masked anyway)
-
-
-def systematic_draw(weights: torch.Tensor, num: int, offset: torch.Tensor) -> torch.Tensor:
-    """Indices [..., num] of particles drawn from weights [..., N] (>= 0, positive sum) at the positions
-    u_j = (offset + j) / num * sum(w), j < num, offset [...] in [0, 1): particle i is drawn once for
-    every u_j in [cdf_(i-1), cdf_i), so a zero-weight particle (an empty interval) is never drawn."""
-    cdf = weights.cumsum(-1)
-    total = cdf[..., -1:]
-    j = torch.arange(num, device=weights.device, dtype=weights.dtype)
-    positions = (offset[..., None] + j) / num * total
-    index = torch.searchsorted(cdf.contiguous(), positions.contiguous(), right=True)
-    # rounding can put the last position at sum(w): take the last particle of positive weight
-    last = (weights.shape[-1] - 1) - (weights > 0).flip(-1).int().argmax(-1, keepdim=True)
-    return torch.minimum(index, last)
 
 
 class ParticleSetEncoder(ObservationWindowEncoder):

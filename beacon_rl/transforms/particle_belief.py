@@ -49,6 +49,7 @@ from beacon_rl.envs.geometry import (
     stalk_params,
     stalk_state,
 )
+from beacon_rl.transforms.resampling import systematic_draw
 
 ESS_KEY = ("belief_info", "ess")
 RECOVERED_KEY = ("belief_info", "recovered")
@@ -93,19 +94,9 @@ def effective_sample_size(weights: torch.Tensor) -> torch.Tensor:
 
 
 def systematic_resample(weights: torch.Tensor, num: int, generator: torch.Generator | None) -> torch.Tensor:
-    """Indices [B, num] drawn from weights [B, N] with one uniform offset per row (low variance).
-
-    Particle i is drawn once for every u_j = (offset + j) / num in [cdf_(i-1), cdf_i): the
-    counts come from the cdf directly, then repeat_interleave lays the indices out.
-    """
-    rows, n = weights.shape
-    cdf = weights.cumsum(-1)
-    offset = torch.rand(rows, 1, generator=generator, device=weights.device, dtype=weights.dtype)
-    below = (cdf * (num / cdf[:, -1:]) - offset).ceil().clamp(0, num).long()
-    below[:, -1] = num
-    counts = torch.diff(below, dim=-1, prepend=torch.zeros_like(below[:, :1]))
-    flat = torch.repeat_interleave(torch.arange(rows * n, device=weights.device), counts.flatten(), output_size=rows * num)
-    return flat.view(rows, num) - torch.arange(rows, device=weights.device)[:, None] * n
+    """Indices [B, num] drawn from weights [B, N] by systematic resampling, one random offset per row."""
+    offset = torch.rand(weights.shape[0], generator=generator, device=weights.device, dtype=weights.dtype)
+    return systematic_draw(weights, num, offset)
 
 
 def draw_around(
