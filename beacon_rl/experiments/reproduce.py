@@ -52,6 +52,7 @@ class Preset:
     envs: int
     particles: int
     batch_size: int
+    lr: float = 1e-3
     down_dims: tuple = (32, 64, 128)
     sampler: str = "ddpm"
     inference_steps: int = 10
@@ -62,8 +63,10 @@ class Preset:
 
 
 PRESETS = {
-    # the paper: 50 demos per setting, DDPM sampling; >= 100 eval episodes per row (ablation: 100 per k)
-    "full": Preset(demos=50, steps=5000, episodes=100, envs=50, particles=1000, batch_size=256),
+    # the paper: 50 demos per setting; >= 100 eval episodes per row (ablation: 100 per k). Evaluation samples
+    # with DDIM-10 (the paper: DDPM-100, 10x the time here; `beacon eval --sampler ddpm` runs it)
+    "full": Preset(demos=50, steps=3000, episodes=100, envs=50, particles=1000, batch_size=256, sampler="ddim",
+                   encoder={"num_particles": 64}),
     # < 15 min on 2 cores: 20 demos, 1500 steps, 20 episodes, 200 particles, DDIM-10, small U-Net
     "quick": Preset(demos=20, steps=1500, episodes=20, envs=20, particles=200, batch_size=64, down_dims=(16, 32),
                     sampler="ddim", encoder={"latent_dim": 32, "embed_dim": 32, "num_particles": 64}, showcase=1),
@@ -120,7 +123,7 @@ def train_row(row, data: Path, out: Path, preset: Preset, seed: int, logger, pro
         condition_kwargs=dict(preset.encoder) if row.condition == "particle_set" else {},
     )
     steps = preset.steps
-    trainer_config = TrainerConfig(steps=steps, batch_size=preset.batch_size, warmup_steps=max(1, min(200, steps // 10)),
+    trainer_config = TrainerConfig(steps=steps, batch_size=preset.batch_size, lr=preset.lr, warmup_steps=max(1, min(200, steps // 10)),
                                    val_every=min(250, steps), checkpoint_every=min(500, steps), seed=seed)
     trainer = DiffusionTrainer(dataset, policy_config, trainer_config, out, logger)
     if (out / "latest.pt").exists():
@@ -209,10 +212,14 @@ def reproduce(domain: str, out, preset: Preset, seed: int = 0, logger: str = "cs
         row = ROWS[name]
         row_dir = out / "rows" / name
         run_logger = make_row_logger(logger, out, name, group)
-        best = train_row(row, demos[row.demos], row_dir / "train", preset, seed, run_logger, progress)
-        policy = load_policy(best, row=name)
+        if row.trained_as is None:
+            best = train_row(row, demos[row.demos], row_dir / "train", preset, seed, run_logger, progress)
+        else:  # the same training as another row (same data, keys and seed): evaluate that row's policy
+            best = out / "rows" / row.trained_as / "train" / "best.pt"
+        policy = load_policy(best, row=row.trained_as or name)
         ev = evaluate_policy(row, policy, preset.episodes, seed, config, num_envs=preset.envs,
                              particles=preset.particles, showcase=preset.showcase, progress=progress)
+        row_dir.mkdir(parents=True, exist_ok=True)
         (row_dir / "metrics.json").write_text(json.dumps(ev.metrics, indent=2))
         videos = save_videos(row, ev.showcase, out / "videos", config)
         log_run(run_logger, {"row": name, "demos": row.demos, "seed": seed, **dataclasses.asdict(preset)},
@@ -263,7 +270,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="reproduction folder")
     parser.add_argument("--demos", type=int, default=None, help="demonstrations per set (full: 50)")
     parser.add_argument("--episodes", type=int, default=None, help="evaluation episodes per row (full: 100)")
-    parser.add_argument("--steps", type=int, default=None, help="training steps per row (full: 5000)")
+    parser.add_argument("--steps", type=int, default=None, help="training steps per row (full: 3000)")
     parser.add_argument("--envs", type=int, default=None, help="batch size B of the eval env")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--logger", choices=LOGGERS, default="csv")

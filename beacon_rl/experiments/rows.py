@@ -27,6 +27,7 @@ class RowSpec:
     eval_keys: tuple | None = None  # None: the train keys
     window_keys: tuple = ()  # per-step keys the policy reads besides "observation" (particle clouds)
     condition: str = "observation_window"  # the policy's condition encoder (CONDITION_ENCODERS)
+    trained_as: str | None = None  # a row whose trained policy this row evaluates instead of training its own
 
     @property
     def observation_keys_at_eval(self) -> tuple:
@@ -37,7 +38,7 @@ class RowSpec:
 DEMO_SETS = {
     "stalk_belief_mixed": ("stalk", "belief", "0:1"),
     "stalk_belief_k1": ("stalk", "belief", "1.0"),
-    "stalk_privileged": ("stalk", "privileged", "0:1"),
+    "stalk_privileged": ("stalk", "privileged", "1.0"),  # k only moves the start pose: match the k = 1 evaluation
     "door_belief": ("door", "belief", None),
 }
 
@@ -55,7 +56,7 @@ _STALK = (
             {"SR": 100, "Ins": 100, "Steps": 73, "Dist": 1.2, "Align": 4.1}),
     RowSpec("privileged_on_init_estimate", "stalk", (GRIPPER, CONTACT, TRUTH), "stalk_privileged",
             "Privileged -> Init Est. (6D)", {"SR": 30, "Ins": 80, "Steps": 146, "Dist": 2.9, "Align": 26.7},
-            eval_keys=(GRIPPER, CONTACT, ESTIMATE)),
+            eval_keys=(GRIPPER, CONTACT, ESTIMATE), trained_as="privileged"),
 )
 
 _DOOR_PAPER = {

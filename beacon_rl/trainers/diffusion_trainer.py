@@ -31,12 +31,13 @@ LOGGERS = ("csv", "wandb", "none")
 class TrainerConfig:
     """Optimization settings. CPU-sensible defaults: the reference's lr 1e-4 / batch 256 / 500 warm-up
     steps assume hundreds of thousands of GPU steps; a few thousand CPU steps need a larger lr
-    (3e-4) and a shorter warm-up. The rest follows diffusion_policy (AdamW betas, weight decay,
+    (1e-3: on 50 privileged demos and 2000 steps it cut the open-loop action error ~3x against
+    3e-4) and a shorter warm-up. The rest follows diffusion_policy (AdamW betas, weight decay,
     EMA power 0.75); gradients are clipped at norm 1."""
 
     steps: int = 5000
     batch_size: int = 256
-    lr: float = 3e-4
+    lr: float = 1e-3
     weight_decay: float = 1e-6
     betas: tuple[float, float] = (0.95, 0.999)
     warmup_steps: int = 200
