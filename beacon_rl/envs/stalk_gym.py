@@ -1,33 +1,28 @@
 """Single-env gymnasium view of StalkAlignEnv (numpy in and out), registered as beacon/StalkAlign-v0.
 
-TorchRL's `register_gym` maps int64 specs to float32 boxes and keeps the [1] batch dim, so
-its observations fail gymnasium's checker; this adapter exposes the policy-visible keys
-as a Dict space and puts the hidden state and the metrics into `info`.
+The observation is a Dict of the policy-visible keys (gripper, contact, contacts, prior); the
+hidden state and the metrics go into `info`.
 """
 
 from __future__ import annotations
 
-import gymnasium
 import numpy as np
-import torch
 from gymnasium import spaces
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 
+from beacon_rl.envs.gym_adapter import TorchRLGymAdapter
 from beacon_rl.envs.stalk_align import StalkAlignConfig, StalkAlignEnv
 
 GYM_ID = "beacon/StalkAlign-v0"
 
 
-class StalkAlignGymEnv(gymnasium.Env):
+class StalkAlignGymEnv(TorchRLGymAdapter):
     """gymnasium.Env over a batch-1 StalkAlignEnv; obs = gripper, contact, contacts, prior."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    action_names = "(dx_local, dy_local, dtheta, e)"
 
     def __init__(self, config: StalkAlignConfig | None = None, render_mode: str | None = None):
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"StalkAlignGymEnv supports render_mode 'rgb_array' or None, got {render_mode!r}")
-        self.env = StalkAlignEnv(config=config, batch_size=[1])
-        self.render_mode = render_mode
+        super().__init__(StalkAlignEnv(config=config, batch_size=[1]), render_mode)
         c = self.env.config
         f32 = lambda n: spaces.Box(-np.inf, np.inf, (n,), np.float32)  # noqa: E731
         self.observation_space = spaces.Dict(
@@ -40,11 +35,8 @@ class StalkAlignGymEnv(gymnasium.Env):
                 ),
             }
         )
-        low, high = (b[0].cpu().numpy() for b in (self.env.action_spec.space.low, self.env.action_spec.space.high))
-        self.action_space = spaces.Box(low, high, (4,), np.float32)
 
-    def _convert(self, td: TensorDictBase) -> tuple[dict, dict]:
-        td = td[0]
+    def convert(self, td: TensorDictBase) -> tuple[dict, dict]:
         obs = {
             "gripper": td["gripper"].numpy(),
             "contact": td["contact"].numpy(),
@@ -53,20 +45,3 @@ class StalkAlignGymEnv(gymnasium.Env):
         }
         info = {"truth_state": td["truth", "state"].numpy(), "metrics": {k: v.item() for k, v in td["metrics"].items()}}
         return obs, info
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        if seed is not None:
-            self.env.set_seed(seed)
-        return self._convert(self.env.reset())
-
-    def step(self, action):
-        action = torch.as_tensor(np.asarray(action, dtype=np.float32))
-        if action.shape != (4,):
-            raise ValueError(f"StalkAlignGymEnv action must have shape (4,), got {tuple(action.shape)}")
-        td = self.env.step(TensorDict({"action": action[None]}, batch_size=[1]))["next"]
-        obs, info = self._convert(td)
-        return obs, float(td["reward"].item()), bool(td["terminated"].item()), bool(td["truncated"].item()), info
-
-    def render(self):
-        return self.env.render(0) if self.render_mode == "rgb_array" else None
