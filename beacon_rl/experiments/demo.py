@@ -1,31 +1,39 @@
-"""`beacon demo`: a short scripted run of one domain with its belief, printed and plotted."""
+"""`beacon demo`: BEACON itself (the shipped pretrained policy), the filters alone, or the quick pipeline."""
 
 from __future__ import annotations
 
 import argparse
 import importlib
 
-HELP = "run a batch of scripted episodes with the belief filter and plot it (stalk by default)"
+HELP = "evaluate the shipped pretrained BEACON policy (default), or --probe: the belief filter on a scripted probe"
 
-_DOMAINS = {
+_PROBES = {
     "stalk": "beacon_rl.experiments.stalk_demo",
     "door": "beacon_rl.experiments.door_demo",
 }
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--domain", choices=sorted(_DOMAINS), default="stalk")
-    parser.add_argument("--envs", type=int, default=8, help="batch size B of the env")
+    parser.add_argument("--domain", choices=sorted(_PROBES), default="stalk")
+    parser.add_argument("--envs", type=int, default=16, help="episodes, run as one batched env of this size")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="runs/demo", help="folder for the PNGs")
-    parser.add_argument("--train", action="store_true",
-                        help="instead: the quick reproduction from scratch (collect, train, evaluate) into --out")
+    parser.add_argument("--out", default="runs/demo", help="folder for metrics, GIFs and PNGs")
+    parser.add_argument("--videos", type=int, default=2, help="episodes saved as GIFs with the belief drawn")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--probe", action="store_true",
+                      help="instead: a scripted probe with the belief filter, printing the belief sharpening")
+    mode.add_argument("--train", action="store_true",
+                      help="instead: the quick reproduction from scratch (collect, train, evaluate) into --out")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.envs < 1:
+        raise ValueError(f"--envs must be >= 1, got {args.envs}")
     if args.train:
         from beacon_rl.experiments.reproduce import PRESETS, reproduce
 
         reproduce(args.domain, args.out, PRESETS["quick"], seed=args.seed, preset_name="quick")
         return 0
-    return importlib.import_module(_DOMAINS[args.domain]).run(args)
+    if args.probe:
+        return importlib.import_module(_PROBES[args.domain]).run(args)
+    return importlib.import_module("beacon_rl.experiments.pretrained_demo").run(args)

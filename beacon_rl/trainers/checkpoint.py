@@ -102,3 +102,14 @@ def load_policy(
     policy = DiffusionPolicy(DiffusionPolicyConfig.from_dict(config_dict))
     policy.load_state_dict(state["ema"]["model"])
     return policy.eval().requires_grad_(False)
+
+
+def export_policy(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
+    """A slim evaluation-only copy of a checkpoint: EMA weights (with the fitted normalizers), the
+    configs, row, step and dataset manifest; no optimizer or RNG state, so it cannot be resumed.
+    `load_policy` reads it like any checkpoint."""
+    state = read_checkpoint(src)
+    slim = {key: state[key] for key in ("policy_config", "trainer_config", "manifest", "row", "step")}
+    slim["ema"] = {"model": state["ema"]["model"]}
+    slim["exported_from"] = str(src)
+    return save_checkpoint(dst, slim)

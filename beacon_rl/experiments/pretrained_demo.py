@@ -1,0 +1,46 @@
+"""`beacon demo`: the shipped pretrained BEACON policy of a domain, evaluated on a batch of episodes.
+
+The checkpoints under beacon_rl/pretrained/ were made by `beacon reproduce` and exported with
+`beacon_rl.trainers.checkpoint.export_policy` (the commands are in beacon_rl/pretrained/README.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from beacon_rl.experiments.evaluate import evaluate_policy, format_table, save_videos
+from beacon_rl.experiments.recording_stacks import env_config
+from beacon_rl.experiments.rows import get_row
+
+PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
+BEACON_ROW = {"stalk": "beacon", "door": "PTHB"}
+
+
+def pretrained_checkpoint(domain: str) -> Path:
+    """The shipped BEACON checkpoint of `domain`, with a clear error if the package lacks it."""
+    path = PRETRAINED / f"{BEACON_ROW[domain]}_{domain}.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"no pretrained checkpoint at {path}; `beacon demo --train` trains one from scratch")
+    return path
+
+
+def run(args: argparse.Namespace) -> int:
+    from beacon_rl.trainers.checkpoint import load_policy
+
+    row = get_row(BEACON_ROW[args.domain])
+    # DDIM-10 keeps the demo within a couple of minutes on 2 cores (DDPM-100 takes ~10x as long)
+    policy = load_policy(pretrained_checkpoint(args.domain), row=row.name, sampler="ddim", num_inference_steps=10)
+    config = env_config(args.domain, 1.0 if args.domain == "stalk" else None)
+    print(f"beacon demo: the pretrained {row.name} policy ({row.label}) on {args.envs} {args.domain} episodes, seed {args.seed}")
+    ev = evaluate_policy(row, policy, args.envs, args.seed, config, num_envs=args.envs, showcase=args.videos,
+                         progress=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(ev.metrics, indent=2))
+    print(format_table({row.name: ev.metrics}))
+    for path in save_videos(row, ev.showcase, out, config):
+        print(f"wrote {path}")
+    print(f"wrote {out / 'metrics.json'}")
+    return 0

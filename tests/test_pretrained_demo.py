@@ -1,0 +1,53 @@
+"""`beacon demo` evaluates the shipped BEACON checkpoints; export_policy keeps what evaluation needs."""
+
+import argparse
+import json
+
+import pytest
+import torch
+
+from beacon_rl.experiments.pretrained_demo import BEACON_ROW, pretrained_checkpoint
+from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
+
+
+@pytest.mark.parametrize("domain", ["stalk", "door"])
+def test_shipped_checkpoints_load_as_the_beacon_rows(domain):
+    path = pretrained_checkpoint(domain)
+    assert path.stat().st_size < 20 * 2**20
+    state = read_checkpoint(path)
+    assert state["row"] == BEACON_ROW[domain] and "optimizer" not in state
+    policy = load_policy(path, row=BEACON_ROW[domain])
+    assert policy.action_normalizer.fitted
+
+
+def test_demo_runs_the_pretrained_door_policy(tmp_path, capsys):
+    from beacon_rl.experiments import demo
+
+    args = argparse.Namespace(domain="door", envs=4, seed=0, out=str(tmp_path), videos=1, probe=False, train=False)
+    assert demo.run(args) == 0
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["episodes"] == 4
+    assert list(tmp_path.glob("*.gif"))
+    assert "PTHB" in capsys.readouterr().out
+
+
+def test_export_keeps_the_actions(tmp_path):
+    from beacon_rl.trainers.checkpoint import export_policy
+
+    src = pretrained_checkpoint("door")
+    dst = export_policy(src, tmp_path / "again.pt")
+    a, b = load_policy(src), load_policy(dst)
+    td = {"observation": torch.zeros(3, a.config.obs_horizon, a.config.obs_dim)}
+    from tensordict import TensorDict
+
+    td = TensorDict(td, [3])
+    g1, g2 = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
+    assert torch.equal(a.sample_chunk(td, generator=g1), b.sample_chunk(td, generator=g2))
+
+
+def test_missing_checkpoint_is_a_clear_error(monkeypatch, tmp_path):
+    from beacon_rl.experiments import pretrained_demo
+
+    monkeypatch.setattr(pretrained_demo, "PRETRAINED", tmp_path)
+    with pytest.raises(FileNotFoundError, match="beacon demo --train"):
+        pretrained_demo.pretrained_checkpoint("stalk")
