@@ -111,7 +111,7 @@ def test_mismatched_row_or_config_is_a_clear_error(tmp_path):
     _, wide_cfg, _, _ = _setup(tmp_path, down_dims=(16, 48))
     with pytest.raises(ValueError, match=r"policy config: down_dims: \(16, 32\) -> \(16, 48\)"):
         DiffusionTrainer(ds, wide_cfg, tcfg, out).resume(out / "latest.pt")
-    other_lr = TrainerConfig(**{**tcfg.to_dict(), "lr": 1e-3})
+    other_lr = TrainerConfig(**{**tcfg.to_dict(), "lr": tcfg.lr / 2})
     with pytest.raises(ValueError, match="trainer config: lr"):
         DiffusionTrainer(ds, pcfg, other_lr, out).resume(out / "latest.pt")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
