@@ -15,6 +15,7 @@ from beacon_rl.experiments.evaluate import (
     DOOR_METRICS, ENV_STREAM, FILTER_STREAM, STALK_METRICS, eval_env_factory, run_first_episodes, stalk_metrics,
 )
 from beacon_rl.experiments.recording_stacks import env_config, make_recording_env
+from beacon_rl.experiments.rollouts import first_episodes
 from beacon_rl.experiments.rows import ROWS
 from beacon_rl.experiments.stats import rate_with_interval, running_mean_std, wilson_interval
 
@@ -199,3 +200,29 @@ def test_beacon_eval_writes_the_listed_metrics(tmp_path):
         main(["eval", "--checkpoint", str(best), "--k", "0.5", "--out", str(out)])
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         main(["eval", "--checkpoint", str(tmp_path / "missing.pt"), "--out", str(out)])
+
+
+def _door_env(size, env_seed, filter_seed):
+    from beacon_rl.envs.latched_door import LatchedDoorConfig
+
+    return make_recording_env("door", size, LatchedDoorConfig(), env_seed)
+
+
+def test_worker_processes_give_the_episodes_of_their_seeded_envs():
+    """--workers: W processes of B / W envs each; every env's first episode, seeded as batch i * W + w."""
+    from beacon_rl.envs.latched_door import LatchedDoorConfig
+    from beacon_rl.experts.door_belief import BeliefDoorExpert
+
+    def make_policy(seed):
+        return BeliefDoorExpert(LatchedDoorConfig(), seed=seed)
+
+    episodes = run_first_episodes(_door_env, make_policy, 3, 4, seed=1, next_keys=("done", "metrics"),
+                                  progress=False, workers=2)
+    assert len(episodes) == 3 and all(bool(ep["next", "done"][-1]) for ep in episodes)
+    thresholds = [ep["truth", "thresholds"][0] for ep in episodes]
+    alone = [ep["truth", "thresholds"][0] for w in range(2) for ep in first_episodes(
+        _door_env(2, derive_seed(1, w, ENV_STREAM), derive_seed(1, w, FILTER_STREAM)), make_policy(0),
+        next_keys=("done",))]
+    assert all(torch.equal(a, b) for a, b in zip(thresholds, alone[:3]))
+    with pytest.raises(ValueError, match="divide"):
+        run_first_episodes(_door_env, make_policy, 3, 4, seed=1, workers=3)

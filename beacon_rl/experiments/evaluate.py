@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 from collections.abc import Callable
@@ -48,20 +49,35 @@ ENV_STREAM, FILTER_STREAM, POLICY_STREAM, SHOWCASE_STREAM = 3, 4, 5, 6
 
 def run_first_episodes(
     make_env: Callable, make_policy: Callable, episodes: int, num_envs: int, seed: int,
-    keys=None, next_keys=(), desc: str = "eval", progress: bool = True,
+    keys=None, next_keys=(), desc: str = "eval", progress: bool = True, workers: int = 1,
 ) -> list:
-    """N first episodes over ceil(N / B) seeded batches: make_env(size, env_seed, filter_seed), make_policy(seed)."""
+    """N first episodes over ceil(N / B) seeded batches: make_env(size, env_seed, filter_seed), make_policy(seed).
+
+    With workers W > 1 each batch of B envs runs as W processes of B / W envs (make_env must then
+    be picklable: a module-level function or a partial of one); worker w of batch i is seeded as
+    batch i * W + w, and the last batch's extra episodes (in env order, not finishing order) are
+    dropped. One seed gives the same N initial states for the same B and W.
+    """
     if episodes < 1 or num_envs < 1:
         raise ValueError(f"episodes and envs must be >= 1, got {episodes} and {num_envs}")
+    if workers < 1 or num_envs % workers:
+        raise ValueError(f"workers must be >= 1 and divide the batch size B = {num_envs}, got {workers}")
     out = []
     bar = tqdm(total=episodes, desc=desc, unit="ep", disable=not progress)
     for batch in range(math.ceil(episodes / num_envs)):
         size = min(num_envs, episodes - len(out))
-        env = make_env(size, derive_seed(seed, batch, ENV_STREAM), derive_seed(seed, batch, FILTER_STREAM))
+        policy = make_policy(derive_seed(seed, batch, POLICY_STREAM))
         with torch.no_grad():
-            out += first_episodes(env, make_policy(derive_seed(seed, batch, POLICY_STREAM)), keys=keys,
-                                  next_keys=next_keys, progress=bar)
-        env.close()
+            if workers == 1:
+                env = make_env(size, derive_seed(seed, batch, ENV_STREAM), derive_seed(seed, batch, FILTER_STREAM))
+                out += first_episodes(env, policy, keys=keys, next_keys=next_keys, progress=bar)
+                env.close()
+            else:
+                per, ids = num_envs // workers, range(batch * workers, (batch + 1) * workers)
+                factories = [functools.partial(make_env, per, derive_seed(seed, i, ENV_STREAM),
+                                               derive_seed(seed, i, FILTER_STREAM)) for i in ids]
+                out += first_episodes(factories, policy, keys=keys, next_keys=next_keys, progress=bar,
+                                      envs_per_worker=per)[:size]
     bar.close()
     return out
 
@@ -107,15 +123,16 @@ def door_metrics(episodes: list) -> dict:
 METRICS = {"stalk": stalk_metrics, "door": door_metrics}
 
 
+def _make_row_env(row: RowSpec, config, particles: int, policy_config, size: int, env_seed: int, filter_seed: int):
+    c = policy_config
+    return make_eval_env(row, size, config, env_seed, c.obs_horizon, c.pred_horizon, c.action_dim,
+                         particles=particles, filter_seed=filter_seed)
+
+
 def eval_env_factory(row: RowSpec, policy, config, particles: int = 1000) -> Callable:
-    """make_env(size, env_seed, filter_seed) building the row's eval stack (base env `config`) for `policy`."""
-    c = policy.config
-
-    def make_env(size, env_seed, filter_seed):
-        return make_eval_env(row, size, config, env_seed, c.obs_horizon, c.pred_horizon, c.action_dim,
-                             particles=particles, filter_seed=filter_seed)
-
-    return make_env
+    """make_env(size, env_seed, filter_seed) building the row's eval stack (base env `config`) for
+    `policy`; a partial of a module-level function, so worker processes can unpickle it."""
+    return functools.partial(_make_row_env, row, config, particles, policy.config)
 
 
 @dataclass
@@ -130,7 +147,7 @@ class Evaluation:
 
 def evaluate_policy(
     row: RowSpec, policy, episodes: int, seed: int, config=None, num_envs: int = 50, particles: int = 1000,
-    showcase: int = 0, progress: bool = True,
+    showcase: int = 0, progress: bool = True, workers: int = 1,
 ) -> Evaluation:
     """Evaluate a trained diffusion policy of `row` on N seeded episodes of the base env `config`
     (default: the domain's, k = 1.0), plus `showcase` episodes of a batch of their own."""
@@ -144,7 +161,7 @@ def evaluate_policy(
 
     next_keys = (*record_next_keys(row.domain), ENTROPY)
     run = run_first_episodes(make_env, make_policy, episodes, num_envs, seed, keys=[ENTROPY], next_keys=next_keys,
-                             desc=f"eval {row.name}", progress=progress)
+                             desc=f"eval {row.name}", progress=progress, workers=workers)
     shown = []
     if showcase > 0:
         shown = run_first_episodes(make_env, make_policy, showcase, showcase, derive_seed(seed, 0, SHOWCASE_STREAM),
@@ -211,6 +228,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--k", default=None, help="stalk initial-estimate noise scale (default 1.0); none for the door")
     parser.add_argument("--out", required=True, help="run folder: metrics.json, config.json, videos")
     parser.add_argument("--envs", type=int, default=50, help="batch size B of the env")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="W processes (MultiSyncCollector), each running B / W envs; 1: one batched env here")
     parser.add_argument("--sampler", choices=SAMPLERS, default=None, help="override the stored sampler")
     parser.add_argument("--inference-steps", type=int, default=None, help="override the stored DDIM step count")
     parser.add_argument("--particles", type=int, default=None, help="filter particles N (default: the demos')")
@@ -235,12 +254,12 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
         config = dataclasses.replace(config, max_steps=args.max_steps)
     result = evaluate_policy(row, policy, args.episodes, args.seed, config, num_envs=args.envs, particles=particles,
-                             showcase=args.videos, progress=not args.no_progress)
+                             showcase=args.videos, progress=not args.no_progress, workers=args.workers)
     metrics = result.metrics
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     run_config = {"checkpoint": str(args.checkpoint), "row": row.name, "episodes": args.episodes, "seed": args.seed,
-              "k": k, "max_steps": config.max_steps, "envs": args.envs, "particles": particles, "sampler": policy.config.sampler,
+              "k": k, "max_steps": config.max_steps, "envs": args.envs, "workers": args.workers, "particles": particles, "sampler": policy.config.sampler,
               "inference_steps": policy.config.num_inference_steps}
     (out / "config.json").write_text(json.dumps(run_config, indent=2))
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))

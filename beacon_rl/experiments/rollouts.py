@@ -8,26 +8,30 @@ stops as soon as the last of them ends: at most `chunk - 1` steps per env are ru
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.collectors import Collector
+from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase
 
 DEFAULT_NEXT_KEYS = ("reward", "done", "terminated", "truncated", "metrics")
 
 
 def first_episodes(
-    env: EnvBase,
+    env: EnvBase | Sequence[Callable[[], EnvBase]],
     policy,
     chunk: int = 16,
     keys: Sequence | None = None,
     next_keys: Sequence = DEFAULT_NEXT_KEYS,
     progress=None,
+    envs_per_worker: int | None = None,
 ) -> list[TensorDictBase]:
     """Each env's first episode as a [T_i] TensorDict, in env order.
 
+    `env` is a batched env [B], run in this process by a `Collector`, or a list of W picklable
+    factories each building a batched env of `envs_per_worker` envs, run in W processes by a
+    `MultiSyncCollector`: their envs count as one batch of W * envs_per_worker, in factory order.
     A step holds the `keys` at t (all of them when None; "action" is always kept) and
     ("next", k) for k in `next_keys` (reward, done and the metrics at t + 1 by default),
     so large t + 1 observations (particle clouds) are not stored twice. `progress` (a
@@ -35,13 +39,23 @@ def first_episodes(
     """
     if chunk < 1:
         raise ValueError(f"chunk (steps per env per collector batch) must be >= 1, got {chunk}")
-    if len(env.batch_size) != 1:
-        raise ValueError(f"first_episodes needs an env with batch_size [B], got {list(env.batch_size)}")
-    num_envs = env.batch_size[0]
-    collector = Collector(env, policy, frames_per_batch=num_envs * chunk, total_frames=-1)
+    if isinstance(env, EnvBase):
+        if len(env.batch_size) != 1:
+            raise ValueError(f"first_episodes needs an env with batch_size [B], got {list(env.batch_size)}")
+        num_envs = env.batch_size[0]
+        collector = Collector(env, policy, frames_per_batch=num_envs * chunk, total_frames=-1)
+    else:
+        if envs_per_worker is None or envs_per_worker < 1:
+            raise ValueError(f"env factories need envs_per_worker >= 1, got {envs_per_worker}")
+        # passing shared tensors by file descriptor crashes the workers here ("unable to resize file")
+        torch.multiprocessing.set_sharing_strategy("file_system")
+        num_envs = len(env) * envs_per_worker
+        collector = MultiSyncCollector(list(env), policy, frames_per_batch=num_envs * chunk, total_frames=-1,
+                                       cat_results="stack")
     pieces, ends, elapsed = [], torch.full((num_envs,), -1, dtype=torch.long), 0
     try:
-        for batch in collector:  # [B, chunk]
+        for batch in collector:  # [B, chunk], or [W, B / W, chunk] from the workers
+            batch = batch.reshape(num_envs, chunk)
             done = batch.get(("next", "done")).reshape(num_envs, chunk)
             step = batch.exclude("next", "collector") if keys is None else batch.select(*keys, "action")
             step.set("next", batch.get("next").select(*next_keys))
