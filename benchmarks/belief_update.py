@@ -17,27 +17,15 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import platform
-import statistics
 import time
 
 import numpy as np
 import torch
 
+from timing import cpu_model, median_seconds  # benchmarks/timing.py (run as scripts)
 from beacon_rl.envs import StalkAlignConfig
 from beacon_rl.envs.geometry import GripperGeometry, capsule_touching_segment, gripper_segments, stalk_params, stalk_state
 from beacon_rl.transforms import ParticleFilter
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def make_scene(batch: int, n: int, seed: int = 0):
@@ -176,17 +164,6 @@ def reference_update(states, weights, segments, z, pf: ParticleFilter, rng):
     return states, post, ess
 
 
-# -------------------------------------------------------------------------- timing
-def median_time(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", type=int, default=64)
@@ -200,12 +177,12 @@ def main(argv=None) -> None:
     states, weights, gripper, contact, estimate, std, geometry = make_scene(args.envs, args.particles)
     pf = ParticleFilter(args.particles, resample_below=1.0, gripper=geometry)
     gen = torch.Generator().manual_seed(1)
-    t_eager = median_time(lambda: pf.update(states, weights, gripper, contact, estimate, std, gen), args.repeats)
+    t_eager = median_seconds(lambda: pf.update(states, weights, gripper, contact, estimate, std, gen), args.repeats)
     compiled = ParticleFilter(args.particles, resample_below=1.0, gripper=geometry, compile=True)
     t0 = time.perf_counter()
     compiled.update(states, weights, gripper, contact, estimate, std, gen)
     t_compile = time.perf_counter() - t0
-    t_torch = median_time(lambda: compiled.update(states, weights, gripper, contact, estimate, std, gen), args.repeats)
+    t_torch = median_seconds(lambda: compiled.update(states, weights, gripper, contact, estimate, std, gen), args.repeats)
 
     sub = min(args.reference_envs, args.envs)
     pose = torch.stack((gripper[:, 0], gripper[:, 1], torch.atan2(gripper[:, 3], gripper[:, 2])), -1)
@@ -217,7 +194,7 @@ def main(argv=None) -> None:
         for b in range(sub):
             reference_update(s_np[b], w_np[b], segments[b], int(contact[b]), pf, rng)
 
-    t_ref = median_time(reference, 3) * args.envs / sub
+    t_ref = median_seconds(reference, 3) * args.envs / sub
 
     # same numbers: eq. 1-2 from both on env 0
     lik_torch = pf.log_likelihood(states[:1], gripper[:1], contact[:1]).exp()[0].double()

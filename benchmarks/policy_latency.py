@@ -16,13 +16,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
-import statistics
-import time
 
 import torch
 from tensordict import TensorDict
 
+from timing import cpu_model, median_seconds  # benchmarks/timing.py (run as scripts)
 from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from beacon_rl.modules.noise_schedules import DDIMSchedule
 from beacon_rl.trainers.diffusion_trainer import TrainerConfig
@@ -39,26 +37,6 @@ ROWS: dict[str, dict] = {
     "particle-set encoder (all 1000)": {"obs_dim": 5, "condition": "particle_set",
                                         "condition_kwargs": {"num_particles": None}},
 }
-
-
-def cpu_model() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def median_seconds(fn, reps: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def make_policy(overrides: dict) -> tuple[DiffusionPolicy, TensorDict]:
