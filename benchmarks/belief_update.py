@@ -24,7 +24,7 @@ import torch
 
 from timing import cpu_model, median_seconds  # benchmarks/timing.py (run as scripts)
 from beacon_rl.envs import StalkAlignConfig
-from beacon_rl.envs.geometry import GripperGeometry, capsule_touching_segment, gripper_segments, stalk_params, stalk_state
+from beacon_rl.envs.geometry import capsule_touching_segment, gripper_segments, stalk_params, stalk_state
 from beacon_rl.transforms import ParticleFilter
 
 

@@ -11,7 +11,6 @@ cm, angle in degrees) and contacts so far; written: a PNG of env 0 at a few step
 from __future__ import annotations
 
 import argparse
-import math
 import os
 
 import numpy as np

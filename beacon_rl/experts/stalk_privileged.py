@@ -7,7 +7,6 @@ row 5); with source="estimate" it reads the never-updated initial estimate ("pri
 
 from __future__ import annotations
 
-import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 

@@ -1,0 +1,221 @@
+"""A belief-reading stalk demonstrator run by a phase machine: the first design, kept for comparison.
+
+Like `stalk_belief.BeliefStalkExpert` it probes while the belief is wide and inserts once it
+is tight, but its actions also depend on state the policy never sees (the phase, the slide
+legs, a particle drawn per probe cycle, a seeded slide side and probe order, a step budget),
+so equal policy inputs carry different labels. `beacon collect --demonstrator belief_phased`
+records it, so the two demonstrators can be compared on the same rows.
+
+It reads the particle filter's ("particles", "states" | "weights") as the paper's operator
+read the GUI. What decides success is the midpoint's position along the stalk axis (dist)
+and the angle (align); a palm contact mostly reveals the depth, so a probe here is:
+align with the belief mean's side normal, advance until a contact, back off a little and
+slide along the axis both ways until each finger's inner side meets an end of the stalk
+(the two ends give the midpoint), then retreat and re-align with the updated belief. The
+probes' directions follow the belief, so each cycle approaches from a new angle. Once the
+belief's std along the axis, across it (depth) and of phi are all under thresholds, or when
+the step budget is spent, it commits: the straight insertion on the belief mean. The first
+slide's side is drawn per episode from the seed (both orders are valid demonstrations).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from beacon_rl.envs.geometry import capsule_gripper_distance, gripper_segments, rotate, stalk_angle
+from beacon_rl.envs.stalk_align import StalkAlignConfig
+from beacon_rl.experts.stalk_belief import STATES_KEY, WEIGHTS_KEY, belief_moments
+from beacon_rl.experts.stalk_control import (
+    PRE_APPROACH_CLEARANCE,
+    contact_label,
+    episode_starts,
+    facing_frame,
+    gripper_pose,
+    insertion_action,
+    move_towards,
+    pose_on_line,
+    wrap_angle,
+)
+
+ALIGN, ADVANCE, BACKOFF, SLIDE, RETREAT, COMMIT = range(6)  # phases
+PALM_SLIDE, TIP_LEFT, TILT_POS, TIP_RIGHT, TILT_NEG = range(5)  # probe kinds
+ANGLE_PROBES = torch.tensor([TIP_LEFT, TILT_POS, TIP_RIGHT, TILT_NEG])  # cycled while phi is the widest
+
+
+class PhasedBeliefStalkExpert(TensorDictModuleBase):
+    """Batched probing-then-inserting policy; writes "action" [B, 4].
+
+    Per-env state ([B] tensors: phase, committed flag, slide direction and legs, own step
+    count) is re-initialised on the rows where "is_init" is set. Thresholds: commit when
+    std_along < `max_std_along` cm, std_across < `max_std_depth` cm and std_phi <
+    `max_std_phi_deg`, chosen well inside the success thresholds (1.5 cm, 15 deg) so that a
+    2-3 sigma error still succeeds; `commit_after` steps force a commit on the mean.
+    """
+
+    def __init__(
+        self,
+        config: StalkAlignConfig,
+        seed: int = 0,
+        *,
+        max_std_along: float = 0.4,
+        max_std_depth: float = 1.0,
+        max_std_phi_deg: float = 4.0,
+        commit_after: int = 300,
+        slide_limit: float = 7.0,
+        backoff: float = 0.5,
+        tip_offset: float = 1.0,
+        tilt_deg: float = 45.0,
+    ):
+        super().__init__()
+        if commit_after >= config.max_steps:
+            raise ValueError(
+                f"PhasedBeliefStalkExpert commit_after={commit_after} must be below the env's max_steps={config.max_steps}"
+            )
+        self.config = config
+        self.seed = seed
+        self.max_std_along, self.max_std_depth = max_std_along, max_std_depth
+        self.max_std_phi = math.radians(max_std_phi_deg)
+        self.commit_after, self.slide_limit, self.backoff = commit_after, slide_limit, backoff
+        self.tip_offset, self.tilt = tip_offset, math.radians(tilt_deg)
+        self.in_keys = ["gripper", "contact", "is_init", STATES_KEY, WEIGHTS_KEY]
+        self.out_keys = ["action"]
+        self._rng = torch.Generator().manual_seed(seed)
+        self._state: dict[str, torch.Tensor] | None = None
+
+    # ------------------------------------------------------------- state
+    def _fresh_state(self, B: int, device) -> dict[str, torch.Tensor]:
+        zeros = lambda dtype: torch.zeros(B, dtype=dtype, device=device)  # noqa: E731
+        return {"phase": zeros(torch.long), "committed": zeros(torch.bool), "side": zeros(torch.float32),
+                "dir": zeros(torch.float32), "legs": zeros(torch.long), "travel": zeros(torch.float32),
+                "retreat": zeros(torch.long), "steps": zeros(torch.long), "kind": zeros(torch.long),
+                "count": zeros(torch.long), "aim": torch.zeros(B, 6, device=device)}
+
+    def _restart(self, starts: torch.Tensor) -> dict[str, torch.Tensor]:
+        B, device = starts.shape[0], starts.device
+        if self._state is None or self._state["phase"].shape[0] != B:
+            if not starts.all():
+                raise ValueError(f"PhasedBeliefStalkExpert got a batch of {B} envs mid-episode; start it on a reset batch")
+            self._state = self._fresh_state(B, device)
+        # drawn for every row, so the stream does not depend on which rows start
+        side = torch.where(torch.rand(B, generator=self._rng) < 0.5, -1.0, 1.0).to(device)
+        first = torch.randint(len(ANGLE_PROBES), (B,), generator=self._rng).to(device)
+        fresh = self._fresh_state(B, device)
+        fresh["side"], fresh["dir"], fresh["count"] = side, side, first
+        self._state = {k: torch.where(starts.view(-1, *[1] * (v.dim() - 1)), fresh[k], v) for k, v in self._state.items()}
+        return self._state
+
+    # ----------------------------------------------------------- forward
+    def _probe_kind(self, m: dict[str, torch.Tensor], count: torch.Tensor) -> torch.Tensor:
+        """Next probe [B]: while phi is the widest relative to its threshold, the next of ANGLE_PROBES
+        (finger-tip touches at +-tip_offset along the axis, palm touches tilted by +-tilt); else a palm
+        touch with slides (PALM_SLIDE), which finds the ends and so the midpoint."""
+        phi_first = m["std_phi"] / self.max_std_phi >= m["std_along"] / self.max_std_along
+        return torch.where(phi_first, ANGLE_PROBES.to(count.device)[count % len(ANGLE_PROBES)], PALM_SLIDE)
+
+    def _draw_particle(self, states: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """One particle [B, 6] per env drawn by weight (for every row, so the random stream is fixed)."""
+        index = torch.multinomial(weights.cpu().float().clamp_min(0) + 1e-30, 1, generator=self._rng).to(states.device)
+        return states.gather(1, index[..., None].expand(-1, -1, 6))[:, 0]
+
+    def _probe_frame(self, kind, u, axis):
+        """(u, axis, lateral, reach) [B] of a probe: the approach frame, rotated for tilted probes; the palm
+        centre's offset along the axis; how far ahead of the palm the probing point lies."""
+        c = self.config
+        tilt = torch.where(kind == TILT_POS, self.tilt, torch.where(kind == TILT_NEG, -self.tilt, 0.0))
+        cos, sin = torch.cos(tilt), torch.sin(tilt)
+        u, axis = rotate(u, cos, sin), rotate(axis, cos, sin)
+        half = c.gripper.palm_width / 2
+        lateral = torch.where(kind == TIP_LEFT, self.tip_offset - half, 0.0)
+        lateral = torch.where(kind == TIP_RIGHT, half - self.tip_offset, lateral)
+        tip = (kind == TIP_LEFT) | (kind == TIP_RIGHT)
+        return u, axis, lateral, torch.where(tip, c.gripper.finger_length, 0.0)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        c = self.config
+        starts = episode_starts(tensordict)
+        s = self._restart(starts)
+        pose = gripper_pose(tensordict.get("gripper").reshape(-1, 4))
+        contact = contact_label(tensordict)
+        states = tensordict.get(STATES_KEY).reshape(pose.shape[0], -1, 6).to(pose.dtype)
+        m = belief_moments(states, tensordict.get(WEIGHTS_KEY).reshape(pose.shape[0], -1).to(pose.dtype))
+        touching = contact >= 0
+        finger = (contact == 0) | (contact == 2)
+
+        confident = (m["std_along"] < self.max_std_along) & (m["std_across"] < self.max_std_depth) & (
+            m["std_phi"] < self.max_std_phi
+        )
+        committed = s["committed"] | confident | (s["steps"] >= self.commit_after)
+        drawn = self._draw_particle(states, tensordict.get(WEIGHTS_KEY).reshape(states.shape[:2]).to(pose.dtype))
+        aim = torch.where(starts[:, None], drawn, s["aim"])
+        u, axis = facing_frame(aim[:, :2], stalk_angle(aim), pose)
+        heading = torch.stack((torch.cos(pose[:, 2]), torch.sin(pose[:, 2])), -1)
+        gap = ((aim[:, :2] - pose[:, :2]) * heading).sum(-1) - aim[:, 5]  # palm to the aimed surface, ahead
+        mean_state = torch.stack(
+            (m["centre"][:, 0], m["centre"][:, 1], m["length"], torch.cos(2 * m["phi"]), torch.sin(2 * m["phi"]),
+             m["radius"]), -1)
+        clearance = capsule_gripper_distance(mean_state, gripper_segments(pose, c.gripper)).amin(-1) - m["radius"]
+        clear = ~touching & (clearance > 1.0 + 2 * m["std_across"])
+
+        phase, kind, count = s["phase"], s["kind"], s["count"]
+        legs, direction, travel = s["legs"], s["dir"], s["travel"]
+        # transitions, from the observation of this step
+        nxt = phase.clone()
+        kind = torch.where(starts, self._probe_kind(m, count), kind)
+        standoff = aim[:, 5] + c.gripper.finger_length + PRE_APPROACH_CLEARANCE + 2 * m["std_across"]
+        pu, paxis, lateral, reach = self._probe_frame(kind, u, axis)
+        pre = pose_on_line(aim[:, :2], pu, paxis, lateral, standoff)
+        reached = ((pre[:, :2] - pose[:, :2]).norm(dim=-1) < 0.3) & (wrap_angle(pre[:, 2] - pose[:, 2]).abs() < 0.05)
+        nxt = torch.where((phase == ALIGN) & reached, ADVANCE, nxt)
+        nxt = torch.where((phase == ALIGN) & touching, RETREAT, nxt)
+        touched = (phase == ADVANCE) & touching
+        nxt = torch.where(touched, torch.where(kind == PALM_SLIDE, BACKOFF, RETREAT), nxt)
+        overshoot = gap - reach < -(3 * m["std_across"] + 1.0)
+        nxt = torch.where((phase == ADVANCE) & ~touching & overshoot, RETREAT, nxt)
+        into_slide = phase == BACKOFF
+        nxt = torch.where(into_slide, SLIDE, nxt)
+        legs = torch.where(into_slide, 0, legs)
+        travel = torch.where(into_slide, 0.0, travel)
+        direction = torch.where(into_slide, s["side"], direction)
+        turn = (phase == SLIDE) & (finger | (travel >= self.slide_limit))
+        legs = legs + turn.long()
+        direction = torch.where(turn, -direction, direction)
+        travel = torch.where(turn, 0.0, travel)
+        nxt = torch.where((phase == SLIDE) & (legs >= 2), RETREAT, nxt)
+        retreat = torch.where(nxt == RETREAT, s["retreat"] + (phase == RETREAT).long(), 0)
+        realign = (phase == RETREAT) & (clear | (retreat >= 10))
+        nxt = torch.where(realign, ALIGN, nxt)
+        count = count + (realign & (kind != PALM_SLIDE)).long()
+        kind = torch.where(realign, self._probe_kind(m, count), kind)
+        probing = (nxt == ADVANCE) | (nxt == BACKOFF) | (nxt == SLIDE)
+        nxt = torch.where(committed & probing, RETREAT, nxt)
+        nxt = torch.where(committed & (nxt == ALIGN), COMMIT, nxt)
+        aim = torch.where(realign[:, None], drawn, aim)
+        standoff = aim[:, 5] + c.gripper.finger_length + PRE_APPROACH_CLEARANCE + 2 * m["std_across"]
+        u, axis = facing_frame(aim[:, :2], stalk_angle(aim), pose)
+        pu, paxis, lateral, _ = self._probe_frame(kind, u, axis)
+        pre = pose_on_line(aim[:, :2], pu, paxis, lateral, standoff)
+
+        # the action of the new phase
+        B = pose.shape[0]
+        motion = torch.zeros(B, 3, dtype=pose.dtype, device=pose.device)
+        motion = torch.where((nxt == ALIGN)[:, None], move_towards(pose, pre, c), motion)
+        motion[:, 0] = torch.where(nxt == ADVANCE, c.max_translation, motion[:, 0])
+        motion[:, 0] = torch.where(nxt == BACKOFF, -self.backoff, motion[:, 0])
+        motion[:, 0] = torch.where((nxt == SLIDE) & (contact == 1), -0.3, motion[:, 0])
+        motion[:, 1] = torch.where(nxt == SLIDE, direction * c.max_translation, motion[:, 1])
+        motion[:, 0] = torch.where(nxt == RETREAT, -c.max_translation, motion[:, 0])
+        action = torch.cat((motion, torch.zeros_like(motion[:, :1])), -1)
+        insert = insertion_action(pose, contact, m["centre"], m["phi"], m["radius"], c)
+        action = torch.where((nxt == COMMIT)[:, None], insert, action)
+        action[:, 3] = torch.where(s["steps"] >= c.max_steps - 1, 1.0, action[:, 3])  # the last step deploys anyway
+
+        travel = travel + (nxt == SLIDE).float() * c.max_translation
+        self._state = {"phase": nxt, "committed": committed, "side": s["side"], "dir": direction, "legs": legs,
+                       "travel": travel, "retreat": retreat, "steps": s["steps"] + 1, "kind": kind, "count": count,
+                       "aim": aim}
+        tensordict.set("action", action.reshape(*tensordict.batch_size, 4))
+        return tensordict
