@@ -3,10 +3,10 @@
 One batched env of B envs runs until every env has finished its first episode; each env's
 first episode is counted once (no bias towards short episodes). Settings: k = 0.1, k = 1,
 k in [0, 1]; experts: privileged on the truth, privileged on the initial estimate (the prior's
-calibration check), the belief-reading expert on the particle filter (Markovian), and the
-phase-machine belief expert (`phased`, the first design).
+calibration check), the belief-reading expert on the particle filter (a phase machine), and
+the Markovian belief-reading expert (`markov`).
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/stalk_experts.py [--envs 200] [--particles 1000] [--seed 0] [--experts truth,estimate,belief,phased]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/stalk_experts.py [--envs 200] [--particles 1000] [--seed 0] [--experts truth,estimate,belief,markov]
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from beacon_rl.envs.stalk_align import StalkAlignConfig, StalkAlignEnv
 from beacon_rl.experts.stalk_belief import BeliefStalkExpert
-from beacon_rl.experts.stalk_belief_phased import PhasedBeliefStalkExpert
+from beacon_rl.experts.stalk_belief_markov import MarkovianBeliefStalkExpert
 from beacon_rl.experts.stalk_privileged import PrivilegedStalkExpert
 from beacon_rl.transforms.gaussian_summary import GaussianSummary
 from beacon_rl.transforms.particle_belief import ParticleBelief
@@ -60,7 +60,7 @@ def main() -> None:
     parser.add_argument("--envs", type=int, default=200)
     parser.add_argument("--particles", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--experts", default="truth,estimate,belief,phased")
+    parser.add_argument("--experts", default="truth,estimate,belief,markov")
     parser.add_argument("--settings", default=",".join(SETTINGS))
     args = parser.parse_args()
     print(f"{'expert':10s} {'setting':9s} {'episodes':>8s} {'success':>8s} {'inserted':>8s} {'steps':>7s} "
@@ -71,9 +71,9 @@ def main() -> None:
             config = StalkAlignConfig(k=k)
             env = make_env(k, args.envs, args.particles, args.seed)
             if name == "belief":
-                expert = BeliefStalkExpert(config)
-            elif name == "phased":
-                expert = PhasedBeliefStalkExpert(config, seed=args.seed)
+                expert = BeliefStalkExpert(config, seed=args.seed)
+            elif name == "markov":
+                expert = MarkovianBeliefStalkExpert(config)
             else:
                 expert = PrivilegedStalkExpert(config, name)
             start = time.perf_counter()

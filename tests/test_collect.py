@@ -174,7 +174,7 @@ def test_every_registered_demonstrator_builds_for_its_domain():
     from beacon_rl.experiments.recording_stacks import env_config
     from beacon_rl.experts import DEMONSTRATORS, demonstrator_names, make_demonstrator
 
-    assert demonstrator_names("stalk") == ["belief", "belief_phased", "privileged"] and demonstrator_names("door") == ["belief"]
+    assert demonstrator_names("stalk") == ["belief", "belief_markov", "privileged"] and demonstrator_names("door") == ["belief"]
     for domain, name in DEMONSTRATORS:
         policy = make_demonstrator(domain, name, env_config(domain), seed=0)
         assert policy.out_keys == ["action"], (domain, name)

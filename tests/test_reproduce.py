@@ -1,11 +1,13 @@
 """`beacon reproduce` end to end on the tiny preset: every row trained and evaluated, results written."""
 
+import dataclasses
 import json
 
 import pytest
 
 from beacon_rl.experiments.evaluate import DOOR_METRICS, STALK_METRICS
-from beacon_rl.experiments.reproduce import PRESETS, preset_from_args, reproduce
+from beacon_rl.data.demo_store import read_manifest
+from beacon_rl.experiments.reproduce import PRESETS, collect_demos, preset_from_args, reproduce
 from beacon_rl.experiments.rows import DOOR_ROWS, ROWS, STALK_ROWS
 
 
@@ -39,10 +41,21 @@ def test_tiny_reproduction_writes_every_row_and_the_schema(tmp_path, domain):
 def test_reproduce_options_are_checked(tmp_path):
     import argparse
 
-    args = argparse.Namespace(quick=True, demos=0, episodes=None, steps=None, envs=None)
+    options = dict(quick=True, episodes=None, steps=None, envs=None, stalk_demonstrator=None)
     with pytest.raises(ValueError, match="--demos must be >= 1"):
-        preset_from_args(args)
-    name, preset = preset_from_args(argparse.Namespace(quick=True, demos=3, episodes=None, steps=None, envs=None))
+        preset_from_args(argparse.Namespace(demos=0, **options))
+    name, preset = preset_from_args(argparse.Namespace(demos=3, **options))
     assert name == "quick+overrides" and preset.demos == 3 and preset.steps == PRESETS["quick"].steps
+    assert preset.stalk_demonstrator == "belief"
+    _, markov = preset_from_args(argparse.Namespace(demos=None, **{**options, "stalk_demonstrator": "belief_markov"}))
+    assert markov.stalk_demonstrator == "belief_markov"
     with pytest.raises(ValueError, match="unknown domain"):
         reproduce("kitchen", tmp_path, PRESETS["tiny"])
+
+
+def test_the_stalk_demonstrator_option_records_the_belief_sets_only(tmp_path):
+    preset = dataclasses.replace(PRESETS["tiny"], stalk_demonstrator="belief_markov")
+    folders = collect_demos("stalk", tmp_path, preset, seed=0, progress=False)
+    who = {name: read_manifest(folder)["demonstrator"] for name, folder in folders.items()}
+    assert who == {"stalk_belief_mixed": "belief_markov", "stalk_belief_k1": "belief_markov",
+                   "stalk_privileged": "privileged"}

@@ -5,8 +5,8 @@ import torch
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from beacon_rl.envs.stalk_align import StalkAlignConfig, StalkAlignEnv, encode_stalk
-from beacon_rl.experts.stalk_belief import MISS_DEPTH, BeliefStalkExpert, belief_moments, end_extents, first_touch
-from beacon_rl.experts.stalk_belief_phased import PhasedBeliefStalkExpert
+from beacon_rl.experts.stalk_belief import BeliefStalkExpert, belief_moments
+from beacon_rl.experts.stalk_belief_markov import MISS_DEPTH, MarkovianBeliefStalkExpert, end_extents, first_touch
 from beacon_rl.experts.stalk_control import insertion_action, move_towards
 from beacon_rl.experts.stalk_privileged import PrivilegedStalkExpert
 from beacon_rl.transforms.particle_belief import ParticleBelief
@@ -134,6 +134,69 @@ def test_privileged_expert_rejects_an_unknown_source():
 
 
 # ------------------------------------------------------------------- belief
+def test_belief_expert_commits_at_k01_and_probes_at_k1():
+    config_tight, config_wide = StalkAlignConfig(k=0.1), StalkAlignConfig(k=1.0)
+    tight = first_episodes(belief_env(0.1, 16, seed=5), BeliefStalkExpert(config_tight, seed=5))
+    wide = first_episodes(belief_env(1.0, 16, seed=5), BeliefStalkExpert(config_wide, seed=5))
+    assert tight[0].float().mean() >= 0.9
+    assert tight[1].mean() < 25 and tight[2].mean() <= 2.0  # few steps, few contacts
+    assert wide[2].mean() > tight[2].mean() + 3  # probes: more contacts on the same seeds
+    assert wide[1].mean() > 2 * tight[1].mean()
+    assert_in_bounds(tight[3], config_tight)
+    assert_in_bounds(wide[3], config_wide)
+
+
+def test_belief_expert_is_deterministic_for_a_seed():
+    config = StalkAlignConfig(k=1.0)
+
+    def actions(expert_seed):
+        env = belief_env(1.0, 6, seed=7)
+        td = env.reset()
+        expert = BeliefStalkExpert(config, seed=expert_seed)
+        out = []
+        for _ in range(60):
+            td = expert(td)
+            out.append(td["action"].clone())
+            td = env.step_and_maybe_reset(td)[1]
+        return torch.stack(out)
+
+    first = actions(0)
+    torch.testing.assert_close(first, actions(0), rtol=0, atol=0)
+    assert not torch.equal(first, actions(1))  # the seed draws the slide side and probe order
+
+
+def test_belief_expert_reinitialises_the_rows_that_start():
+    config = StalkAlignConfig(k=1.0)
+    env = belief_env(1.0, 4, seed=8)
+    expert = BeliefStalkExpert(config, seed=0)
+    td = env.reset()
+    for _ in range(30):
+        td = expert(td)
+        td = env.step_and_maybe_reset(td)[1]
+    before = {key: value.clone() for key, value in expert._state.items()}
+    assert (before["steps"] == 30).all()
+    td["is_init"] = torch.tensor([[True], [False], [False], [False]])
+    expert(td)
+    after = expert._state
+    assert after["steps"].tolist() == [1, 31, 31, 31]
+    assert not after["committed"][0]
+
+
+def test_belief_expert_errors():
+    config = StalkAlignConfig()
+    with pytest.raises(ValueError, match="commit_after"):
+        BeliefStalkExpert(config, commit_after=config.max_steps)
+    td = belief_env(1.0, 2).reset()
+    del td["is_init"]
+    with pytest.raises(ValueError, match="InitTracker"):
+        BeliefStalkExpert(config)(td)
+    td = belief_env(1.0, 2).reset()
+    td["is_init"] = torch.tensor([[True], [False]])
+    with pytest.raises(ValueError, match="mid-episode"):
+        BeliefStalkExpert(config)(td)
+
+
+# ---------------------------------------------------------- markovian belief
 def test_end_extents_and_first_touch_hand_computed():
     # one capsule along the frame axis (dev = 0): midpoint 0.5 along, 2 cm deep, d = 2, r = 1
     states = encode_stalk(torch.tensor([[0.5, 2.0]]), torch.tensor([2.0]), torch.tensor([0.0]), torch.tensor([1.0]))[None]
@@ -152,10 +215,10 @@ def test_end_extents_and_first_touch_hand_computed():
     assert abs(tilted.item() - expected) < 0.02  # the capsule is sampled at TOUCH_SAMPLES disks
 
 
-def test_belief_expert_commits_at_k01_and_probes_at_k1():
+def test_markovian_belief_expert_commits_at_k01_and_probes_at_k1():
     config_tight, config_wide = StalkAlignConfig(k=0.1), StalkAlignConfig(k=1.0)
-    tight = first_episodes(belief_env(0.1, 16, seed=5), BeliefStalkExpert(config_tight))
-    wide = first_episodes(belief_env(1.0, 16, seed=5), BeliefStalkExpert(config_wide))
+    tight = first_episodes(belief_env(0.1, 16, seed=5), MarkovianBeliefStalkExpert(config_tight))
+    wide = first_episodes(belief_env(1.0, 16, seed=5), MarkovianBeliefStalkExpert(config_wide))
     assert tight[0].float().mean() >= 0.9
     assert tight[1].mean() < 25 and tight[2].mean() <= 2.0  # few steps, few contacts
     assert wide[0].float().mean() >= 0.5
@@ -165,14 +228,14 @@ def test_belief_expert_commits_at_k01_and_probes_at_k1():
     assert_in_bounds(wide[3], config_wide)
 
 
-def test_belief_expert_is_markovian():
+def test_markovian_belief_expert_is_markovian():
     """Its action is a function of the current gripper, contact and belief only: no state, no random draw.
 
     The same steps fed in another order, as one batch, or twice, give the same actions row by row.
     """
     config = StalkAlignConfig(k=1.0)
     env = belief_env(1.0, 4, seed=7)
-    expert = BeliefStalkExpert(config)
+    expert = MarkovianBeliefStalkExpert(config)
     td = env.reset()
     steps = []
     for _ in range(40):
@@ -181,71 +244,12 @@ def test_belief_expert_is_markovian():
         td = env.step_and_maybe_reset(td)[1]
     recorded = torch.cat(steps)  # [160]: 40 steps of 4 envs
     shuffled = recorded[torch.randperm(recorded.shape[0], generator=torch.Generator().manual_seed(0))]
-    again = BeliefStalkExpert(config)(shuffled.exclude("action").clone())
+    again = MarkovianBeliefStalkExpert(config)(shuffled.exclude("action").clone())
     torch.testing.assert_close(again["action"], shuffled["action"], rtol=0, atol=1e-5)
     assert recorded["action"][:, :2].abs().sum(-1).gt(0).float().mean() > 0.9  # it moves on nearly every step
 
 
-def test_belief_expert_needs_the_particle_belief():
+def test_markovian_belief_expert_needs_the_particle_belief():
     td = TransformedEnv(StalkAlignEnv(StalkAlignConfig(), num_envs=2), InitTracker()).reset()
     with pytest.raises(ValueError, match="ParticleBelief"):
-        BeliefStalkExpert(StalkAlignConfig())(td)
-
-
-# ------------------------------------------------------------ phased belief
-def test_phased_belief_expert_commits_at_k01_and_probes_at_k1():
-    config_tight, config_wide = StalkAlignConfig(k=0.1), StalkAlignConfig(k=1.0)
-    tight = first_episodes(belief_env(0.1, 16, seed=5), PhasedBeliefStalkExpert(config_tight, seed=5))
-    wide = first_episodes(belief_env(1.0, 16, seed=5), PhasedBeliefStalkExpert(config_wide, seed=5))
-    assert tight[0].float().mean() >= 0.9 and tight[1].mean() < 25
-    assert wide[2].mean() > tight[2].mean() + 3 and wide[1].mean() > 2 * tight[1].mean()
-
-
-def test_phased_belief_expert_is_deterministic_for_a_seed():
-    config = StalkAlignConfig(k=1.0)
-
-    def actions(expert_seed):
-        env = belief_env(1.0, 6, seed=7)
-        td = env.reset()
-        expert = PhasedBeliefStalkExpert(config, seed=expert_seed)
-        out = []
-        for _ in range(60):
-            td = expert(td)
-            out.append(td["action"].clone())
-            td = env.step_and_maybe_reset(td)[1]
-        return torch.stack(out)
-
-    first = actions(0)
-    torch.testing.assert_close(first, actions(0), rtol=0, atol=0)
-    assert not torch.equal(first, actions(1))  # the seed draws the slide side and probe order
-
-
-def test_phased_belief_expert_reinitialises_the_rows_that_start():
-    config = StalkAlignConfig(k=1.0)
-    env = belief_env(1.0, 4, seed=8)
-    expert = PhasedBeliefStalkExpert(config, seed=0)
-    td = env.reset()
-    for _ in range(30):
-        td = expert(td)
-        td = env.step_and_maybe_reset(td)[1]
-    before = {key: value.clone() for key, value in expert._state.items()}
-    assert (before["steps"] == 30).all()
-    td["is_init"] = torch.tensor([[True], [False], [False], [False]])
-    expert(td)
-    after = expert._state
-    assert after["steps"].tolist() == [1, 31, 31, 31]
-    assert not after["committed"][0]
-
-
-def test_phased_belief_expert_errors():
-    config = StalkAlignConfig()
-    with pytest.raises(ValueError, match="commit_after"):
-        PhasedBeliefStalkExpert(config, commit_after=config.max_steps)
-    td = belief_env(1.0, 2).reset()
-    del td["is_init"]
-    with pytest.raises(ValueError, match="InitTracker"):
-        PhasedBeliefStalkExpert(config)(td)
-    td = belief_env(1.0, 2).reset()
-    td["is_init"] = torch.tensor([[True], [False]])
-    with pytest.raises(ValueError, match="mid-episode"):
-        PhasedBeliefStalkExpert(config)(td)
+        MarkovianBeliefStalkExpert(StalkAlignConfig())(td)

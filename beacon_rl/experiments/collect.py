@@ -127,7 +127,7 @@ def run_statistics(outcomes, lengths: torch.Tensor) -> dict:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--domain", choices=DOMAINS, required=True)
-    parser.add_argument("--demonstrator", required=True, help="belief | belief_phased | privileged (stalk), belief (door)")
+    parser.add_argument("--demonstrator", required=True, help="belief | belief_markov | privileged (stalk), belief (door)")
     parser.add_argument("--episodes", type=int, required=True, help="N episodes to store")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--k", default=None, help='stalk estimate noise scale: "1.0" or a range "0:1" (default 1.0)')

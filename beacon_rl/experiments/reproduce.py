@@ -38,13 +38,15 @@ from beacon_rl.experiments.rows import DEMO_SETS, DOOR_ROWS, ROWS, STALK_ROWS
 HELP = "run a domain's whole experiment: collect demos, train and evaluate every row, write results.md/json and plots"
 DOMAIN_ROWS = {"stalk": STALK_ROWS, "door": DOOR_ROWS}
 ABLATION_K = ("0.1", "0.5", "1.0")
+STALK_BELIEF_DEMONSTRATORS = ("belief", "belief_markov")  # the phase machine, the Markovian one
 LOGGERS = ("csv", "wandb", "none")
 
 
 @dataclass(frozen=True)
 class Preset:
     """Sizes of one reproduction. eval_max_steps caps evaluation episodes (None: the env's own cap,
-    400 stalk / 500 door steps); showcase: GIF episodes per row."""
+    400 stalk / 500 door steps); showcase: GIF episodes per row; stalk_demonstrator: which
+    belief-reading stalk demonstrator records the belief sets (STALK_BELIEF_DEMONSTRATORS)."""
 
     demos: int
     steps: int
@@ -60,6 +62,7 @@ class Preset:
     showcase: int = 2
     eval_max_steps: int | None = None
     keep_failed: bool = False
+    stalk_demonstrator: str = "belief"
 
 
 PRESETS = {
@@ -102,6 +105,8 @@ def collect_demos(domain: str, out: Path, preset: Preset, seed: int, progress: b
         if set_domain != domain:
             continue
         folder = out / "demos" / name
+        if (set_domain, demonstrator) == ("stalk", "belief"):
+            demonstrator = preset.stalk_demonstrator
         if not (folder / MANIFEST).exists():
             collect(domain, demonstrator, preset.demos, seed + 1000 * i, folder, k=k, envs=min(preset.demos, 50),
                     keep_failed=preset.keep_failed, particles=preset.particles, progress=progress)
@@ -272,6 +277,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=None, help="evaluation episodes per row (full: 100)")
     parser.add_argument("--steps", type=int, default=None, help="training steps per row (full: 3000)")
     parser.add_argument("--envs", type=int, default=None, help="batch size B of the eval env")
+    parser.add_argument("--stalk-demonstrator", choices=STALK_BELIEF_DEMONSTRATORS, default=None,
+                        help="who records the stalk belief demos (default: belief, the phase machine)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--logger", choices=LOGGERS, default="csv")
     parser.add_argument("--no-progress", action="store_true")
@@ -283,6 +290,8 @@ def preset_from_args(args: argparse.Namespace) -> tuple[str, Preset]:
     for field, value in overrides.items():
         if value < 1:
             raise ValueError(f"--{field} must be >= 1, got {value}")
+    if args.stalk_demonstrator is not None:
+        overrides["stalk_demonstrator"] = args.stalk_demonstrator
     return (name if not overrides else f"{name}+overrides"), dataclasses.replace(PRESETS[name], **overrides)
 
 

@@ -11,13 +11,13 @@ from __future__ import annotations
 def _stalk_belief(config, seed: int):
     from beacon_rl.experts.stalk_belief import BeliefStalkExpert
 
-    return BeliefStalkExpert(config)  # deterministic: the env's seed draws the episodes
+    return BeliefStalkExpert(config, seed=seed)
 
 
-def _stalk_belief_phased(config, seed: int):
-    from beacon_rl.experts.stalk_belief_phased import PhasedBeliefStalkExpert
+def _stalk_belief_markov(config, seed: int):
+    from beacon_rl.experts.stalk_belief_markov import MarkovianBeliefStalkExpert
 
-    return PhasedBeliefStalkExpert(config, seed=seed)
+    return MarkovianBeliefStalkExpert(config)  # deterministic: the env's seed draws the episodes
 
 
 def _stalk_privileged(config, seed: int):
@@ -34,7 +34,7 @@ def _door_belief(config, seed: int):
 
 DEMONSTRATORS = {
     ("stalk", "belief"): _stalk_belief,
-    ("stalk", "belief_phased"): _stalk_belief_phased,
+    ("stalk", "belief_markov"): _stalk_belief_markov,
     ("stalk", "privileged"): _stalk_privileged,
     ("door", "belief"): _door_belief,
 }

@@ -1,29 +1,15 @@
 """The belief-reading stalk demonstrator: probes while the particle belief is wide, inserts once it is tight.
 
 It reads the particle filter's ("particles", "states" | "weights") as the paper's operator
-read the GUI, and it is Markovian: each action is a function of the gripper pose, the
-contact label and the belief alone, with no phase, counter or random draw of its own.
-That matters for imitation: a policy that sees the same inputs can reproduce every label,
-whereas a scripted state machine gives equal observations different actions (its phase is
-hidden from the policy: the aliasing that belief conditioning is meant to remove).
-
-What decides success is the midpoint's position along the stalk axis (dist) and the angle
-(align). Each probe goes straight along the belief mean's side normal:
-- while the depth is unknown (std across the axis over its threshold): a palm touch at the
-  mean midpoint, where whatever segment touches first tells the depth;
-- then, while the midpoint along the axis is the widest (relative to its threshold): a finger
-  tip at the believed position of one end's outermost point; a touch there or a miss below
-  the expected surface both cut that end's uncertainty, so repeated probes bisect it;
-- while the angle is the widest: a finger tip inside the stalk near one end, so touches at
-  both ends give the angle from their depths.
-Of the two candidate points (one per end) it keeps the one nearer the gripper unless the
-other's outcome, the depth where each particle predicts the touch (`first_touch`), is much
-less certain, or this one's is already known: the gripper's own position is the hysteresis
-that keeps a stateless prober from flipping sides on every small belief change. Between
-probes the gripper backs off to a hover depth above the believed surface and moves there to
-the next probe line. It commits, with the privileged insertion on the belief mean, once the
-std along the axis, across it and of phi are under thresholds, or once along and across are
-and both angle probes are answered (short, thick stalks, whose angle touch barely reveals).
+read the GUI. What decides success is the midpoint's position along the stalk axis (dist)
+and the angle (align); a palm contact mostly reveals the depth, so a probe here is:
+align with the belief mean's side normal, advance until a contact, back off a little and
+slide along the axis both ways until each finger's inner side meets an end of the stalk
+(the two ends give the midpoint), then retreat and re-align with the updated belief. The
+probes' directions follow the belief, so each cycle approaches from a new angle. Once the
+belief's std along the axis, across it (depth) and of phi are all under thresholds, or when
+the step budget is spent, it commits: the straight insertion on the belief mean. The first
+slide's side is drawn per episode from the seed (both orders are valid demonstrations).
 """
 
 from __future__ import annotations
@@ -34,13 +20,12 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from beacon_rl.envs.geometry import capsule_gripper_distance, gripper_segments, stalk_angle
+from beacon_rl.envs.geometry import capsule_gripper_distance, gripper_segments, rotate, stalk_angle
 from beacon_rl.envs.stalk_align import StalkAlignConfig
 from beacon_rl.experts.stalk_control import (
-    ALIGNED_ANGLE,
-    ALIGNED_LATERAL,
     PRE_APPROACH_CLEARANCE,
     contact_label,
+    episode_starts,
     facing_frame,
     gripper_pose,
     insertion_action,
@@ -50,14 +35,16 @@ from beacon_rl.experts.stalk_control import (
 )
 
 STATES_KEY, WEIGHTS_KEY = ("particles", "states"), ("particles", "weights")
-MISS_DEPTH = 3.0  # cm past the mean midpoint: a probe that reaches no surface before it counts as a miss
-TOUCH_SAMPLES = 9
+
+ALIGN, ADVANCE, BACKOFF, SLIDE, RETREAT, COMMIT = range(6)  # phases
+PALM_SLIDE, TIP_LEFT, TILT_POS, TIP_RIGHT, TILT_NEG = range(5)  # probe kinds
+ANGLE_PROBES = torch.tensor([TIP_LEFT, TILT_POS, TIP_RIGHT, TILT_NEG])  # cycled while phi is the widest
 
 
 def belief_moments(states: torch.Tensor, weights: torch.Tensor) -> dict[str, torch.Tensor]:
     """Weighted mean and spreads [B] of particles states [B, N, 6], weights [B, N], in the stalk's own frame.
 
-    centre [B, 2]; phi: circular mean of the axis angle (on the double angle); radius, length;
+    centre [B, 2]; phi: circular mean of the axis angle (on the double angle); radius;
     std_along / std_across: std of the midpoint along / across the mean axis; std_phi: of the
     angle deviation from the mean, wrapped to (-pi/2, pi/2]; and per particle [B, N] the
     normalised weight `w` and the angle deviation `dev`.
@@ -85,157 +72,176 @@ def belief_moments(states: torch.Tensor, weights: torch.Tensor) -> dict[str, tor
     }
 
 
-def end_extents(along: torch.Tensor, states: torch.Tensor, m: dict[str, torch.Tensor]) -> torch.Tensor:
-    """Weighted mean [2, B] of how far the particles' capsules reach along +axis and along -axis of a frame whose
-    axis is +-the mean axis (`along` [B, N]: the particles' midpoint offsets along it): where the two ends'
-    outermost points are believed to be, each as a distance from the mean midpoint."""
-    reach = 0.5 * states[..., 2] * torch.cos(m["dev"]) + states[..., 5]
-    return (m["w"] * torch.stack((along + reach, reach - along))).sum(-1)
-
-
-def weighted_std(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """Std [...] over the last dim of x [..., N] under the normalised weights w [..., N] (broadcast)."""
-    mean = (w * x).sum(-1, keepdim=True)
-    return (w * (x - mean).square()).sum(-1).sqrt()
-
-
-def first_touch(along, across, states, dev, tip: torch.Tensor) -> torch.Tensor:
-    """Where [2, B, N] a finger tip at lateral `tip` [2, B], moving along u, first meets each particle's capsule:
-    the u coordinate from the mean midpoint, capped at MISS_DEPTH cm past it (a miss).
-
-    Particle midpoints (along, across) [B, N] in the facing frame, angle deviations dev [B, N]; u is the axis
-    turned by -90 deg, so the particle's axis direction there is (cos dev, -sin dev). The capsule is the union
-    of disks along its axis, sampled at TOUCH_SAMPLES points.
-    """
-    s = torch.linspace(-1.0, 1.0, TOUCH_SAMPLES, dtype=along.dtype, device=along.device)
-    half = 0.5 * states[..., 2, None] * s  # [B, N, S]
-    p = along[..., None] + half * torch.cos(dev)[..., None]
-    q = across[..., None] - half * torch.sin(dev)[..., None]
-    r = states[..., 5, None]
-    offset = tip[..., None, None] - p  # [2, B, N, S]
-    hit = q - (r.square() - offset.square()).clamp_min(0.0).sqrt()
-    hit = torch.where(offset.abs() <= r, hit, torch.full_like(hit, MISS_DEPTH))
-    return hit.amin(-1).clamp_max(MISS_DEPTH)
-
-
 class BeliefStalkExpert(TensorDictModuleBase):
-    """Batched, stateless probing-then-inserting policy; writes "action" [B, 4].
+    """Batched probing-then-inserting policy; writes "action" [B, 4].
 
-    Thresholds: commit when std_along < `max_std_along` cm, std_across < `max_std_depth` cm
-    and std_phi < `max_std_phi_deg`, chosen well inside the success thresholds (1.5 cm, 15 deg)
-    so that a 2 sigma error still succeeds. `inset`: how far inside the believed end an angle
-    touch lands; `hover`: the finger tips' clearance above the believed surface (plus two stds
-    of the touch depth, capped at `max_margin_std`) while moving between probes; `overshoot`:
-    how far past the believed surface (plus two stds) a probe goes before it counts as a miss;
-    `switch_ratio` and `known_std` (cm): when a probe hands over to the other end's point.
+    Per-env state ([B] tensors: phase, committed flag, slide direction and legs, own step
+    count) is re-initialised on the rows where "is_init" is set. Thresholds: commit when
+    std_along < `max_std_along` cm, std_across < `max_std_depth` cm and std_phi <
+    `max_std_phi_deg`, chosen well inside the success thresholds (1.5 cm, 15 deg) so that a
+    2-3 sigma error still succeeds; `commit_after` steps force a commit on the mean.
     """
 
     def __init__(
         self,
         config: StalkAlignConfig,
+        seed: int = 0,
         *,
         max_std_along: float = 0.4,
         max_std_depth: float = 1.0,
-        max_std_phi_deg: float = 9.0,
-        inset: float = 0.5,
-        hover: float = PRE_APPROACH_CLEARANCE,
-        overshoot: float = 0.5,
-        switch_ratio: float = 1.5,
-        known_std: float = 0.3,
-        max_margin_std: float = 1.5,
+        max_std_phi_deg: float = 4.0,
+        commit_after: int = 300,
+        slide_limit: float = 7.0,
+        backoff: float = 0.5,
+        tip_offset: float = 1.0,
+        tilt_deg: float = 45.0,
     ):
         super().__init__()
+        if commit_after >= config.max_steps:
+            raise ValueError(
+                f"BeliefStalkExpert commit_after={commit_after} must be below the env's max_steps={config.max_steps}"
+            )
         self.config = config
+        self.seed = seed
         self.max_std_along, self.max_std_depth = max_std_along, max_std_depth
         self.max_std_phi = math.radians(max_std_phi_deg)
-        self.inset, self.hover, self.overshoot = inset, hover, overshoot
-        self.switch_ratio, self.known_std, self.max_margin_std = switch_ratio, known_std, max_margin_std
-        self.in_keys = ["gripper", "contact", STATES_KEY, WEIGHTS_KEY]
+        self.commit_after, self.slide_limit, self.backoff = commit_after, slide_limit, backoff
+        self.tip_offset, self.tilt = tip_offset, math.radians(tilt_deg)
+        self.in_keys = ["gripper", "contact", "is_init", STATES_KEY, WEIGHTS_KEY]
         self.out_keys = ["action"]
+        self._rng = torch.Generator().manual_seed(seed)
+        self._state: dict[str, torch.Tensor] | None = None
 
-    def probe_line(self, states: torch.Tensor, m: dict[str, torch.Tensor], pose: torch.Tensor):
-        """The next probe: (u, axis) of the facing frame, the palm centre's lateral offset [B] from the mean midpoint,
-        how far ahead of the palm the probing point lies [B], the std [B] of the touch depth there (capped at
-        `max_margin_std`), and whether both angle probes are answered [B] (see the module docstring)."""
+    # ------------------------------------------------------------- state
+    def _fresh_state(self, B: int, device) -> dict[str, torch.Tensor]:
+        zeros = lambda dtype: torch.zeros(B, dtype=dtype, device=device)  # noqa: E731
+        return {"phase": zeros(torch.long), "committed": zeros(torch.bool), "side": zeros(torch.float32),
+                "dir": zeros(torch.float32), "legs": zeros(torch.long), "travel": zeros(torch.float32),
+                "retreat": zeros(torch.long), "steps": zeros(torch.long), "kind": zeros(torch.long),
+                "count": zeros(torch.long), "aim": torch.zeros(B, 6, device=device)}
+
+    def _restart(self, starts: torch.Tensor) -> dict[str, torch.Tensor]:
+        B, device = starts.shape[0], starts.device
+        if self._state is None or self._state["phase"].shape[0] != B:
+            if not starts.all():
+                raise ValueError(f"BeliefStalkExpert got a batch of {B} envs mid-episode; start it on a reset batch")
+            self._state = self._fresh_state(B, device)
+        # drawn for every row, so the stream does not depend on which rows start
+        side = torch.where(torch.rand(B, generator=self._rng) < 0.5, -1.0, 1.0).to(device)
+        first = torch.randint(len(ANGLE_PROBES), (B,), generator=self._rng).to(device)
+        fresh = self._fresh_state(B, device)
+        fresh["side"], fresh["dir"], fresh["count"] = side, side, first
+        self._state = {k: torch.where(starts.view(-1, *[1] * (v.dim() - 1)), fresh[k], v) for k, v in self._state.items()}
+        return self._state
+
+    # ----------------------------------------------------------- forward
+    def _probe_kind(self, m: dict[str, torch.Tensor], count: torch.Tensor) -> torch.Tensor:
+        """Next probe [B]: while phi is the widest relative to its threshold, the next of ANGLE_PROBES
+        (finger-tip touches at +-tip_offset along the axis, palm touches tilted by +-tilt); else a palm
+        touch with slides (PALM_SLIDE), which finds the ends and so the midpoint."""
+        phi_first = m["std_phi"] / self.max_std_phi >= m["std_along"] / self.max_std_along
+        return torch.where(phi_first, ANGLE_PROBES.to(count.device)[count % len(ANGLE_PROBES)], PALM_SLIDE)
+
+    def _draw_particle(self, states: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """One particle [B, 6] per env drawn by weight (for every row, so the random stream is fixed)."""
+        index = torch.multinomial(weights.cpu().float().clamp_min(0) + 1e-30, 1, generator=self._rng).to(states.device)
+        return states.gather(1, index[..., None].expand(-1, -1, 6))[:, 0]
+
+    def _probe_frame(self, kind, u, axis):
+        """(u, axis, lateral, reach) [B] of a probe: the approach frame, rotated for tilted probes; the palm
+        centre's offset along the axis; how far ahead of the palm the probing point lies."""
         c = self.config
+        tilt = torch.where(kind == TILT_POS, self.tilt, torch.where(kind == TILT_NEG, -self.tilt, 0.0))
+        cos, sin = torch.cos(tilt), torch.sin(tilt)
+        u, axis = rotate(u, cos, sin), rotate(axis, cos, sin)
         half = c.gripper.palm_width / 2
-        u, axis = facing_frame(m["centre"], m["phi"], pose)
-        rel = states[..., :2] - m["centre"][:, None]
-        along, across = (rel * axis[:, None]).sum(-1), (rel * u[:, None]).sum(-1)
-        ends = end_extents(along, states, m)  # [2, B]: the +axis and the -axis end
-        sign = torch.tensor([1.0, -1.0], dtype=pose.dtype, device=pose.device)[:, None]
-        # end probes: a finger tip at the end's mean position, the palm over the stalk
-        end_tip = sign * ends
-        end_palm = end_tip - sign * half
-        # inside probes: a finger tip inside the end, the palm beyond it
-        inside_tip = sign * (ends - self.inset).clamp_min(2 * self.inset)
-        inside_palm = inside_tip + sign * half
-        end_std, inside_std = (
-            weighted_std(first_touch(along, across, states, m["dev"], tip), m["w"]) for tip in (end_tip, inside_tip)
-        )
-
-        lateral = ((pose[:, :2] - m["centre"]) * axis).sum(-1)
-        along_first = m["std_along"] / self.max_std_along >= m["std_phi"] / self.max_std_phi
-        palm = torch.where(along_first, end_palm, inside_palm)
-        spread = torch.where(along_first, end_std, inside_std)
-        near = (palm - lateral).abs().argmin(0, keepdim=True)
-        far = 1 - near
-        # a point already known (repeated touches there tell nothing new) hands over to the other one
-        switch = (spread.gather(0, far) > self.switch_ratio * spread.gather(0, near)) | (
-            spread.gather(0, near) < self.known_std
-        )
-        pick = torch.where(switch, far, near)
-        palm, tip_std = palm.gather(0, pick)[0], spread.gather(0, pick)[0]
-        # while the depth is unknown, a palm touch at the midpoint (whatever touches first tells the depth)
-        depth_first = m["std_across"] > self.max_std_depth
-        palm = torch.where(depth_first, 0.0, palm)
-        reach = torch.where(depth_first, 0.0, c.gripper.finger_length)
-        tip_std = torch.where(depth_first, m["std_across"], tip_std)
-        exhausted = (inside_std < self.known_std).all(0)  # both angle probes answered: touch tells no more
-        return u, axis, palm, reach, tip_std.clamp_max(self.max_margin_std), exhausted
+        lateral = torch.where(kind == TIP_LEFT, self.tip_offset - half, 0.0)
+        lateral = torch.where(kind == TIP_RIGHT, half - self.tip_offset, lateral)
+        tip = (kind == TIP_LEFT) | (kind == TIP_RIGHT)
+        return u, axis, lateral, torch.where(tip, c.gripper.finger_length, 0.0)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         c = self.config
-        if STATES_KEY not in tensordict.keys(include_nested=True):
-            raise ValueError(
-                "BeliefStalkExpert reads the particle belief ('particles', 'states' | 'weights'): "
-                "add ParticleBelief() to the env's transforms"
-            )
+        starts = episode_starts(tensordict)
+        s = self._restart(starts)
         pose = gripper_pose(tensordict.get("gripper").reshape(-1, 4))
         contact = contact_label(tensordict)
-        B = pose.shape[0]
-        states = tensordict.get(STATES_KEY).reshape(B, -1, 6).to(pose.dtype)
-        m = belief_moments(states, tensordict.get(WEIGHTS_KEY).reshape(B, -1).to(pose.dtype))
+        states = tensordict.get(STATES_KEY).reshape(pose.shape[0], -1, 6).to(pose.dtype)
+        m = belief_moments(states, tensordict.get(WEIGHTS_KEY).reshape(pose.shape[0], -1).to(pose.dtype))
         touching = contact >= 0
-
-        u, axis, palm_at, reach, depth_std, exhausted = self.probe_line(states, m, pose)
-        hover_depth = m["radius"] + c.gripper.finger_length + self.hover + 2 * depth_std
-        hover = pose_on_line(m["centre"], u, axis, palm_at, hover_depth)
-        stop_depth = m["radius"] + reach - self.overshoot - 2 * depth_std  # palm depth at which a probe has missed
-        rel = pose[:, :2] - m["centre"]
-        lateral, depth = (rel * axis).sum(-1), -(rel * u).sum(-1)
-        heading = wrap_angle(hover[:, 2] - pose[:, 2]).abs()
-        on_line = (heading < 2 * ALIGNED_ANGLE) & ((lateral - palm_at).abs() < ALIGNED_LATERAL)
-
-        retreat = torch.zeros(B, 3, dtype=pose.dtype, device=pose.device)
-        retreat[:, 0] = -c.max_translation
-        advance = move_towards(pose, pose_on_line(m["centre"], u, axis, palm_at, stop_depth), c)
-        motion = torch.where((~on_line & (depth >= hover_depth - 0.2))[:, None], move_towards(pose, hover, c), retreat)
-        motion = torch.where((on_line & (depth > stop_depth) & ~touching)[:, None], advance, motion)
-        probe = torch.cat((motion, torch.zeros_like(motion[:, :1])), -1)
+        finger = (contact == 0) | (contact == 2)
 
         confident = (m["std_along"] < self.max_std_along) & (m["std_across"] < self.max_std_depth) & (
-            (m["std_phi"] < self.max_std_phi) | exhausted
+            m["std_phi"] < self.max_std_phi
         )
+        committed = s["committed"] | confident | (s["steps"] >= self.commit_after)
+        drawn = self._draw_particle(states, tensordict.get(WEIGHTS_KEY).reshape(states.shape[:2]).to(pose.dtype))
+        aim = torch.where(starts[:, None], drawn, s["aim"])
+        u, axis = facing_frame(aim[:, :2], stalk_angle(aim), pose)
+        heading = torch.stack((torch.cos(pose[:, 2]), torch.sin(pose[:, 2])), -1)
+        gap = ((aim[:, :2] - pose[:, :2]) * heading).sum(-1) - aim[:, 5]  # palm to the aimed surface, ahead
         mean_state = torch.stack(
             (m["centre"][:, 0], m["centre"][:, 1], m["length"], torch.cos(2 * m["phi"]), torch.sin(2 * m["phi"]),
              m["radius"]), -1)
         clearance = capsule_gripper_distance(mean_state, gripper_segments(pose, c.gripper)).amin(-1) - m["radius"]
-        insert_line = (heading < ALIGNED_ANGLE) & (lateral.abs() < ALIGNED_LATERAL)
+        clear = ~touching & (clearance > 1.0 + 2 * m["std_across"])
+
+        phase, kind, count = s["phase"], s["kind"], s["count"]
+        legs, direction, travel = s["legs"], s["dir"], s["travel"]
+        # transitions, from the observation of this step
+        nxt = phase.clone()
+        kind = torch.where(starts, self._probe_kind(m, count), kind)
+        standoff = aim[:, 5] + c.gripper.finger_length + PRE_APPROACH_CLEARANCE + 2 * m["std_across"]
+        pu, paxis, lateral, reach = self._probe_frame(kind, u, axis)
+        pre = pose_on_line(aim[:, :2], pu, paxis, lateral, standoff)
+        reached = ((pre[:, :2] - pose[:, :2]).norm(dim=-1) < 0.3) & (wrap_angle(pre[:, 2] - pose[:, 2]).abs() < 0.05)
+        nxt = torch.where((phase == ALIGN) & reached, ADVANCE, nxt)
+        nxt = torch.where((phase == ALIGN) & touching, RETREAT, nxt)
+        touched = (phase == ADVANCE) & touching
+        nxt = torch.where(touched, torch.where(kind == PALM_SLIDE, BACKOFF, RETREAT), nxt)
+        overshoot = gap - reach < -(3 * m["std_across"] + 1.0)
+        nxt = torch.where((phase == ADVANCE) & ~touching & overshoot, RETREAT, nxt)
+        into_slide = phase == BACKOFF
+        nxt = torch.where(into_slide, SLIDE, nxt)
+        legs = torch.where(into_slide, 0, legs)
+        travel = torch.where(into_slide, 0.0, travel)
+        direction = torch.where(into_slide, s["side"], direction)
+        turn = (phase == SLIDE) & (finger | (travel >= self.slide_limit))
+        legs = legs + turn.long()
+        direction = torch.where(turn, -direction, direction)
+        travel = torch.where(turn, 0.0, travel)
+        nxt = torch.where((phase == SLIDE) & (legs >= 2), RETREAT, nxt)
+        retreat = torch.where(nxt == RETREAT, s["retreat"] + (phase == RETREAT).long(), 0)
+        realign = (phase == RETREAT) & (clear | (retreat >= 10))
+        nxt = torch.where(realign, ALIGN, nxt)
+        count = count + (realign & (kind != PALM_SLIDE)).long()
+        kind = torch.where(realign, self._probe_kind(m, count), kind)
+        probing = (nxt == ADVANCE) | (nxt == BACKOFF) | (nxt == SLIDE)
+        nxt = torch.where(committed & probing, RETREAT, nxt)
+        nxt = torch.where(committed & (nxt == ALIGN), COMMIT, nxt)
+        aim = torch.where(realign[:, None], drawn, aim)
+        standoff = aim[:, 5] + c.gripper.finger_length + PRE_APPROACH_CLEARANCE + 2 * m["std_across"]
+        u, axis = facing_frame(aim[:, :2], stalk_angle(aim), pose)
+        pu, paxis, lateral, _ = self._probe_frame(kind, u, axis)
+        pre = pose_on_line(aim[:, :2], pu, paxis, lateral, standoff)
+
+        # the action of the new phase
+        B = pose.shape[0]
+        motion = torch.zeros(B, 3, dtype=pose.dtype, device=pose.device)
+        motion = torch.where((nxt == ALIGN)[:, None], move_towards(pose, pre, c), motion)
+        motion[:, 0] = torch.where(nxt == ADVANCE, c.max_translation, motion[:, 0])
+        motion[:, 0] = torch.where(nxt == BACKOFF, -self.backoff, motion[:, 0])
+        motion[:, 0] = torch.where((nxt == SLIDE) & (contact == 1), -0.3, motion[:, 0])
+        motion[:, 1] = torch.where(nxt == SLIDE, direction * c.max_translation, motion[:, 1])
+        motion[:, 0] = torch.where(nxt == RETREAT, -c.max_translation, motion[:, 0])
+        action = torch.cat((motion, torch.zeros_like(motion[:, :1])), -1)
         insert = insertion_action(pose, contact, m["centre"], m["phi"], m["radius"], c)
-        back_out = torch.cat((retreat, torch.zeros_like(retreat[:, :1])), -1)
-        insert = torch.where((insert_line | (clearance > 1.0))[:, None], insert, back_out)
-        action = torch.where(confident[:, None], insert, probe)
+        action = torch.where((nxt == COMMIT)[:, None], insert, action)
+        action[:, 3] = torch.where(s["steps"] >= c.max_steps - 1, 1.0, action[:, 3])  # the last step deploys anyway
+
+        travel = travel + (nxt == SLIDE).float() * c.max_translation
+        self._state = {"phase": nxt, "committed": committed, "side": s["side"], "dir": direction, "legs": legs,
+                       "travel": travel, "retreat": retreat, "steps": s["steps"] + 1, "kind": kind, "count": count,
+                       "aim": aim}
         tensordict.set("action", action.reshape(*tensordict.batch_size, 4))
         return tensordict
-
