@@ -72,6 +72,14 @@ def belief_moments(states: torch.Tensor, weights: torch.Tensor) -> dict[str, tor
     }
 
 
+def mean_clearance(m: dict[str, torch.Tensor], pose: torch.Tensor, config: StalkAlignConfig) -> torch.Tensor:
+    """Gap [B] between the gripper at pose [B, 3] and the surface of the belief-mean capsule (moments `m`)."""
+    mean_state = torch.stack(
+        (m["centre"][:, 0], m["centre"][:, 1], m["length"], torch.cos(2 * m["phi"]), torch.sin(2 * m["phi"]),
+         m["radius"]), -1)
+    return capsule_gripper_distance(mean_state, gripper_segments(pose, config.gripper)).amin(-1) - m["radius"]
+
+
 class BeliefStalkExpert(TensorDictModuleBase):
     """Batched probing-then-inserting policy; writes "action" [B, 4].
 
@@ -180,10 +188,7 @@ class BeliefStalkExpert(TensorDictModuleBase):
         u, axis = facing_frame(aim[:, :2], stalk_angle(aim), pose)
         heading = torch.stack((torch.cos(pose[:, 2]), torch.sin(pose[:, 2])), -1)
         gap = ((aim[:, :2] - pose[:, :2]) * heading).sum(-1) - aim[:, 5]  # palm to the aimed surface, ahead
-        mean_state = torch.stack(
-            (m["centre"][:, 0], m["centre"][:, 1], m["length"], torch.cos(2 * m["phi"]), torch.sin(2 * m["phi"]),
-             m["radius"]), -1)
-        clearance = capsule_gripper_distance(mean_state, gripper_segments(pose, c.gripper)).amin(-1) - m["radius"]
+        clearance = mean_clearance(m, pose, c)
         clear = ~touching & (clearance > 1.0 + 2 * m["std_across"])
 
         phase, kind, count = s["phase"], s["kind"], s["count"]

@@ -35,9 +35,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from beacon_rl.envs.geometry import capsule_gripper_distance, gripper_segments
 from beacon_rl.envs.stalk_align import StalkAlignConfig
-from beacon_rl.experts.stalk_belief import STATES_KEY, WEIGHTS_KEY, belief_moments
+from beacon_rl.experts.stalk_belief import STATES_KEY, WEIGHTS_KEY, belief_moments, mean_clearance
 from beacon_rl.experts.stalk_control import (
     ALIGNED_ANGLE,
     ALIGNED_LATERAL,
@@ -197,10 +196,7 @@ class MarkovianBeliefStalkExpert(TensorDictModuleBase):
         confident = (m["std_along"] < self.max_std_along) & (m["std_across"] < self.max_std_depth) & (
             (m["std_phi"] < self.max_std_phi) | exhausted
         )
-        mean_state = torch.stack(
-            (m["centre"][:, 0], m["centre"][:, 1], m["length"], torch.cos(2 * m["phi"]), torch.sin(2 * m["phi"]),
-             m["radius"]), -1)
-        clearance = capsule_gripper_distance(mean_state, gripper_segments(pose, c.gripper)).amin(-1) - m["radius"]
+        clearance = mean_clearance(m, pose, c)
         insert_line = (heading < ALIGNED_ANGLE) & (lateral.abs() < ALIGNED_LATERAL)
         insert = insertion_action(pose, contact, m["centre"], m["phi"], m["radius"], c)
         back_out = torch.cat((retreat, torch.zeros_like(retreat[:, :1])), -1)
