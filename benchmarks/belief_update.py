@@ -21,8 +21,8 @@ import time
 
 import numpy as np
 import torch
-
 from timing import cpu_model, median_seconds  # benchmarks/timing.py (run as scripts)
+
 from beacon_rl.envs import StalkAlignConfig
 from beacon_rl.envs.geometry import capsule_touching_segment, gripper_segments, stalk_params, stalk_state
 from beacon_rl.transforms import ParticleFilter
@@ -172,8 +172,10 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=30)
     args = parser.parse_args(argv)
 
-    print(f"machine: {cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-          f"torch threads {torch.get_num_threads()}, numpy {np.__version__}")
+    print(
+        f"machine: {cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+        f"torch threads {torch.get_num_threads()}, numpy {np.__version__}"
+    )
     states, weights, gripper, contact, estimate, std, geometry = make_scene(args.envs, args.particles)
     pf = ParticleFilter(args.particles, resample_below=1.0, gripper=geometry)
     gen = torch.Generator().manual_seed(1)
@@ -182,7 +184,9 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     compiled.update(states, weights, gripper, contact, estimate, std, gen)
     t_compile = time.perf_counter() - t0
-    t_torch = median_seconds(lambda: compiled.update(states, weights, gripper, contact, estimate, std, gen), args.repeats)
+    t_torch = median_seconds(
+        lambda: compiled.update(states, weights, gripper, contact, estimate, std, gen), args.repeats
+    )
 
     sub = min(args.reference_envs, args.envs)
     pose = torch.stack((gripper[:, 0], gripper[:, 1], torch.atan2(gripper[:, 3], gripper[:, 2])), -1)
@@ -201,16 +205,26 @@ def main(argv=None) -> None:
     lik_ref = torch.tensor([_likelihood(s, segments[0], int(contact[0]), pf.sigma_c, pf.epsilon) for s in s_np[0]])
     moved = capsule_touching_segment(states[0, :200].double(), torch.as_tensor(segments[0, 1]))
     moved_ref = torch.tensor(np.array([_touch(s, segments[0, 1]) for s in s_np[0, :200]]))
-    print(f"check: eq. 1-2 likelihoods agree to {float((lik_torch - lik_ref).abs().max()):.1e}, "
-          f"manifold projections to {float((moved - moved_ref).abs().max()):.1e} cm")
-    print(f"scene: B={args.envs} envs x N={args.particles} particles, palm contact in every env, "
-          f"M={pf.num_manifold} manifold particles, resampling every row")
-    print(f"batched torch, eager:  median {t_eager * 1e3:8.2f} ms ({args.repeats} runs), "
-          f"{t_ref / t_eager:.0f}x the reference")
-    print(f"batched torch, compile=True (eq. 1-2 and projection fused; first call {t_compile:.1f} s):  "
-          f"median {t_torch * 1e3:8.2f} ms ({args.repeats} runs)")
-    print(f"NumPy per-particle:    median {t_ref * 1e3:8.2f} ms (loop over {sub} of {args.envs} envs, 3 runs, "
-          f"scaled x{args.envs / sub:g})")
+    print(
+        f"check: eq. 1-2 likelihoods agree to {float((lik_torch - lik_ref).abs().max()):.1e}, "
+        f"manifold projections to {float((moved - moved_ref).abs().max()):.1e} cm"
+    )
+    print(
+        f"scene: B={args.envs} envs x N={args.particles} particles, palm contact in every env, "
+        f"M={pf.num_manifold} manifold particles, resampling every row"
+    )
+    print(
+        f"batched torch, eager:  median {t_eager * 1e3:8.2f} ms ({args.repeats} runs), "
+        f"{t_ref / t_eager:.0f}x the reference"
+    )
+    print(
+        f"batched torch, compile=True (eq. 1-2 and projection fused; first call {t_compile:.1f} s):  "
+        f"median {t_torch * 1e3:8.2f} ms ({args.repeats} runs)"
+    )
+    print(
+        f"NumPy per-particle:    median {t_ref * 1e3:8.2f} ms (loop over {sub} of {args.envs} envs, 3 runs, "
+        f"scaled x{args.envs / sub:g})"
+    )
     print(f"speedup: {t_ref / t_torch:.0f}x")  # compiled batched torch vs the NumPy loop
 
 

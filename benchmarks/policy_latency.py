@@ -19,8 +19,8 @@ import os
 
 import torch
 from tensordict import TensorDict
-
 from timing import cpu_model, median_seconds  # benchmarks/timing.py (run as scripts)
+
 from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from beacon_rl.modules.noise_schedules import DDIMSchedule
 from beacon_rl.trainers.diffusion_trainer import TrainerConfig
@@ -34,8 +34,11 @@ ROWS: dict[str, dict] = {
     "default": {},
     "wide (64,128,256)": {"down_dims": (64, 128, 256)},
     ENCODER_ROW: {"obs_dim": 5, "condition": "particle_set"},
-    "particle-set encoder (all 1000)": {"obs_dim": 5, "condition": "particle_set",
-                                        "condition_kwargs": {"num_particles": None}},
+    "particle-set encoder (all 1000)": {
+        "obs_dim": 5,
+        "condition": "particle_set",
+        "condition_kwargs": {"num_particles": None},
+    },
 }
 
 
@@ -43,8 +46,11 @@ def make_policy(overrides: dict) -> tuple[DiffusionPolicy, TensorDict]:
     torch.manual_seed(0)
     policy = DiffusionPolicy(DiffusionPolicyConfig(**{"obs_dim": OBS_DIM, "action_dim": ACTION_DIM, **overrides}))
     m = 512 if policy.config.condition == "particle_set" else 4096  # 512 clouds of 1000 particles: 28 MB
-    data = TensorDict(observation=torch.randn(m, 2, policy.config.obs_dim), action=torch.rand(m, 4, ACTION_DIM) * 2 - 1,
-                      batch_size=[m])
+    data = TensorDict(
+        observation=torch.randn(m, 2, policy.config.obs_dim),
+        action=torch.rand(m, 4, ACTION_DIM) * 2 - 1,
+        batch_size=[m],
+    )
     if policy.config.condition == "particle_set":
         weights = torch.rand(m, 2, NUM_PARTICLES)
         data["particles", "states"] = torch.randn(m, 2, NUM_PARTICLES, 6)
@@ -62,7 +68,7 @@ def time_row(name: str, overrides: dict, reps: int, train_reps: int) -> dict[str
         for batch in (1, 64):
             obs = data[:batch].select(*policy.in_keys)
             g = torch.Generator().manual_seed(0)
-            result[f"{label} b{batch}"] = median_seconds(lambda: policy.sample_chunk(obs, g), reps)
+            result[f"{label} b{batch}"] = median_seconds(lambda obs=obs, g=g: policy.sample_chunk(obs, g), reps)
     batch_size = TrainerConfig().batch_size
     policy.train()
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
@@ -77,10 +83,14 @@ def time_row(name: str, overrides: dict, reps: int, train_reps: int) -> dict[str
 
     result["train_steps_per_s"] = 1 / median_seconds(train_step, train_reps)
     result["parameters"] = policy.num_parameters()
-    print(f"{name}: {result['parameters']:,} parameters, down_dims {policy.config.down_dims}, "
-          f"condition {policy.config.condition} ({policy.condition_encoder.out_dim}D)")
+    print(
+        f"{name}: {result['parameters']:,} parameters, down_dims {policy.config.down_dims}, "
+        f"condition {policy.config.condition} ({policy.condition_encoder.out_dim}D)"
+    )
     for label in schedules:
-        print(f"  {label:9s} batch 1: {result[f'{label} b1'] * 1e3:8.1f} ms   batch 64: {result[f'{label} b64'] * 1e3:8.1f} ms")
+        print(
+            f"  {label:9s} batch 1: {result[f'{label} b1'] * 1e3:8.1f} ms   batch 64: {result[f'{label} b64'] * 1e3:8.1f} ms"
+        )
     print(f"  training: {result['train_steps_per_s']:.1f} steps/s at batch {batch_size}")
     return result
 
@@ -93,14 +103,17 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    print(f"machine: {cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads")
+    print(
+        f"machine: {cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} threads"
+    )
     results = {name: time_row(name, overrides, args.reps, args.train_reps) for name, overrides in ROWS.items()}
     default = results["default"]
     ok_latency = default["DDIM-10 b64"] < 0.100
     speedup = default["DDPM-100 b64"] / default["DDIM-10 b64"]
-    print(f"target DDIM-10 batch 64 < 100 ms (default): {'met' if ok_latency else 'MISSED'}; "
-          f"target speedup >= 8x: {'met' if speedup >= 8 else 'MISSED'}")
+    print(
+        f"target DDIM-10 batch 64 < 100 ms (default): {'met' if ok_latency else 'MISSED'}; "
+        f"target speedup >= 8x: {'met' if speedup >= 8 else 'MISSED'}"
+    )
     print(f"encoder_ratio: {results[ENCODER_ROW]['DDIM-10 b64'] / default['DDIM-10 b64']:.2f}x")
     print(f"ddim_speedup: {speedup:.1f}x")
 

@@ -63,8 +63,10 @@ def main() -> None:
     parser.add_argument("--experts", default="truth,estimate,belief,markov")
     parser.add_argument("--settings", default=",".join(SETTINGS))
     args = parser.parse_args()
-    print(f"{'expert':10s} {'setting':9s} {'episodes':>8s} {'success':>8s} {'inserted':>8s} {'steps':>7s} "
-          f"{'contacts':>8s} {'dist':>6s} {'align':>6s} {'time_s':>6s}")
+    print(
+        f"{'expert':10s} {'setting':9s} {'episodes':>8s} {'success':>8s} {'inserted':>8s} {'steps':>7s} "
+        f"{'contacts':>8s} {'dist':>6s} {'align':>6s} {'time_s':>6s}"
+    )
     for name in args.experts.split(","):
         for setting in args.settings.split(","):
             k = SETTINGS[setting]
@@ -78,9 +80,12 @@ def main() -> None:
                 expert = PrivilegedStalkExpert(config, name)
             start = time.perf_counter()
             m = first_episodes(env, expert, config.max_steps)
-            print(f"{name:10s} {setting:9s} {args.envs:8d} {m['success'].mean():8.1%} {m['inserted'].mean():8.1%} "
-                  f"{m['steps'].mean():7.1f} {m['contacts'].mean():8.2f} {m['dist_cm'].mean():6.2f} "
-                  f"{m['align_deg'].mean():6.1f} {time.perf_counter() - start:6.1f}", flush=True)
+            print(
+                f"{name:10s} {setting:9s} {args.envs:8d} {m['success'].mean():8.1%} {m['inserted'].mean():8.1%} "
+                f"{m['steps'].mean():7.1f} {m['contacts'].mean():8.2f} {m['dist_cm'].mean():6.2f} "
+                f"{m['align_deg'].mean():6.1f} {time.perf_counter() - start:6.1f}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

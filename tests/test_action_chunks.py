@@ -28,16 +28,29 @@ class CountdownEnv(EnvBase):
         return torch.stack([torch.arange(len(self.t)).float(), self.t.float(), torch.ones(len(self.t))], -1)
 
     def _reset(self, td):
-        mask = torch.ones(self.batch_size, dtype=torch.bool) if td is None or "_reset" not in td.keys() else td["_reset"].reshape(-1)
+        mask = (
+            torch.ones(self.batch_size, dtype=torch.bool)
+            if td is None or "_reset" not in td.keys()
+            else td["_reset"].reshape(-1)
+        )
         self.t = torch.where(mask, 0, self.t)
-        return TensorDict(observation=self._obs(), done=torch.zeros(*self.batch_size, 1, dtype=torch.bool),
-                          terminated=torch.zeros(*self.batch_size, 1, dtype=torch.bool), batch_size=self.batch_size)
+        return TensorDict(
+            observation=self._obs(),
+            done=torch.zeros(*self.batch_size, 1, dtype=torch.bool),
+            terminated=torch.zeros(*self.batch_size, 1, dtype=torch.bool),
+            batch_size=self.batch_size,
+        )
 
     def _step(self, td):
         self.t = self.t + 1
         done = (self.t >= self.lengths).unsqueeze(-1)
-        return TensorDict(observation=self._obs(), reward=torch.zeros(*self.batch_size, 1), done=done,
-                          terminated=done.clone(), batch_size=self.batch_size)
+        return TensorDict(
+            observation=self._obs(),
+            reward=torch.zeros(*self.batch_size, 1),
+            done=done,
+            terminated=done.clone(),
+            batch_size=self.batch_size,
+        )
 
     def _set_seed(self, seed):
         return seed
@@ -112,9 +125,17 @@ def test_diffusion_policy_runs_chunked_on_the_batched_env():
     from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 
     ds = synthetic_row_dataset(episodes=2, steps_per_episode=8, obs_dim=OBS_DIM, action_dim=ACT_DIM)
-    cfg = DiffusionPolicyConfig(obs_dim=OBS_DIM, action_dim=ACT_DIM, down_dims=(16, 32), n_groups=4,
-                                step_embed_dim=16, sampler="ddim", num_inference_steps=3,
-                                action_low=(-1.0, -1.0), action_high=(1.0, 1.0))
+    cfg = DiffusionPolicyConfig(
+        obs_dim=OBS_DIM,
+        action_dim=ACT_DIM,
+        down_dims=(16, 32),
+        n_groups=4,
+        step_embed_dim=16,
+        sampler="ddim",
+        num_inference_steps=3,
+        action_low=(-1.0, -1.0),
+        action_high=(1.0, 1.0),
+    )
     policy = DiffusionPolicy(cfg)
     policy.fit_normalizers(ds[torch.arange(len(ds))])
     policy.set_seed(0)

@@ -71,7 +71,9 @@ def test_failed_valid_attempts_never_remove_the_true_bin():
         assert torch.isfinite(log_p.gather(-1, true_bin[:, None])).all()
         torch.testing.assert_close(log_p.exp().sum(-1), torch.ones(B))
     # a success revives the right direction even after all those failures
-    log_p = belief.update(log_p, truth.sign() * 95.0, torch.ones(B, 1, dtype=torch.bool), torch.ones(B, 1, dtype=torch.bool))
+    log_p = belief.update(
+        log_p, truth.sign() * 95.0, torch.ones(B, 1, dtype=torch.bool), torch.ones(B, 1, dtype=torch.bool)
+    )
     p = log_p.softmax(-1)  # as the transform writes "belief": exactly normalised
     right_side = torch.where(truth[:, 0] > 0, p[:, 6:].sum(-1), p[:, :6].sum(-1))
     torch.testing.assert_close(right_side, torch.ones(B))
@@ -99,7 +101,9 @@ def test_transform_updates_latch_from_o_H_and_handle_from_o_D():
         [[0.3125, 0.3125, 0.0625, 0.3125, 0.25, 0.25, 0.25, 0.25], [0.25, 0.25, 0.25, 0.25, 0.5, 0.5, 0.0, 0.0]]
     )
     torch.testing.assert_close(out["belief"], expected)
-    h_latch = -(torch.tensor([0.3125, 0.3125, 0.0625, 0.3125]).xlogy(torch.tensor([0.3125, 0.3125, 0.0625, 0.3125]))).sum()
+    h_latch = -(
+        torch.tensor([0.3125, 0.3125, 0.0625, 0.3125]).xlogy(torch.tensor([0.3125, 0.3125, 0.0625, 0.3125]))
+    ).sum()
     torch.testing.assert_close(out["belief_info", "entropy"][0, 0], h_latch + math.log(4))
     torch.testing.assert_close(out["belief_info", "entropy"][1, 0], torch.tensor(math.log(4) + math.log(2)))
 
@@ -125,13 +129,16 @@ def test_belief_sums_to_one_in_a_rollout_and_resets_partially():
     torch.testing.assert_close(td["belief"][[1, 2]], before[[1, 2]])
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"epsilon": 1.0}, "epsilon"),
-    ({"epsilon": -0.1}, "epsilon"),
-    ({"n_bins": 1}, "n_bins"),
-    ({"n_bins": 0}, "n_bins"),
-    ({"n_bins": 5}, "n_bins"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"epsilon": 1.0}, "epsilon"),
+        ({"epsilon": -0.1}, "epsilon"),
+        ({"n_bins": 1}, "n_bins"),
+        ({"n_bins": 0}, "n_bins"),
+        ({"n_bins": 5}, "n_bins"),
+    ],
+)
 def test_bad_parameters_are_clear_errors(kwargs, match):
     with pytest.raises(ValueError, match=match):
         CategoricalBelief(**kwargs)

@@ -17,8 +17,14 @@ from beacon_rl.transforms.door_stacks import door_row_observation_size
 
 PARTICLES = 16
 # Table 1 input sizes (DESIGN.md): gripper 4 + contact 1 + belief
-STALK_SIZES = {"init_estimate": 11, "belief_k1": 32, "beacon": 32, "belief_transformer": 5, "privileged": 11,
-               "privileged_on_init_estimate": 11}
+STALK_SIZES = {
+    "init_estimate": 11,
+    "belief_k1": 32,
+    "beacon": 32,
+    "belief_transformer": 5,
+    "privileged": 11,
+    "privileged_on_init_estimate": 11,
+}
 
 
 def _door(path, seed=0, episodes=6, envs=3, **kw):
@@ -42,8 +48,12 @@ def test_door_round_trip_and_manifest(door_dataset):
     path, manifest = door_dataset
     steps, loaded = load_dataset(path)
     assert loaded == manifest
-    assert (manifest["domain"], manifest["demonstrator"], manifest["source"], manifest["seed"]) == \
-        ("door", "belief", "scripted", 0)
+    assert (manifest["domain"], manifest["demonstrator"], manifest["source"], manifest["seed"]) == (
+        "door",
+        "belief",
+        "scripted",
+        0,
+    )
     assert manifest["episodes"] == 6 and manifest["episodes_run"] == 6 + manifest["discarded"]
     assert manifest["keys"]["belief"] == {"shape": [24], "dtype": "float32"}
     assert manifest["keys"]["truth/thresholds"]["shape"] == [2]
@@ -126,8 +136,26 @@ def test_failed_episodes_are_discarded_and_counted(tmp_path, monkeypatch):
 
 def test_cli_prints_the_expert_statistics(tmp_path, capsys):
     out = tmp_path / "cli"
-    assert main(["collect", "--domain", "door", "--demonstrator", "belief", "--episodes", "2", "--envs", "2",
-                 "--seed", "3", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "collect",
+                "--domain",
+                "door",
+                "--demonstrator",
+                "belief",
+                "--episodes",
+                "2",
+                "--envs",
+                "2",
+                "--seed",
+                "3",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "door/belief: success 100.0% over 2 episodes" in printed and "mean n_grasp" in printed
     assert json.loads((out / "manifest.json").read_text())["episodes"] == 2
@@ -174,7 +202,9 @@ def test_every_registered_demonstrator_builds_for_its_domain():
     from beacon_rl.experiments.recording_stacks import env_config
     from beacon_rl.experts import DEMONSTRATORS, demonstrator_names, make_demonstrator
 
-    assert demonstrator_names("stalk") == ["belief", "belief_markov", "privileged"] and demonstrator_names("door") == ["belief"]
+    assert demonstrator_names("stalk") == ["belief", "belief_markov", "privileged"] and demonstrator_names("door") == [
+        "belief"
+    ]
     for domain, name in DEMONSTRATORS:
         policy = make_demonstrator(domain, name, env_config(domain), seed=0)
         assert policy.out_keys == ["action"], (domain, name)

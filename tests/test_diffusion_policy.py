@@ -27,8 +27,9 @@ def test_squaredcos_betas_hand_values():
 
 def test_alpha_bar_and_forward_process_closed_form():
     s = DDPMSchedule(2, clip_sample=False)
-    torch.testing.assert_close(s.alphas_cumprod, torch.tensor([0.49384359044063775, 0.0004938435904406382],
-                                                              dtype=torch.float64))
+    torch.testing.assert_close(
+        s.alphas_cumprod, torch.tensor([0.49384359044063775, 0.0004938435904406382], dtype=torch.float64)
+    )
     x0, eps = torch.tensor([[0.5]]), torch.tensor([[-1.0]])
     xt = s.add_noise(x0, eps, torch.tensor([0]))
     torch.testing.assert_close(xt, torch.tensor([[math.sqrt(0.49384359044063775) * 0.5 - math.sqrt(0.50615640955936)]]))
@@ -167,8 +168,9 @@ def test_ddpm_and_ddim_reproduce_both_modes_of_a_bimodal_action():
     policy.eval()
     obs = TensorDict(observation=torch.zeros(400, 2, 2), batch_size=[400])
     for sampler, steps in (("ddpm", 100), ("ddim", 10)):
-        policy.sample_schedule = (policy.train_schedule if sampler == "ddpm"
-                                  else DDIMSchedule(100, steps, clip_sample=True))
+        policy.sample_schedule = (
+            policy.train_schedule if sampler == "ddpm" else DDIMSchedule(100, steps, clip_sample=True)
+        )
         a = policy.sample_chunk(obs, torch.Generator().manual_seed(1))[..., 0, 0]
         high, low = ((a - 0.8).abs() < 0.2).float().mean(), ((a + 0.8).abs() < 0.2).float().mean()
         between = (a.abs() < 0.5).float().mean()

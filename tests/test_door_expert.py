@@ -71,8 +71,17 @@ def test_handle_turn_pull_and_approach():
     expert = BeliefDoorExpert(CONFIG, seed=0)
     latch_ccw = _side(1.0)
     expert(_obs([HANDLE], latch_ccw, _side(1.0), latch=90.0, is_init=True))
-    td = expert(_obs([HANDLE, HANDLE, NONE], latch_ccw.expand(3, -1), _side(1.0, 3), latch=90.0, handle=89.5,
-                     ee=[CONFIG.handle_pos, CONFIG.handle_pos, (-12.0, 0.0)], closed=[1.0, 1.0, 0.0]))
+    td = expert(
+        _obs(
+            [HANDLE, HANDLE, NONE],
+            latch_ccw.expand(3, -1),
+            _side(1.0, 3),
+            latch=90.0,
+            handle=89.5,
+            ee=[CONFIG.handle_pos, CONFIG.handle_pos, (-12.0, 0.0)],
+            closed=[1.0, 1.0, 0.0],
+        )
+    )
     # a handle turn is an attempt only from 1 degree on: the last 0.5 degree is turned as 1
     assert td["action"][0, 2].item() == 1.0 and td["action"][0, 4].item() == 0.0
     # env 2 is free and far from the handle: open gripper, full-speed step towards it

@@ -58,7 +58,9 @@ def test_tactile_and_history_record_attempts_only():
     assert (td["attempt_history"] == 0).all()
     td = _step(env, td, dpsi=5.0, grip=1.0, pull=1.0)  # handle turn + pull
     latch = base.latch_angle
-    first = torch.stack([torch.tensor([1.0, 1.0, 1.0, 0.0, latch[0], 5.0]), torch.tensor([1.0, 0.0, 1.0, 0.0, 0.0, 0.0])])
+    first = torch.stack(
+        [torch.tensor([1.0, 1.0, 1.0, 0.0, latch[0], 5.0]), torch.tensor([1.0, 0.0, 1.0, 0.0, 0.0, 0.0])]
+    )
     torch.testing.assert_close(td["attempt_history"][:, :6], first)
     torch.testing.assert_close(td["tactile"][:, :4], first[:, [1, 3, 0, 2]])
     td = _step(env, td, grip=1.0)  # no attempt: the window does not move

@@ -12,7 +12,13 @@ from torchrl.envs import EnvBase
 from beacon_rl.experiments.billiard import BilliardSearch
 from beacon_rl.experiments.collect import derive_seed
 from beacon_rl.experiments.evaluate import (
-    DOOR_METRICS, ENV_STREAM, FILTER_STREAM, STALK_METRICS, eval_env_factory, run_first_episodes, stalk_metrics,
+    DOOR_METRICS,
+    ENV_STREAM,
+    FILTER_STREAM,
+    STALK_METRICS,
+    eval_env_factory,
+    run_first_episodes,
+    stalk_metrics,
 )
 from beacon_rl.experiments.recording_stacks import env_config, make_recording_env
 from beacon_rl.experiments.rollouts import first_episodes
@@ -56,8 +62,9 @@ class LengthsEnv(EnvBase):
         self.observation_spec = Composite(
             contacts=Unbounded(one, dtype=torch.int64),
             belief_info=Composite(entropy=Unbounded(one), shape=(b,)),
-            metrics=Composite(success=flag(), inserted=flag(), dist_cm=Unbounded(one), align_deg=Unbounded(one),
-                              shape=(b,)),
+            metrics=Composite(
+                success=flag(), inserted=flag(), dist_cm=Unbounded(one), align_deg=Unbounded(one), shape=(b,)
+            ),
             shape=(b,),
         )
         self.action_spec = Bounded(-1.0, 1.0, (b, 1))
@@ -67,14 +74,23 @@ class LengthsEnv(EnvBase):
         b = self.t.shape[0]
         even = (torch.arange(b) % 2 == 0)[:, None]
         return TensorDict(
-            contacts=self.t[:, None].clone(), belief_info={"entropy": -self.t[:, None].float()},
-            metrics={"success": even, "inserted": even | True, "dist_cm": torch.arange(b).float()[:, None],
-                     "align_deg": torch.zeros(b, 1)},
+            contacts=self.t[:, None].clone(),
+            belief_info={"entropy": -self.t[:, None].float()},
+            metrics={
+                "success": even,
+                "inserted": even | True,
+                "dist_cm": torch.arange(b).float()[:, None],
+                "align_deg": torch.zeros(b, 1),
+            },
             batch_size=[b],
         )
 
     def _reset(self, td):
-        mask = torch.ones(self.batch_size, dtype=torch.bool) if td is None or "_reset" not in td.keys() else td["_reset"].reshape(-1)
+        mask = (
+            torch.ones(self.batch_size, dtype=torch.bool)
+            if td is None or "_reset" not in td.keys()
+            else td["_reset"].reshape(-1)
+        )
         self.t = torch.where(mask, 0, self.t)
         out = self._obs()
         out.set("done", torch.zeros(*self.batch_size, 1, dtype=torch.bool))
@@ -103,8 +119,16 @@ def test_every_episode_counts_once_whatever_its_length():
     def make_policy(seed):
         return lambda td: td.set("action", torch.zeros(*td.batch_size, 1))
 
-    episodes = run_first_episodes(make_env, make_policy, 4, 4, seed=0, keys=[("belief_info", "entropy")],
-                                  next_keys=("done", "contacts", "metrics", ("belief_info", "entropy")), progress=False)
+    episodes = run_first_episodes(
+        make_env,
+        make_policy,
+        4,
+        4,
+        seed=0,
+        keys=[("belief_info", "entropy")],
+        next_keys=("done", "contacts", "metrics", ("belief_info", "entropy")),
+        progress=False,
+    )
     m = stalk_metrics(episodes)
     assert tuple(m) == STALK_METRICS
     assert m["episodes"] == 4
@@ -127,8 +151,15 @@ def test_more_episodes_than_envs_run_in_seeded_batches():
         sizes.append(size)
         return LengthsEnv([2] * size)
 
-    episodes = run_first_episodes(make_env, lambda s: (lambda td: td.set("action", torch.zeros(*td.batch_size, 1))),
-                                  5, 2, seed=0, next_keys=("done",), progress=False)
+    episodes = run_first_episodes(
+        make_env,
+        lambda s: lambda td: td.set("action", torch.zeros(*td.batch_size, 1)),
+        5,
+        2,
+        seed=0,
+        next_keys=("done",),
+        progress=False,
+    )
     assert len(episodes) == 5 and sizes == [2, 2, 1]
     with pytest.raises(ValueError, match="episodes and envs"):
         run_first_episodes(make_env, None, 0, 2, seed=0)
@@ -153,9 +184,13 @@ def test_same_seed_gives_every_row_the_same_initial_states():
 
 def test_billiard_reverses_on_contact_and_never_deploys():
     policy = BilliardSearch(deflect_deg=0.0)
-    td = TensorDict(gripper=torch.tensor([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]),
-                    contact=torch.tensor([[-1.0], [-1.0]]), prior={"estimate": torch.tensor([[10.0, 0, 1, 1, 0, 1]] * 2)},
-                    is_init=torch.tensor([[True], [True]]), batch_size=[2])
+    td = TensorDict(
+        gripper=torch.tensor([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]),
+        contact=torch.tensor([[-1.0], [-1.0]]),
+        prior={"estimate": torch.tensor([[10.0, 0, 1, 1, 0, 1]] * 2)},
+        is_init=torch.tensor([[True], [True]]),
+        batch_size=[2],
+    )
     a0 = policy(td.clone())["action"]
     # towards the estimate (+x world): env 0 faces +x (local +x), env 1 faces +y (local -y)
     assert torch.allclose(a0, torch.tensor([[1.0, 0, 0, 0], [0, -1.0, 0, 0]]), atol=1e-6)
@@ -168,9 +203,13 @@ def test_billiard_reverses_on_contact_and_never_deploys():
 def test_billiard_deflects_within_its_angle():
     policy = BilliardSearch(deflect_deg=30.0, seed=1)
     b = 64
-    td = TensorDict(gripper=torch.tensor([[0.0, 0.0, 1.0, 0.0]]).expand(b, 4).clone(), contact=torch.full((b, 1), -1.0),
-                    prior={"estimate": torch.tensor([[10.0, 0, 1, 1, 0, 1]]).expand(b, 6).clone()},
-                    is_init=torch.ones(b, 1, dtype=torch.bool), batch_size=[b])
+    td = TensorDict(
+        gripper=torch.tensor([[0.0, 0.0, 1.0, 0.0]]).expand(b, 4).clone(),
+        contact=torch.full((b, 1), -1.0),
+        prior={"estimate": torch.tensor([[10.0, 0, 1, 1, 0, 1]]).expand(b, 6).clone()},
+        is_init=torch.ones(b, 1, dtype=torch.bool),
+        batch_size=[b],
+    )
     before = policy(td.clone())["action"][:, :2]
     td["is_init"][:] = False
     td["contact"][:] = 0.0
@@ -189,11 +228,37 @@ def test_beacon_eval_writes_the_listed_metrics(tmp_path):
     demos = collect_demos("door", tmp_path, tiny, seed=0, progress=False)
     best = train_row(ROWS["PTHB"], demos["door_belief"], tmp_path / "train", tiny, 0, None, progress=False)
     out = tmp_path / "eval"
-    assert main(["eval", "--checkpoint", str(best), "--episodes", "3", "--envs", "2", "--seed", "1", "--out", str(out),
-                 "--max-steps", "12", "--videos", "1", "--logger", "none", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--checkpoint",
+                str(best),
+                "--episodes",
+                "3",
+                "--envs",
+                "2",
+                "--seed",
+                "1",
+                "--out",
+                str(out),
+                "--max-steps",
+                "12",
+                "--videos",
+                "1",
+                "--logger",
+                "none",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     metrics = json.loads((out / "metrics.json").read_text())
-    assert list(metrics) == ["episodes", "success_rate", "success_ci95", "steps_mean", "dtheta_H_mean",
-                             "dtheta_L_mean", "n_grasp_mean"] == list(DOOR_METRICS)
+    assert (
+        list(metrics)
+        == ["episodes", "success_rate", "success_ci95", "steps_mean", "dtheta_H_mean", "dtheta_L_mean", "n_grasp_mean"]
+        == list(DOOR_METRICS)
+    )
     assert metrics["episodes"] == 3 and len(metrics["success_ci95"]) == 2 and metrics["steps_mean"] <= 12
     assert (out / "videos" / "PTHB_episode0.gif").stat().st_size > 0
     with pytest.raises(ValueError, match="k .* stalk setting"):
@@ -216,13 +281,20 @@ def test_worker_processes_give_the_episodes_of_their_seeded_envs():
     def make_policy(seed):
         return BeliefDoorExpert(LatchedDoorConfig(), seed=seed)
 
-    episodes = run_first_episodes(_door_env, make_policy, 3, 4, seed=1, next_keys=("done", "metrics"),
-                                  progress=False, workers=2)
+    episodes = run_first_episodes(
+        _door_env, make_policy, 3, 4, seed=1, next_keys=("done", "metrics"), progress=False, workers=2
+    )
     assert len(episodes) == 3 and all(bool(ep["next", "done"][-1]) for ep in episodes)
     thresholds = [ep["truth", "thresholds"][0] for ep in episodes]
-    alone = [ep["truth", "thresholds"][0] for w in range(2) for ep in first_episodes(
-        _door_env(2, derive_seed(1, w, ENV_STREAM), derive_seed(1, w, FILTER_STREAM)), make_policy(0),
-        next_keys=("done",))]
+    alone = [
+        ep["truth", "thresholds"][0]
+        for w in range(2)
+        for ep in first_episodes(
+            _door_env(2, derive_seed(1, w, ENV_STREAM), derive_seed(1, w, FILTER_STREAM)),
+            make_policy(0),
+            next_keys=("done",),
+        )
+    ]
     assert all(torch.equal(a, b) for a, b in zip(thresholds, alone[:3]))
     with pytest.raises(ValueError, match="divide"):
         run_first_episodes(_door_env, make_policy, 3, 4, seed=1, workers=3)

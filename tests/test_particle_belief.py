@@ -224,7 +224,9 @@ def test_same_seed_same_particles():
 
 def test_transform_writes_declared_keys_each_step():
     env = _env(3, n=32)
-    forward = TensorDictModule(lambda g: torch.tensor([0.8, 0.0, 0.0, 0.0]).expand(g.shape[0], 4), ["gripper"], ["action"])
+    forward = TensorDictModule(
+        lambda g: torch.tensor([0.8, 0.0, 0.0, 0.0]).expand(g.shape[0], 4), ["gripper"], ["action"]
+    )
     td = env.rollout(15, forward)
     for key, shape in [
         (("next", "particles", "states"), (3, 15, 32, 6)),

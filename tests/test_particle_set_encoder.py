@@ -9,8 +9,8 @@ from beacon_rl.data.demo_store import write_dataset
 from beacon_rl.experiments.rows import get_row
 from beacon_rl.modules import ParticleSetEncoder
 from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
-from beacon_rl.transforms.resampling import systematic_draw
 from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
+from beacon_rl.transforms.resampling import systematic_draw
 
 STATES, WEIGHTS = ("particles", "states"), ("particles", "weights")
 TINY_UNET = dict(down_dims=(16, 32), kernel_size=3, n_groups=4, step_embed_dim=16)
@@ -19,9 +19,14 @@ TINY_UNET = dict(down_dims=(16, 32), kernel_size=3, n_groups=4, step_embed_dim=1
 def _sets(b=4, t=2, n=50, obs_dim=5, seed=0) -> TensorDict:
     g = torch.Generator().manual_seed(seed)
     weights = torch.rand(b, t, n, generator=g)
-    return TensorDict({"observation": torch.randn(b, t, obs_dim, generator=g),
-                       STATES: torch.randn(b, t, n, 6, generator=g), WEIGHTS: weights / weights.sum(-1, keepdim=True)},
-                      batch_size=[b])
+    return TensorDict(
+        {
+            "observation": torch.randn(b, t, obs_dim, generator=g),
+            STATES: torch.randn(b, t, n, 6, generator=g),
+            WEIGHTS: weights / weights.sum(-1, keepdim=True),
+        },
+        batch_size=[b],
+    )
 
 
 def _encoder(td, **kwargs) -> ParticleSetEncoder:
@@ -155,8 +160,10 @@ def test_latent_separates_clouds_whose_gaussian_summaries_are_equal():
     torch.testing.assert_close(cov, cov[:1].expand_as(cov), atol=1e-4, rtol=0)
 
     def window(s, w):
-        return TensorDict({"observation": torch.zeros(s.shape[0], 1, 5), STATES: s[:, None], WEIGHTS: w[:, None]},
-                          batch_size=[s.shape[0]])
+        return TensorDict(
+            {"observation": torch.zeros(s.shape[0], 1, 5), STATES: s[:, None], WEIGHTS: w[:, None]},
+            batch_size=[s.shape[0]],
+        )
 
     train = window(states, weights)
     torch.manual_seed(0)
@@ -179,22 +186,51 @@ def test_latent_separates_clouds_whose_gaussian_summaries_are_equal():
 
 def _stalk_episode(steps: int, n: int, g: torch.Generator) -> TensorDict:
     weights = torch.rand(steps, n, generator=g)
-    return TensorDict({
-        "gripper": torch.randn(steps, 4, generator=g), "contact": torch.randint(0, 4, (steps, 1), generator=g),
-        STATES: torch.randn(steps, n, 6, generator=g), WEIGHTS: weights / weights.sum(-1, keepdim=True),
-        "belief": torch.randn(steps, 27, generator=g), ("prior", "estimate"): torch.randn(steps, 6, generator=g),
-        ("truth", "state"): torch.randn(steps, 6, generator=g), "action": torch.rand(steps, 4, generator=g) * 2 - 1,
-    }, batch_size=[steps])
+    return TensorDict(
+        {
+            "gripper": torch.randn(steps, 4, generator=g),
+            "contact": torch.randint(0, 4, (steps, 1), generator=g),
+            STATES: torch.randn(steps, n, 6, generator=g),
+            WEIGHTS: weights / weights.sum(-1, keepdim=True),
+            "belief": torch.randn(steps, 27, generator=g),
+            ("prior", "estimate"): torch.randn(steps, 6, generator=g),
+            ("truth", "state"): torch.randn(steps, 6, generator=g),
+            "action": torch.rand(steps, 4, generator=g) * 2 - 1,
+        },
+        batch_size=[steps],
+    )
 
 
 def test_beacon_train_belief_transformer_end_to_end(tmp_path):
     g = torch.Generator().manual_seed(0)
     data, out = tmp_path / "demos", tmp_path / "run"
-    write_dataset(data, [_stalk_episode(12, 40, g) for _ in range(4)],
-                  {"domain": "stalk", "demonstrator": "belief", "seed": 0, "k": "0:1"})
+    write_dataset(
+        data,
+        [_stalk_episode(12, 40, g) for _ in range(4)],
+        {"domain": "stalk", "demonstrator": "belief", "seed": 0, "k": "0:1"},
+    )
     assert get_row("belief_transformer").condition == "particle_set"
-    argv = ["train", "--data", str(data), "--row", "belief_transformer", "--out", str(out), "--steps", "3",
-            "--batch-size", "8", "--val-every", "3", "--down-dims", "16", "32", "--logger", "none", "--no-progress"]
+    argv = [
+        "train",
+        "--data",
+        str(data),
+        "--row",
+        "belief_transformer",
+        "--out",
+        str(out),
+        "--steps",
+        "3",
+        "--batch-size",
+        "8",
+        "--val-every",
+        "3",
+        "--down-dims",
+        "16",
+        "32",
+        "--logger",
+        "none",
+        "--no-progress",
+    ]
     assert cli.main(argv) == 0
     state = read_checkpoint(out / "latest.pt")
     assert state["policy_config"]["condition"] == "particle_set" and state["step"] == 3
@@ -202,7 +238,13 @@ def test_beacon_train_belief_transformer_end_to_end(tmp_path):
     assert isinstance(policy.condition_encoder, ParticleSetEncoder)
     assert policy.condition_encoder.state_normalizer.fitted
     w = torch.rand(3, 2, 40, generator=g)
-    td = TensorDict({"observation": torch.randn(3, 2, 5, generator=g), STATES: torch.randn(3, 2, 40, 6, generator=g),
-                     WEIGHTS: w / w.sum(-1, keepdim=True)}, batch_size=[3])
+    td = TensorDict(
+        {
+            "observation": torch.randn(3, 2, 5, generator=g),
+            STATES: torch.randn(3, 2, 40, 6, generator=g),
+            WEIGHTS: w / w.sum(-1, keepdim=True),
+        },
+        batch_size=[3],
+    )
     action = policy.set_seed(0)(td)["action"]
     assert action.shape == (3, 4) and bool(torch.isfinite(action).all())

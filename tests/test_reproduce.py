@@ -5,8 +5,8 @@ import json
 
 import pytest
 
-from beacon_rl.experiments.evaluate import DOOR_METRICS, STALK_METRICS
 from beacon_rl.data.demo_store import read_manifest
+from beacon_rl.experiments.evaluate import DOOR_METRICS, STALK_METRICS
 from beacon_rl.experiments.reproduce import PRESETS, collect_demos, preset_from_args, reproduce
 from beacon_rl.experiments.rows import DOOR_ROWS, ROWS, STALK_ROWS
 
@@ -57,5 +57,8 @@ def test_the_stalk_demonstrator_option_records_the_belief_sets_only(tmp_path):
     preset = dataclasses.replace(PRESETS["tiny"], stalk_demonstrator="belief_markov")
     folders = collect_demos("stalk", tmp_path, preset, seed=0, progress=False)
     who = {name: read_manifest(folder)["demonstrator"] for name, folder in folders.items()}
-    assert who == {"stalk_belief_mixed": "belief_markov", "stalk_belief_k1": "belief_markov",
-                   "stalk_privileged": "privileged"}
+    assert who == {
+        "stalk_belief_mixed": "belief_markov",
+        "stalk_belief_k1": "belief_markov",
+        "stalk_privileged": "privileged",
+    }

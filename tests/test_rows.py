@@ -7,7 +7,12 @@ from beacon_rl.experiments.rows import DEMO_SETS, DOOR_ROWS, ROWS, STALK_ROWS, g
 
 def test_rows_match_the_design_names():
     assert STALK_ROWS == (
-        "init_estimate", "belief_k1", "beacon", "belief_transformer", "privileged", "privileged_on_init_estimate",
+        "init_estimate",
+        "belief_k1",
+        "beacon",
+        "belief_transformer",
+        "privileged",
+        "privileged_on_init_estimate",
     )
     assert DOOR_ROWS == ("P", "PTH", "PTHB", "PTHBO", "PTHO")
     for row in ROWS.values():

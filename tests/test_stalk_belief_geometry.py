@@ -19,10 +19,14 @@ GEO = GripperGeometry(palm_width=6.0, finger_length=5.0)
 
 def _random_scene(n=4000, seed=0):
     g = torch.Generator().manual_seed(seed)
-    params = torch.randn(n, 5, generator=g, dtype=torch.float64) * torch.tensor([4.0, 4.0, 2.0, 2.0, 0.7], dtype=torch.float64)
+    params = torch.randn(n, 5, generator=g, dtype=torch.float64) * torch.tensor(
+        [4.0, 4.0, 2.0, 2.0, 0.7], dtype=torch.float64
+    )
     states = stalk_state(params)
     theta = torch.rand(n, generator=g, dtype=torch.float64) * 2 * math.pi
-    pose = torch.stack((torch.randn(n, generator=g, dtype=torch.float64), torch.randn(n, generator=g, dtype=torch.float64), theta), -1)
+    pose = torch.stack(
+        (torch.randn(n, generator=g, dtype=torch.float64), torch.randn(n, generator=g, dtype=torch.float64), theta), -1
+    )
     return states, pose
 
 

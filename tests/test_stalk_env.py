@@ -64,7 +64,9 @@ def test_contact_labels_on_hand_built_poses(name, state, expected):
     segments = gripper_segments(pose, env.config.gripper)
     axis = torch.stack(capsule_axis(state.double())).numpy()
     assert obs["contact"].item() == expected
-    assert PymunkContact(env.config.contact_tolerance).label(axis, state[5].item(), segments.double().numpy()) == expected
+    assert (
+        PymunkContact(env.config.contact_tolerance).label(axis, state[5].item(), segments.double().numpy()) == expected
+    )
 
 
 def test_contact_matches_pymunk_and_geometry_on_random_near_poses():

@@ -67,12 +67,16 @@ def test_insertion_action_deploys_on_the_line_and_goes_to_the_pre_approach_pose_
     torch.testing.assert_close(action[0], torch.tensor([0.0, 0.0, 0.0, 1.0]))
     # row 1: 2 cm off the line, so it heads for the pre-approach pose (0, -(1 + 5 + 1.5)) = world (-2, 4.5):
     # in the gripper frame (theta = pi/2) that is local (4.5, 2), scaled to length 1
-    torch.testing.assert_close(action[1], torch.tensor([4.5, 2.0, 0.0, 0.0]) / torch.tensor([math.hypot(4.5, 2.0)] * 3 + [1.0]))
+    torch.testing.assert_close(
+        action[1], torch.tensor([4.5, 2.0, 0.0, 0.0]) / torch.tensor([math.hypot(4.5, 2.0)] * 3 + [1.0])
+    )
 
 
 def test_belief_moments_hand_computed():
     def state(x, y, phi_deg):
-        return encode_stalk(torch.tensor([x, y]), torch.tensor(2.0), torch.tensor(math.radians(phi_deg)), torch.tensor(1.0))
+        return encode_stalk(
+            torch.tensor([x, y]), torch.tensor(2.0), torch.tensor(math.radians(phi_deg)), torch.tensor(1.0)
+        )
 
     # axis near x (phi = +-10 deg): midpoints 1 cm either side along it, none across; phi spread 10 deg
     states = torch.stack((state(1.0, 0.0, 10.0), state(-1.0, 0.0, -10.0)))[None]
@@ -93,8 +97,12 @@ def test_privileged_expert_succeeds_on_hand_placed_scenes():
     env = StalkAlignEnv(config, num_envs=4, seed=0)
     env.reset()
     phis = torch.tensor([0.0, 30.0, -60.0, 89.0]).deg2rad()
-    truth = encode_stalk(torch.tensor([[0.0, 0.0], [2.0, -1.0], [-3.0, 2.0], [0.0, 3.0]]),
-                         torch.tensor([3.0, 1.0, 2.0, 3.0]), phis, torch.tensor([2.0, 1.0, 1.5, 2.0]))
+    truth = encode_stalk(
+        torch.tensor([[0.0, 0.0], [2.0, -1.0], [-3.0, 2.0], [0.0, 3.0]]),
+        torch.tensor([3.0, 1.0, 2.0, 3.0]),
+        phis,
+        torch.tensor([2.0, 1.0, 1.5, 2.0]),
+    )
     # start poses 11-14 cm away, off the normal and turned away from it
     pose = torch.tensor([[4.0, -12.0, 1.2], [6.0, -10.0, 2.0], [3.0, -8.0, 1.8], [-13.0, 5.0, 0.4]])
     td = env.place(truth, pose)
@@ -199,15 +207,18 @@ def test_belief_expert_errors():
 # ---------------------------------------------------------- markovian belief
 def test_end_extents_and_first_touch_hand_computed():
     # one capsule along the frame axis (dev = 0): midpoint 0.5 along, 2 cm deep, d = 2, r = 1
-    states = encode_stalk(torch.tensor([[0.5, 2.0]]), torch.tensor([2.0]), torch.tensor([0.0]), torch.tensor([1.0]))[None]
+    states = encode_stalk(torch.tensor([[0.5, 2.0]]), torch.tensor([2.0]), torch.tensor([0.0]), torch.tensor([1.0]))[
+        None
+    ]
     m = {"w": torch.ones(1, 1), "dev": torch.zeros(1, 1)}
     along, across = torch.tensor([[0.5]]), torch.tensor([[2.0]])
     # +axis end: 0.5 + d/2 + r = 2.5; -axis end: d/2 + r - 0.5 = 1.5
     torch.testing.assert_close(end_extents(along, states, m), torch.tensor([[2.5], [1.5]]))
     # a tip at lateral 0.5 meets the side (2 - r = 1), at 2.0 the end cap 0.5 past the axis end
     # (2 - sqrt(1 - 0.25)), at 3.0 nothing (MISS_DEPTH)
-    hits = torch.stack([first_touch(along, across, states, m["dev"], torch.full((2, 1), tip))[0, 0, 0]
-                        for tip in (0.5, 2.0, 3.0)])
+    hits = torch.stack(
+        [first_touch(along, across, states, m["dev"], torch.full((2, 1), tip))[0, 0, 0] for tip in (0.5, 2.0, 3.0)]
+    )
     torch.testing.assert_close(hits, torch.tensor([1.0, 2.0 - math.sqrt(0.75), MISS_DEPTH]))
     # tilted by dev = 0.1 rad: the side at lateral l is at across - (l - along) * sin(dev) / cos(dev) - r / cos(dev)
     tilted = first_touch(along, across, states, torch.tensor([[0.1]]), torch.tensor([[1.0], [1.0]]))[0, 0, 0]

@@ -56,14 +56,28 @@ def test_stalk_episode_records_the_keys_pressed(tmp_path):
     assert saved == 1 and session.steps == []
     steps, manifest = load_dataset(tmp_path / "demos")
     expected = torch.tensor(
-        [[1, 0, 0, 0], [1, 0, 0, 0], [0, 0, 0.1, 0], [0, 1, 0, 0], [0, 0, -0.1, 0], [-0.25, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]]
+        [
+            [1, 0, 0, 0],
+            [1, 0, 0, 0],
+            [0, 0, 0.1, 0],
+            [0, 1, 0, 0],
+            [0, 0, -0.1, 0],
+            [-0.25, 0, 0, 0],
+            [0, -1, 0, 0],
+            [0, 0, 0, 1],
+        ]
     )
     assert manifest["steps"] == len(keys) and manifest["episodes"] == 1
     assert torch.allclose(steps["action"], expected)
     assert steps["step"].tolist() == list(range(len(keys)))
     assert steps["next", "terminated"][:, 0].tolist() == [False] * (len(keys) - 1) + [True]
     assert manifest["source"] == "human" and manifest["demonstrator"] == "teleop"
-    assert (manifest["domain"], manifest["seed"], manifest["k"], manifest["particles"]) == ("stalk", 0, "1.0", PARTICLES)
+    assert (manifest["domain"], manifest["seed"], manifest["k"], manifest["particles"]) == (
+        "stalk",
+        0,
+        "1.0",
+        PARTICLES,
+    )
     assert manifest["keys"]["particles/states"]["shape"] == [PARTICLES, 6]
     recorded = {k if isinstance(k, str) else tuple(k) for k in steps.keys(True, True)}
     assert set(record_keys("stalk")) <= recorded
@@ -96,7 +110,9 @@ def test_discarded_episode_is_not_written_and_a_crash_keeps_finished_ones(tmp_pa
 
 def test_refuses_to_append_to_another_kind_of_dataset(tmp_path):
     scripted = TensorDict({"action": torch.zeros(2, 4)}, [2])
-    write_dataset(tmp_path / "scripted", [scripted], {"domain": "stalk", "source": "scripted", "k": "1.0", "particles": 32})
+    write_dataset(
+        tmp_path / "scripted", [scripted], {"domain": "stalk", "source": "scripted", "k": "1.0", "particles": 32}
+    )
     with pytest.raises(ValueError, match="source='scripted'"):
         _stalk(tmp_path / "scripted")
     _stalk(tmp_path / "human").run([key_event("space")])

@@ -11,7 +11,11 @@ from beacon_rl.data.synthetic import synthetic_row_dataset
 from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
 from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 from beacon_rl.trainers.diffusion_trainer import (
-    DiffusionTrainer, TrainerConfig, split_by_episode, wandb_offline, warmup_cosine,
+    DiffusionTrainer,
+    TrainerConfig,
+    split_by_episode,
+    wandb_offline,
+    warmup_cosine,
 )
 from beacon_rl.trainers.ema import EMA
 
@@ -21,8 +25,9 @@ TINY = dict(down_dims=(16, 32), kernel_size=3, n_groups=4, step_embed_dim=16)
 def _setup(tmp_path, name="run", steps=8, row="synthetic", **policy):
     ds = synthetic_row_dataset(episodes=6, steps_per_episode=10, row=row)
     pcfg = DiffusionPolicyConfig(obs_dim=6, action_dim=3, sampler="ddim", num_inference_steps=4, **{**TINY, **policy})
-    tcfg = TrainerConfig(steps=steps, batch_size=16, warmup_steps=2, val_every=3, checkpoint_every=100, log_every=2,
-                         val_fraction=0.34)
+    tcfg = TrainerConfig(
+        steps=steps, batch_size=16, warmup_steps=2, val_every=3, checkpoint_every=100, log_every=2, val_fraction=0.34
+    )
     return ds, pcfg, tcfg, tmp_path / name
 
 
@@ -71,8 +76,19 @@ def test_checkpoint_holds_everything_and_load_policy_reproduces_actions(tmp_path
     summary = trainer.fit(progress=False)
     assert summary["step"] == 8 and (out / "best.pt").exists()
     state = read_checkpoint(out / "latest.pt")
-    for key in ("model", "ema", "optimizer", "lr_scheduler", "rng", "step", "normalizer", "policy_config",
-                "trainer_config", "manifest", "row"):
+    for key in (
+        "model",
+        "ema",
+        "optimizer",
+        "lr_scheduler",
+        "rng",
+        "step",
+        "normalizer",
+        "policy_config",
+        "trainer_config",
+        "manifest",
+        "row",
+    ):
         assert key in state, key
     assert state["step"] == 8 and state["row"] == "synthetic" and state["manifest"] == ds.manifest
     policy = load_policy(out / "latest.pt", row="synthetic")
@@ -123,8 +139,25 @@ def test_beacon_train_cli_writes_checkpoints_logs_and_resumes(tmp_path, monkeypa
     ds = synthetic_row_dataset(episodes=4, steps_per_episode=8)
     monkeypatch.setattr(row_dataset, "load_row_dataset", lambda data_dir, row, obs_horizon, pred_horizon: ds)
     out = tmp_path / "run"
-    argv = ["train", "--data", str(tmp_path), "--row", "synthetic", "--out", str(out), "--steps", "4",
-            "--batch-size", "8", "--val-every", "2", "--down-dims", "16", "32", "--no-progress"]
+    argv = [
+        "train",
+        "--data",
+        str(tmp_path),
+        "--row",
+        "synthetic",
+        "--out",
+        str(out),
+        "--steps",
+        "4",
+        "--batch-size",
+        "8",
+        "--val-every",
+        "2",
+        "--down-dims",
+        "16",
+        "32",
+        "--no-progress",
+    ]
     assert cli.main(argv + ["--stop-at", "2"]) == 0
     assert (out / "latest.pt").exists() and (out / "best.pt").exists() and (out / "config.json").exists()
     with pytest.raises(ValueError, match="--resume"):

@@ -81,9 +81,7 @@ def concat_episodes(episodes: list[TensorDictBase], first_episode: int = 0) -> T
     return torch.cat(parts, 0)
 
 
-def write_dataset(
-    folder: str | os.PathLike, episodes: list[TensorDictBase], info: dict, append: bool = False
-) -> dict:
+def write_dataset(folder: str | os.PathLike, episodes: list[TensorDictBase], info: dict, append: bool = False) -> dict:
     """Write (or append) episodes to a dataset folder and return its manifest.
 
     `info` holds the descriptive fields (domain, demonstrator, seed, k, source, ...). With

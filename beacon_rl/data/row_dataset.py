@@ -82,5 +82,7 @@ def load_row_dataset(data_dir, row: str, obs_horizon: int = 2, pred_horizon: int
     spec = get_row(row)
     steps, manifest = load_dataset(data_dir)
     if manifest.get("domain") != spec.domain:
-        raise DatasetError(f"row {row!r} belongs to the {spec.domain} domain, {data_dir} holds {manifest.get('domain')}")
+        raise DatasetError(
+            f"row {row!r} belongs to the {spec.domain} domain, {data_dir} holds {manifest.get('domain')}"
+        )
     return RowDataset(steps, manifest, row, spec.train_keys, spec.window_keys, obs_horizon, pred_horizon)

@@ -14,8 +14,9 @@ from tensordict import TensorDict
 class TensorRowDataset:
     """Samples held as tensors: observation [M, T_o, D], action [M, T_p, A], episode_index [M]."""
 
-    def __init__(self, observation: torch.Tensor, action: torch.Tensor, episode_index: torch.Tensor,
-                 manifest: dict, row: str):
+    def __init__(
+        self, observation: torch.Tensor, action: torch.Tensor, episode_index: torch.Tensor, manifest: dict, row: str
+    ):
         if not observation.shape[0] == action.shape[0] == episode_index.shape[0]:
             raise ValueError("observation, action and episode_index must have the same number of samples")
         self.observation, self.action = observation, action

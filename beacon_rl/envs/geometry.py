@@ -105,9 +105,7 @@ def capsule_gripper_distance(state: torch.Tensor, segments: torch.Tensor) -> tor
     Subtract r for the surface clearance.
     """
     a0, a1 = capsule_axis(state)
-    dist, _, _ = closest_points_segments(
-        a0[..., None, :], a1[..., None, :], segments[..., 0, :], segments[..., 1, :]
-    )
+    dist, _, _ = closest_points_segments(a0[..., None, :], a1[..., None, :], segments[..., 0, :], segments[..., 1, :])
     return dist
 
 
@@ -203,7 +201,11 @@ def capsule_gripper_sq_distance_local(
 
     def ends_sq(px, py):  # squared distances of an axis end to (left, palm, right)
         along = (px - px.clamp(0.0, length)).square()
-        return along + (py - w).square(), px.square() + (py.abs() - w).clamp_min(0.0).square(), along + (py + w).square()
+        return (
+            along + (py - w).square(),
+            px.square() + (py.abs() - w).clamp_min(0.0).square(),
+            along + (py + w).square(),
+        )
 
     # corner q: coordinate along the axis from a0, t = q.u - a0.u, and across it, e = q.n - c.n
     a0u = cx * ux + cy * uy - half

@@ -86,9 +86,7 @@ class LatchedDoorConfig:
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.door_pull_step <= 0 or self.door_open <= 0:
-            raise ValueError(
-                f"door_open and door_pull_step must be > 0, got {self.door_open}, {self.door_pull_step}"
-            )
+            raise ValueError(f"door_open and door_pull_step must be > 0, got {self.door_open}, {self.door_pull_step}")
 
 
 def past_threshold(angle: torch.Tensor, threshold: torch.Tensor) -> torch.Tensor:
@@ -107,7 +105,9 @@ class LatchedDoorEnv(EnvBase):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
     batch_locked = True
 
-    def __init__(self, num_envs: int = 1, config: LatchedDoorConfig | None = None, device=None, seed: int | None = None):
+    def __init__(
+        self, num_envs: int = 1, config: LatchedDoorConfig | None = None, device=None, seed: int | None = None
+    ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
@@ -146,9 +146,7 @@ class LatchedDoorEnv(EnvBase):
             o_D=flag(),
             latch_angle=Bounded(-limit, limit, shape=one, device=dev),
             handle_angle=Bounded(-limit, limit, shape=one, device=dev),
-            truth=Composite(
-                thresholds=Bounded(-c.threshold_max, c.threshold_max, shape=(*B, 2), device=dev), shape=B
-            ),
+            truth=Composite(thresholds=Bounded(-c.threshold_max, c.threshold_max, shape=(*B, 2), device=dev), shape=B),
             metrics=Composite(
                 success=flag(),
                 steps=Bounded(0, c.max_steps, shape=one, dtype=torch.int64, device=dev),

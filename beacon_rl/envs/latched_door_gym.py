@@ -49,7 +49,10 @@ class LatchedDoorGymEnv(TorchRLGymAdapter):
             "latch_angle": td["latch_angle"].numpy().astype(np.float32),
             "handle_angle": td["handle_angle"].numpy().astype(np.float32),
         }
-        info = {"thresholds": td["truth", "thresholds"].numpy(), "metrics": {k: v.item() for k, v in td["metrics"].items()}}
+        info = {
+            "thresholds": td["truth", "thresholds"].numpy(),
+            "metrics": {k: v.item() for k, v in td["metrics"].items()},
+        }
         return obs, info
 
 

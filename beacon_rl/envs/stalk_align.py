@@ -87,7 +87,7 @@ class StalkAlignConfig:
         _check_range("angle_range_deg", self.angle_range_deg)
         if len(self.prior_std) != 5 or min(self.prior_std) < 0:
             raise ValueError(f"StalkAlignConfig.prior_std must be 5 non-negative stds, got {self.prior_std}")
-        self.k_range  # validates k
+        _ = self.k_range  # validates k
         if self.max_steps < 1:
             raise ValueError(f"StalkAlignConfig.max_steps must be >= 1, got {self.max_steps}")
         if not 0 < self.contact_tolerance < self.broadphase_margin:
@@ -245,9 +245,7 @@ class StalkAlignEnv(EnvBase):
             device=dev,
         )
         self.reward_spec = Unbounded(shape=(*B, 1), device=dev)
-        self.done_spec = Composite(
-            done=flag(), terminated=flag(), truncated=flag(), shape=B, device=dev
-        )
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=B, device=dev)
 
     def _set_seed(self, seed: int | None) -> None:
         """Seed the env's own generator; None draws a seed from torch's global RNG (so torch.manual_seed reproduces)."""
@@ -408,7 +406,9 @@ class StalkAlignEnv(EnvBase):
         recomputed; the contact count and step counter are kept. Returns the observation.
         """
         if truth_state is not None:
-            self._truth = torch.as_tensor(truth_state, dtype=torch.float32, device=self.device).expand_as(self._truth).clone()
+            self._truth = (
+                torch.as_tensor(truth_state, dtype=torch.float32, device=self.device).expand_as(self._truth).clone()
+            )
         if pose is not None:
             self._pose = torch.as_tensor(pose, dtype=torch.float32, device=self.device).expand_as(self._pose).clone()
         self._contact = self._contact_label(self._truth, self._pose)

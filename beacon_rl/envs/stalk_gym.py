@@ -30,9 +30,7 @@ class StalkAlignGymEnv(TorchRLGymAdapter):
                 "gripper": f32(4),
                 "contact": spaces.Box(-1, 2, (1,), np.int64),
                 "contacts": spaces.Box(0, c.max_steps, (1,), np.int64),
-                "prior": spaces.Dict(
-                    {"estimate": f32(6), "std": f32(5), "k": spaces.Box(0.0, 1.0, (1,), np.float32)}
-                ),
+                "prior": spaces.Dict({"estimate": f32(6), "std": f32(5), "k": spaces.Box(0.0, 1.0, (1,), np.float32)}),
             }
         )
 

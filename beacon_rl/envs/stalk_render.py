@@ -38,7 +38,7 @@ def render_stalk(
     pose: torch.Tensor,
     truth_state: torch.Tensor,
     contact: int = -1,
-    geometry: GripperGeometry = GripperGeometry(),
+    geometry: GripperGeometry | None = None,
     estimate: torch.Tensor | None = None,
     particles: torch.Tensor | None = None,
     weights: torch.Tensor | None = None,
@@ -52,6 +52,7 @@ def render_stalk(
     (alpha proportional to weight / max weight). The view is a square of half-width
     `view_half_size` cm around `view_centre` (default: midway between gripper and stalk).
     """
+    geometry = geometry or GripperGeometry()
     pose = torch.as_tensor(pose, dtype=torch.float64).cpu()
     truth_state = torch.as_tensor(truth_state, dtype=torch.float64).cpu()
     if view_centre is None:
@@ -69,7 +70,11 @@ def render_stalk(
     draw = ImageDraw.Draw(image, "RGBA")  # RGBA drawing mode blends translucent colours
     if particles is not None:
         states = torch.as_tensor(particles, dtype=torch.float64).cpu()
-        w = torch.ones(states.shape[0], dtype=torch.float64) if weights is None else torch.as_tensor(weights).double().cpu()
+        w = (
+            torch.ones(states.shape[0], dtype=torch.float64)
+            if weights is None
+            else torch.as_tensor(weights).double().cpu()
+        )
         alpha = (255 * w / w.max().clamp_min(1e-300)).clamp(0, 255).round().long()
         keep = alpha >= 4  # invisible particles are skipped
         outlines = capsule_outlines(states[keep], 8)

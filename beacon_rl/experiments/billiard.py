@@ -40,7 +40,9 @@ class BilliardSearch(TensorDictModuleBase):
         if not speed > 0:
             raise ValueError(f"billiard speed must be > 0 cm per step, got {speed}")
         if not 0 <= deflect_deg < 90:
-            raise ValueError(f"billiard deflect_deg must lie in [0, 90) so a reversed heading leaves the contact, got {deflect_deg}")
+            raise ValueError(
+                f"billiard deflect_deg must lie in [0, 90) so a reversed heading leaves the contact, got {deflect_deg}"
+            )
         if not search_radius > 0:
             raise ValueError(f"billiard search_radius must be > 0 cm, got {search_radius}")
         self.speed, self.deflect, self.search_radius = speed, math.radians(deflect_deg), search_radius

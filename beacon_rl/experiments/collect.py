@@ -74,10 +74,14 @@ def collect(
                 f"stopped before reaching {episodes} successful ones (try --keep-failed)"
             )
         size = min(envs, episodes - len(kept))
-        env = make_recording_env(domain, size, config, derive_seed(seed, batch, 0), derive_seed(seed, batch, 1), particles)
+        env = make_recording_env(
+            domain, size, config, derive_seed(seed, batch, 0), derive_seed(seed, batch, 1), particles
+        )
         policy = make_demonstrator(domain, demonstrator, config, derive_seed(seed, batch, 2))
         with torch.no_grad():
-            run = first_episodes(env, policy, keys=record_keys(domain), next_keys=record_next_keys(domain), progress=bar)
+            run = first_episodes(
+                env, policy, keys=record_keys(domain), next_keys=record_next_keys(domain), progress=bar
+            )
         env.close()
         for episode in run:
             success = bool(episode.get(("next", "metrics", "success"))[-1])
@@ -127,7 +131,9 @@ def run_statistics(outcomes, lengths: torch.Tensor) -> dict:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--domain", choices=DOMAINS, required=True)
-    parser.add_argument("--demonstrator", required=True, help="belief | belief_markov | privileged (stalk), belief (door)")
+    parser.add_argument(
+        "--demonstrator", required=True, help="belief | belief_markov | privileged (stalk), belief (door)"
+    )
     parser.add_argument("--episodes", type=int, required=True, help="N episodes to store")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--k", default=None, help='stalk estimate noise scale: "1.0" or a range "0:1" (default 1.0)')
@@ -140,12 +146,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     manifest = collect(
-        args.domain, args.demonstrator, args.episodes, args.seed, args.out, k=args.k, envs=args.envs,
-        keep_failed=args.keep_failed, particles=args.particles, overwrite=args.overwrite,
+        args.domain,
+        args.demonstrator,
+        args.episodes,
+        args.seed,
+        args.out,
+        k=args.k,
+        envs=args.envs,
+        keep_failed=args.keep_failed,
+        particles=args.particles,
+        overwrite=args.overwrite,
     )
     s = manifest["expert"]
     extra = "".join(
-        f", {label} {s[key]:.2f}" for key, label in (("mean_n_grasp", "mean n_grasp"), ("mean_contacts", "mean contacts"))
+        f", {label} {s[key]:.2f}"
+        for key, label in (("mean_n_grasp", "mean n_grasp"), ("mean_contacts", "mean contacts"))
         if key in s
     )
     print(

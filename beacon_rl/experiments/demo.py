@@ -20,10 +20,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/demo", help="folder for metrics, GIFs and PNGs")
     parser.add_argument("--videos", type=int, default=2, help="episodes saved as GIFs with the belief drawn")
     mode = parser.add_mutually_exclusive_group()
-    mode.add_argument("--probe", action="store_true",
-                      help="instead: a scripted probe with the belief filter, printing the belief sharpening")
-    mode.add_argument("--train", action="store_true",
-                      help="instead: the quick reproduction from scratch (collect, train, evaluate) into --out")
+    mode.add_argument(
+        "--probe",
+        action="store_true",
+        help="instead: a scripted probe with the belief filter, printing the belief sharpening",
+    )
+    mode.add_argument(
+        "--train",
+        action="store_true",
+        help="instead: the quick reproduction from scratch (collect, train, evaluate) into --out",
+    )
 
 
 def run(args: argparse.Namespace) -> int:

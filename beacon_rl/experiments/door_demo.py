@@ -73,7 +73,9 @@ class DoorProbe:
         return td
 
 
-def _plot(path: str, belief: np.ndarray, entropy: list[np.ndarray], centres: np.ndarray, thresholds: np.ndarray) -> None:
+def _plot(
+    path: str, belief: np.ndarray, entropy: list[np.ndarray], centres: np.ndarray, thresholds: np.ndarray
+) -> None:
     """Env 0's latch and handle histograms over time (bins as rows) and every env's entropy trace."""
     import matplotlib
 
@@ -83,8 +85,9 @@ def _plot(path: str, belief: np.ndarray, entropy: list[np.ndarray], centres: np.
     n = centres.size
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     for ax, part, block, truth in zip(axes[:2], ("latch", "handle"), (belief[:, :n], belief[:, n:]), thresholds):
-        image = ax.imshow(block.T, aspect="auto", origin="lower", cmap="viridis", vmin=0, vmax=1,
-                          interpolation="nearest")
+        image = ax.imshow(
+            block.T, aspect="auto", origin="lower", cmap="viridis", vmin=0, vmax=1, interpolation="nearest"
+        )
         ax.set_yticks(range(n), [f"{c:+.1f}" for c in centres], fontsize=7)
         true_bin = int(np.abs(centres - truth).argmin())
         ax.axhline(true_bin, color="red", lw=1, ls="--", label=f"true {truth:+.1f} deg")
@@ -131,7 +134,11 @@ def run(args: argparse.Namespace) -> int:
         if t % 5 == 0 or bool((first_done > 0).all()):
             b, e = nxt["belief"][0], nxt["belief_info", "entropy"][:, 0]
             running = (first_done < 0) | newly
-            env0 = f"{b[:h].sum():13.3f} {b[n:n + h].sum():8.3f} {e[0]:9.3f}" if first_done[0] in (-1, t + 1) else " " * 32
+            env0 = (
+                f"{b[:h].sum():13.3f} {b[n : n + h].sum():8.3f} {e[0]:9.3f}"
+                if first_done[0] in (-1, t + 1)
+                else " " * 32
+            )
             print(f"{t + 1:>5} {env0} | {int(running.sum()):>7} {e[running].mean():7.3f}")
         if bool((first_done > 0).all()):
             break

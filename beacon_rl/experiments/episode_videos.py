@@ -26,12 +26,18 @@ def stalk_frames(episode: TensorDictBase, config, size: int = 256) -> list[np.nd
     has_particles = ("particles", "states") in keys
     frames = []
     for t in range(episode.shape[0]):
-        frames.append(render_stalk(
-            pose=pose[t], truth_state=episode.get(("truth", "state"))[t], contact=int(episode.get("contact")[t, 0]),
-            geometry=config.gripper, estimate=episode.get(("prior", "estimate"))[t],
-            particles=episode.get(("particles", "states"))[t] if has_particles else None,
-            weights=episode.get(("particles", "weights"))[t] if has_particles else None, size=size,
-        ))
+        frames.append(
+            render_stalk(
+                pose=pose[t],
+                truth_state=episode.get(("truth", "state"))[t],
+                contact=int(episode.get("contact")[t, 0]),
+                geometry=config.gripper,
+                estimate=episode.get(("prior", "estimate"))[t],
+                particles=episode.get(("particles", "states"))[t] if has_particles else None,
+                weights=episode.get(("particles", "weights"))[t] if has_particles else None,
+                size=size,
+            )
+        )
     return frames
 
 
@@ -64,9 +70,15 @@ def door_frames(episode: TensorDictBase, config, n_bins: int = 12, size: int = 2
     frames = []
     for t in range(episode.shape[0]):
         scene = render_door(
-            config=config, ee=proprio[t, :2].tolist(), gripper_closed=bool(proprio[t, 3] > 0.5),
-            held=int(episode.get("grasp")[t, 0]), latch_angle=float(latch[t]), handle_angle=float(handle[t]),
-            door_angle=float(door_angle[t]), latch_unlocked=bool(unlocked[t]), size=size,
+            config=config,
+            ee=proprio[t, :2].tolist(),
+            gripper_closed=bool(proprio[t, 3] > 0.5),
+            held=int(episode.get("grasp")[t, 0]),
+            latch_angle=float(latch[t]),
+            handle_angle=float(handle[t]),
+            door_angle=float(door_angle[t]),
+            latch_unlocked=bool(unlocked[t]),
+            size=size,
         )
         frames.append(np.concatenate((scene, belief_panel(episode.get("belief")[t], n_bins, size, size)), 1))
     return frames

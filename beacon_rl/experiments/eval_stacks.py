@@ -52,7 +52,9 @@ def make_eval_env(
     for key in row.window_keys:
         dims = env.observation_spec[key].ndim - 1  # per-env dims of the key
         env.append_transform(UnsqueezeTransform(-dims - 1, in_keys=[key], out_keys=[window_key(key)]))
-        env.append_transform(CatFrames(N=obs_horizon, dim=-dims - 1, in_keys=[window_key(key)], out_keys=[window_key(key)]))
+        env.append_transform(
+            CatFrames(N=obs_horizon, dim=-dims - 1, in_keys=[window_key(key)], out_keys=[window_key(key)])
+        )
     for transform in chunk_executor_transforms(pred_horizon, action_dim):
         env.append_transform(transform)
     return env

@@ -39,17 +39,43 @@ from beacon_rl.experiments.stats import rate_with_interval, running_mean_std
 HELP = "evaluate a trained row's checkpoint on N seeded episodes (each counted once): metrics.json, videos"
 
 ENTROPY = ("belief_info", "entropy")
-STALK_METRICS = ("episodes", "success_rate", "success_ci95", "insertion_rate", "insertion_ci95", "steps_mean",
-                 "dist_cm_mean", "align_deg_mean", "contacts_mean", "entropy_per_step", "entropy_final_mean")
-DOOR_METRICS = ("episodes", "success_rate", "success_ci95", "steps_mean", "dtheta_H_mean", "dtheta_L_mean",
-                "n_grasp_mean")
+STALK_METRICS = (
+    "episodes",
+    "success_rate",
+    "success_ci95",
+    "insertion_rate",
+    "insertion_ci95",
+    "steps_mean",
+    "dist_cm_mean",
+    "align_deg_mean",
+    "contacts_mean",
+    "entropy_per_step",
+    "entropy_final_mean",
+)
+DOOR_METRICS = (
+    "episodes",
+    "success_rate",
+    "success_ci95",
+    "steps_mean",
+    "dtheta_H_mean",
+    "dtheta_L_mean",
+    "n_grasp_mean",
+)
 # seed streams of an evaluation batch (collect.derive_seed uses 0-2 for the demonstrations)
 ENV_STREAM, FILTER_STREAM, POLICY_STREAM, SHOWCASE_STREAM = 3, 4, 5, 6
 
 
 def run_first_episodes(
-    make_env: Callable, make_policy: Callable, episodes: int, num_envs: int, seed: int,
-    keys=None, next_keys=(), desc: str = "eval", progress: bool = True, workers: int = 1,
+    make_env: Callable,
+    make_policy: Callable,
+    episodes: int,
+    num_envs: int,
+    seed: int,
+    keys=None,
+    next_keys=(),
+    desc: str = "eval",
+    progress: bool = True,
+    workers: int = 1,
 ) -> list:
     """N first episodes over ceil(N / B) seeded batches: make_env(size, env_seed, filter_seed), make_policy(seed).
 
@@ -74,10 +100,15 @@ def run_first_episodes(
                 env.close()
             else:
                 per, ids = num_envs // workers, range(batch * workers, (batch + 1) * workers)
-                factories = [functools.partial(make_env, per, derive_seed(seed, i, ENV_STREAM),
-                                               derive_seed(seed, i, FILTER_STREAM)) for i in ids]
-                out += first_episodes(factories, policy, keys=keys, next_keys=next_keys, progress=bar,
-                                      envs_per_worker=per)[:size]
+                factories = [
+                    functools.partial(
+                        make_env, per, derive_seed(seed, i, ENV_STREAM), derive_seed(seed, i, FILTER_STREAM)
+                    )
+                    for i in ids
+                ]
+                out += first_episodes(
+                    factories, policy, keys=keys, next_keys=next_keys, progress=bar, envs_per_worker=per
+                )[:size]
     bar.close()
     return out
 
@@ -99,11 +130,16 @@ def stalk_metrics(episodes: list) -> dict:
     inserted, inserted_ci = rate_with_interval(metrics.get("inserted"))
     entropy_mean, _, _ = running_mean_std([entropy_trace(ep) for ep in episodes])
     return {
-        "episodes": len(episodes), "success_rate": success, "success_ci95": success_ci,
-        "insertion_rate": inserted, "insertion_ci95": inserted_ci,
+        "episodes": len(episodes),
+        "success_rate": success,
+        "success_ci95": success_ci,
+        "insertion_rate": inserted,
+        "insertion_ci95": inserted_ci,
         "steps_mean": _mean(torch.tensor([ep.shape[0] for ep in episodes])),
-        "dist_cm_mean": _mean(metrics.get("dist_cm")), "align_deg_mean": _mean(metrics.get("align_deg")),
-        "contacts_mean": _mean(final.get("contacts")), "entropy_per_step": entropy_mean.tolist(),
+        "dist_cm_mean": _mean(metrics.get("dist_cm")),
+        "align_deg_mean": _mean(metrics.get("align_deg")),
+        "contacts_mean": _mean(final.get("contacts")),
+        "entropy_per_step": entropy_mean.tolist(),
         "entropy_final_mean": _mean(final.get(ENTROPY)),
     }
 
@@ -113,9 +149,12 @@ def door_metrics(episodes: list) -> dict:
     final = episode_outcomes(episodes).get("metrics")
     success, success_ci = rate_with_interval(final.get("success"))
     return {
-        "episodes": len(episodes), "success_rate": success, "success_ci95": success_ci,
+        "episodes": len(episodes),
+        "success_rate": success,
+        "success_ci95": success_ci,
         "steps_mean": _mean(torch.tensor([ep.shape[0] for ep in episodes])),
-        "dtheta_H_mean": _mean(final.get("dtheta_H")), "dtheta_L_mean": _mean(final.get("dtheta_L")),
+        "dtheta_H_mean": _mean(final.get("dtheta_H")),
+        "dtheta_L_mean": _mean(final.get("dtheta_L")),
         "n_grasp_mean": _mean(final.get("n_grasp")),
     }
 
@@ -125,8 +164,17 @@ METRICS = {"stalk": stalk_metrics, "door": door_metrics}
 
 def _make_row_env(row: RowSpec, config, particles: int, policy_config, size: int, env_seed: int, filter_seed: int):
     c = policy_config
-    return make_eval_env(row, size, config, env_seed, c.obs_horizon, c.pred_horizon, c.action_dim,
-                         particles=particles, filter_seed=filter_seed)
+    return make_eval_env(
+        row,
+        size,
+        config,
+        env_seed,
+        c.obs_horizon,
+        c.pred_horizon,
+        c.action_dim,
+        particles=particles,
+        filter_seed=filter_seed,
+    )
 
 
 def eval_env_factory(row: RowSpec, policy, config, particles: int = 1000) -> Callable:
@@ -146,8 +194,16 @@ class Evaluation:
 
 
 def evaluate_policy(
-    row: RowSpec, policy, episodes: int, seed: int, config=None, num_envs: int = 50, particles: int = 1000,
-    showcase: int = 0, progress: bool = True, workers: int = 1,
+    row: RowSpec,
+    policy,
+    episodes: int,
+    seed: int,
+    config=None,
+    num_envs: int = 50,
+    particles: int = 1000,
+    showcase: int = 0,
+    progress: bool = True,
+    workers: int = 1,
 ) -> Evaluation:
     """Evaluate a trained diffusion policy of `row` on N seeded episodes of the base env `config`
     (default: the domain's, k = 1.0), plus `showcase` episodes of a batch of their own."""
@@ -160,12 +216,30 @@ def evaluate_policy(
         return step_policy
 
     next_keys = (*record_next_keys(row.domain), ENTROPY)
-    run = run_first_episodes(make_env, make_policy, episodes, num_envs, seed, keys=[ENTROPY], next_keys=next_keys,
-                             desc=f"eval {row.name}", progress=progress, workers=workers)
+    run = run_first_episodes(
+        make_env,
+        make_policy,
+        episodes,
+        num_envs,
+        seed,
+        keys=[ENTROPY],
+        next_keys=next_keys,
+        desc=f"eval {row.name}",
+        progress=progress,
+        workers=workers,
+    )
     shown = []
     if showcase > 0:
-        shown = run_first_episodes(make_env, make_policy, showcase, showcase, derive_seed(seed, 0, SHOWCASE_STREAM),
-                                   keys=None, next_keys=next_keys, progress=False)
+        shown = run_first_episodes(
+            make_env,
+            make_policy,
+            showcase,
+            showcase,
+            derive_seed(seed, 0, SHOWCASE_STREAM),
+            keys=None,
+            next_keys=next_keys,
+            progress=False,
+        )
     return Evaluation(METRICS[row.domain](run), run, shown)
 
 
@@ -174,8 +248,10 @@ def save_videos(row: RowSpec, episodes: list, out, config, size: int = 256, fps:
     from beacon_rl.experiments.episode_videos import door_frames, save_gif, stalk_frames
 
     draw = stalk_frames if row.domain == "stalk" else door_frames
-    return [save_gif(draw(ep, config, size=size), Path(out) / f"{row.name}_episode{i}.gif", fps)
-            for i, ep in enumerate(episodes)]
+    return [
+        save_gif(draw(ep, config, size=size), Path(out) / f"{row.name}_episode{i}.gif", fps)
+        for i, ep in enumerate(episodes)
+    ]
 
 
 def log_run(logger, config: dict, metrics: dict, media: dict[str, Path] | None = None) -> None:
@@ -203,12 +279,20 @@ def format_table(rows: dict[str, dict]) -> str:
     for name, m in rows.items():
         parts = [f"{name:<28}", f"SR {m['success_rate']:6.1%} [{m['success_ci95'][0]:.2f}, {m['success_ci95'][1]:.2f}]"]
         if "insertion_rate" in m:
-            parts += [f"Ins {m['insertion_rate']:6.1%}", f"steps {m['steps_mean']:6.1f}", f"dist {m['dist_cm_mean']:5.2f} cm",
-                      f"align {m['align_deg_mean']:5.1f} deg", f"contacts {m['contacts_mean']:5.2f}",
-                      f"H_end {m['entropy_final_mean']:6.2f}"]
+            parts += [
+                f"Ins {m['insertion_rate']:6.1%}",
+                f"steps {m['steps_mean']:6.1f}",
+                f"dist {m['dist_cm_mean']:5.2f} cm",
+                f"align {m['align_deg_mean']:5.1f} deg",
+                f"contacts {m['contacts_mean']:5.2f}",
+                f"H_end {m['entropy_final_mean']:6.2f}",
+            ]
         else:
-            parts += [f"T_exec {m['steps_mean']:6.1f}", f"dH/dL {m['dtheta_H_mean']:.1f}/{m['dtheta_L_mean']:.1f} deg",
-                      f"N_grasp {m['n_grasp_mean']:.2f}"]
+            parts += [
+                f"T_exec {m['steps_mean']:6.1f}",
+                f"dH/dL {m['dtheta_H_mean']:.1f}/{m['dtheta_L_mean']:.1f} deg",
+                f"N_grasp {m['n_grasp_mean']:.2f}",
+            ]
         lines.append("  ".join(parts) + f"  (n={m['episodes']})")
     return "\n".join(lines)
 
@@ -228,12 +312,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--k", default=None, help="stalk initial-estimate noise scale (default 1.0); none for the door")
     parser.add_argument("--out", required=True, help="run folder: metrics.json, config.json, videos")
     parser.add_argument("--envs", type=int, default=50, help="batch size B of the env")
-    parser.add_argument("--workers", type=int, default=1,
-                        help="W processes (MultiSyncCollector), each running B / W envs; 1: one batched env here")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="W processes (MultiSyncCollector), each running B / W envs; 1: one batched env here",
+    )
     parser.add_argument("--sampler", choices=SAMPLERS, default=None, help="override the stored sampler")
     parser.add_argument("--inference-steps", type=int, default=None, help="override the stored DDIM step count")
     parser.add_argument("--particles", type=int, default=None, help="filter particles N (default: the demos')")
-    parser.add_argument("--max-steps", type=int, default=None, help="cap episodes at this many steps (default: the env's)")
+    parser.add_argument(
+        "--max-steps", type=int, default=None, help="cap episodes at this many steps (default: the env's)"
+    )
     parser.add_argument("--videos", type=int, default=0, help="V extra episodes saved as GIFs with the belief")
     parser.add_argument("--logger", choices=LOGGERS, default="csv")
     parser.add_argument("--no-progress", action="store_true")
@@ -253,14 +343,34 @@ def run(args: argparse.Namespace) -> int:
         if args.max_steps < 1:
             raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
         config = dataclasses.replace(config, max_steps=args.max_steps)
-    result = evaluate_policy(row, policy, args.episodes, args.seed, config, num_envs=args.envs, particles=particles,
-                             showcase=args.videos, progress=not args.no_progress, workers=args.workers)
+    result = evaluate_policy(
+        row,
+        policy,
+        args.episodes,
+        args.seed,
+        config,
+        num_envs=args.envs,
+        particles=particles,
+        showcase=args.videos,
+        progress=not args.no_progress,
+        workers=args.workers,
+    )
     metrics = result.metrics
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    run_config = {"checkpoint": str(args.checkpoint), "row": row.name, "episodes": args.episodes, "seed": args.seed,
-              "k": k, "max_steps": config.max_steps, "envs": args.envs, "workers": args.workers, "particles": particles, "sampler": policy.config.sampler,
-              "inference_steps": policy.config.num_inference_steps}
+    run_config = {
+        "checkpoint": str(args.checkpoint),
+        "row": row.name,
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "k": k,
+        "max_steps": config.max_steps,
+        "envs": args.envs,
+        "workers": args.workers,
+        "particles": particles,
+        "sampler": policy.config.sampler,
+        "inference_steps": policy.config.num_inference_steps,
+    }
     (out / "config.json").write_text(json.dumps(run_config, indent=2))
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     videos = save_videos(row, result.showcase, out / "videos", config)

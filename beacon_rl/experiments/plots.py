@@ -29,8 +29,13 @@ def ablation_bars(per_k: dict[str, dict[str, torch.Tensor]], path) -> Path:
     ks = list(per_k)
     for ax, (key, label) in zip(axes, (("steps", "episode length (steps)"), ("contacts", "tactile contacts"))):
         values = [per_k[k][key].double() for k in ks]
-        ax.bar(range(len(ks)), [float(v.mean()) for v in values], yerr=[float(v.std(unbiased=False)) for v in values],
-               color=["#4c72b0", "#55a868", "#c44e52"][: len(ks)], capsize=4)
+        ax.bar(
+            range(len(ks)),
+            [float(v.mean()) for v in values],
+            yerr=[float(v.std(unbiased=False)) for v in values],
+            color=["#4c72b0", "#55a868", "#c44e52"][: len(ks)],
+            capsize=4,
+        )
         ax.set_xticks(range(len(ks)), [f"k = {k}" for k in ks])
         ax.set(ylabel=label, title=f"{label} (n = {', '.join(str(per_k[k][key].numel()) for k in ks)})")
     fig.suptitle("same BEACON policy, initial belief spread scaled by k")
@@ -68,8 +73,9 @@ def door_belief(belief: torch.Tensor, centres: torch.Tensor, thresholds: torch.T
     n = centres.numel()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for ax, part, block, truth in zip(axes, ("latch", "handle"), (belief[:, :n], belief[:, n:]), thresholds.tolist()):
-        image = ax.imshow(block.T.numpy(), aspect="auto", origin="lower", cmap="viridis", vmin=0, vmax=1,
-                          interpolation="nearest")
+        image = ax.imshow(
+            block.T.numpy(), aspect="auto", origin="lower", cmap="viridis", vmin=0, vmax=1, interpolation="nearest"
+        )
         ax.set_yticks(range(n), [f"{c:+.1f}" for c in centres.tolist()], fontsize=7)
         ax.axhline(int((centres - truth).abs().argmin()), color="red", lw=1, ls="--", label=f"true {truth:+.1f} deg")
         ax.set(title=f"{part} belief over the episode", xlabel="step", ylabel="bin (deg)")

@@ -33,9 +33,12 @@ def run(args: argparse.Namespace) -> int:
     # DDIM-10 keeps the demo within a couple of minutes on 2 cores (DDPM-100 takes ~10x as long)
     policy = load_policy(pretrained_checkpoint(args.domain), row=row.name, sampler="ddim", num_inference_steps=10)
     config = env_config(args.domain, 1.0 if args.domain == "stalk" else None)
-    print(f"beacon demo: the pretrained {row.name} policy ({row.label}) on {args.envs} {args.domain} episodes, seed {args.seed}")
-    ev = evaluate_policy(row, policy, args.envs, args.seed, config, num_envs=args.envs, showcase=args.videos,
-                         progress=True)
+    print(
+        f"beacon demo: the pretrained {row.name} policy ({row.label}) on {args.envs} {args.domain} episodes, seed {args.seed}"
+    )
+    ev = evaluate_policy(
+        row, policy, args.envs, args.seed, config, num_envs=args.envs, showcase=args.videos, progress=True
+    )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(ev.metrics, indent=2))

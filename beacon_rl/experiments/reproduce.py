@@ -31,7 +31,15 @@ import torch
 from beacon_rl.data.demo_store import MANIFEST
 from beacon_rl.experiments.billiard import BilliardSearch
 from beacon_rl.experiments.collect import collect
-from beacon_rl.experiments.evaluate import ENTROPY, entropy_trace, evaluate_policy, format_table, log_run, run_first_episodes, save_videos
+from beacon_rl.experiments.evaluate import (
+    ENTROPY,
+    entropy_trace,
+    evaluate_policy,
+    format_table,
+    log_run,
+    run_first_episodes,
+    save_videos,
+)
 from beacon_rl.experiments.recording_stacks import env_config, make_recording_env, parse_k
 from beacon_rl.experiments.rows import DEMO_SETS, DOOR_ROWS, ROWS, STALK_ROWS
 
@@ -68,15 +76,45 @@ class Preset:
 PRESETS = {
     # the paper: 50 demos per setting; >= 100 eval episodes per row (ablation: 100 per k). Evaluation samples
     # with DDIM-10 (the paper: DDPM-100, 10x the time here; `beacon eval --sampler ddpm` runs it)
-    "full": Preset(demos=50, steps=3000, episodes=100, envs=50, particles=1000, batch_size=256, sampler="ddim",
-                   encoder={"num_particles": 64}),
+    "full": Preset(
+        demos=50,
+        steps=3000,
+        episodes=100,
+        envs=50,
+        particles=1000,
+        batch_size=256,
+        sampler="ddim",
+        encoder={"num_particles": 64},
+    ),
     # < 15 min on 2 cores: 20 demos, 1500 steps, 20 episodes, 200 particles, DDIM-10, small U-Net
-    "quick": Preset(demos=20, steps=1500, episodes=20, envs=20, particles=200, batch_size=64, down_dims=(16, 32),
-                    sampler="ddim", encoder={"latent_dim": 32, "embed_dim": 32, "num_particles": 64}, showcase=1),
+    "quick": Preset(
+        demos=20,
+        steps=1500,
+        episodes=20,
+        envs=20,
+        particles=200,
+        batch_size=64,
+        down_dims=(16, 32),
+        sampler="ddim",
+        encoder={"latent_dim": 32, "embed_dim": 32, "num_particles": 64},
+        showcase=1,
+    ),
     # the end-to-end test: everything tiny, episodes capped at 30 steps
-    "tiny": Preset(demos=2, steps=2, episodes=2, envs=2, particles=16, batch_size=8, down_dims=(8, 16),
-                   sampler="ddim", inference_steps=2, encoder={"latent_dim": 8, "embed_dim": 8, "num_heads": 2,
-                   "num_particles": 8}, showcase=1, eval_max_steps=30, keep_failed=True),
+    "tiny": Preset(
+        demos=2,
+        steps=2,
+        episodes=2,
+        envs=2,
+        particles=16,
+        batch_size=8,
+        down_dims=(8, 16),
+        sampler="ddim",
+        inference_steps=2,
+        encoder={"latent_dim": 8, "embed_dim": 8, "num_heads": 2, "num_particles": 8},
+        showcase=1,
+        eval_max_steps=30,
+        keep_failed=True,
+    ),
 }
 
 
@@ -94,8 +132,14 @@ def make_row_logger(kind: str, out: Path, row: str, group: str):
 
     from beacon_rl.trainers.diffusion_trainer import wandb_offline
 
-    return WandbLogger(f"{group}/{row}", offline=wandb_offline(os.environ), save_dir=str(out / "logs"),
-                       project="beacon_rl", group=group, log_env_packages=False)
+    return WandbLogger(
+        f"{group}/{row}",
+        offline=wandb_offline(os.environ),
+        save_dir=str(out / "logs"),
+        project="beacon_rl",
+        group=group,
+        log_env_packages=False,
+    )
 
 
 def collect_demos(domain: str, out: Path, preset: Preset, seed: int, progress: bool) -> dict[str, Path]:
@@ -108,8 +152,18 @@ def collect_demos(domain: str, out: Path, preset: Preset, seed: int, progress: b
         if (set_domain, demonstrator) == ("stalk", "belief"):
             demonstrator = preset.stalk_demonstrator
         if not (folder / MANIFEST).exists():
-            collect(domain, demonstrator, preset.demos, seed + 1000 * i, folder, k=k, envs=min(preset.demos, 50),
-                    keep_failed=preset.keep_failed, particles=preset.particles, progress=progress)
+            collect(
+                domain,
+                demonstrator,
+                preset.demos,
+                seed + 1000 * i,
+                folder,
+                k=k,
+                envs=min(preset.demos, 50),
+                keep_failed=preset.keep_failed,
+                particles=preset.particles,
+                progress=progress,
+            )
         folders[name] = folder
     return folders
 
@@ -123,13 +177,24 @@ def train_row(row, data: Path, out: Path, preset: Preset, seed: int, logger, pro
     dataset = load_row_dataset(data, row.name)
     sample = dataset[dataset.episode_index.new_zeros(1)]
     policy_config = DiffusionPolicyConfig(
-        obs_dim=sample["observation"].shape[-1], action_dim=sample["action"].shape[-1], down_dims=preset.down_dims,
-        sampler=preset.sampler, num_inference_steps=preset.inference_steps, condition=row.condition,
+        obs_dim=sample["observation"].shape[-1],
+        action_dim=sample["action"].shape[-1],
+        down_dims=preset.down_dims,
+        sampler=preset.sampler,
+        num_inference_steps=preset.inference_steps,
+        condition=row.condition,
         condition_kwargs=dict(preset.encoder) if row.condition == "particle_set" else {},
     )
     steps = preset.steps
-    trainer_config = TrainerConfig(steps=steps, batch_size=preset.batch_size, lr=preset.lr, warmup_steps=max(1, min(200, steps // 10)),
-                                   val_every=min(250, steps), checkpoint_every=min(500, steps), seed=seed)
+    trainer_config = TrainerConfig(
+        steps=steps,
+        batch_size=preset.batch_size,
+        lr=preset.lr,
+        warmup_steps=max(1, min(200, steps // 10)),
+        val_every=min(250, steps),
+        checkpoint_every=min(500, steps),
+        seed=seed,
+    )
     trainer = DiffusionTrainer(dataset, policy_config, trainer_config, out, logger)
     if (out / "latest.pt").exists():
         trainer.resume(out / "latest.pt")
@@ -149,9 +214,17 @@ def billiard_traces(preset: Preset, seed: int, progress: bool) -> list[torch.Ten
     def make_env(size, env_seed, filter_seed):
         return make_recording_env("stalk", size, config, env_seed, filter_seed=filter_seed, particles=preset.particles)
 
-    run = run_first_episodes(make_env, lambda s: BilliardSearch(speed=config.max_translation, seed=s), preset.episodes,
-                             preset.envs, seed, keys=[ENTROPY], next_keys=("done", ENTROPY), desc="billiard",
-                             progress=progress)
+    run = run_first_episodes(
+        make_env,
+        lambda s: BilliardSearch(speed=config.max_translation, seed=s),
+        preset.episodes,
+        preset.envs,
+        seed,
+        keys=[ENTROPY],
+        next_keys=("done", ENTROPY),
+        desc="billiard",
+        progress=progress,
+    )
     return [entropy_trace(ep) for ep in run]
 
 
@@ -167,36 +240,64 @@ def _rate(m: dict, rate: str, ci: str, paper) -> str:
 def results_markdown(domain: str, results: dict, preset_name: str) -> str:
     """results.md: the paper's table with our figures, each cell 'ours (paper)'."""
     rows = results["rows"]
-    lines = [f"# BEACON reproduction: {domain} ({preset_name} preset)", "",
-             "Each cell: our figure (the paper's). Rates in %, with their 95% Wilson interval and trial count n.", ""]
+    lines = [
+        f"# BEACON reproduction: {domain} ({preset_name} preset)",
+        "",
+        "Each cell: our figure (the paper's). Rates in %, with their 95% Wilson interval and trial count n.",
+        "",
+    ]
     if domain == "stalk":
         lines += ["| Train -> Infer | SR % | Ins % | Steps | Dist (cm) | Align (deg) |", "|---|---|---|---|---|---|"]
         for name, m in rows.items():
             p = ROWS[name].paper
-            lines.append(f"| {ROWS[name].label} (`{name}`) | {_rate(m, 'success_rate', 'success_ci95', p['SR'])} | "
-                         f"{_rate(m, 'insertion_rate', 'insertion_ci95', p['Ins'])} | {_cell(m['steps_mean'], p['Steps'])} | "
-                         f"{_cell(m['dist_cm_mean'], p['Dist'], '{:.2f}')} | {_cell(m['align_deg_mean'], p['Align'])} |")
-        lines += ["", "## Ablation: the BEACON policy at initial belief spread k", "",
-                  "| k | episodes | steps (mean) | contacts (mean) |", "|---|---|---|---|"]
+            lines.append(
+                f"| {ROWS[name].label} (`{name}`) | {_rate(m, 'success_rate', 'success_ci95', p['SR'])} | "
+                f"{_rate(m, 'insertion_rate', 'insertion_ci95', p['Ins'])} | {_cell(m['steps_mean'], p['Steps'])} | "
+                f"{_cell(m['dist_cm_mean'], p['Dist'], '{:.2f}')} | {_cell(m['align_deg_mean'], p['Align'])} |"
+            )
+        lines += [
+            "",
+            "## Ablation: the BEACON policy at initial belief spread k",
+            "",
+            "| k | episodes | steps (mean) | contacts (mean) |",
+            "|---|---|---|---|",
+        ]
         for k, a in results["ablation"].items():
             lines.append(f"| {k} | {a['episodes']} | {a['steps_mean']:.1f} | {a['contacts_mean']:.2f} |")
         e = results["entropy"]
-        lines += ["", "## Belief entropy at the episode end (k = 1.0), nats", "",
-                  f"BEACON: {e['beacon_final_mean']:.2f}; billiard random search: {e['billiard_final_mean']:.2f}",
-                  "", "Figures: ablation.png, entropy.png; videos/ holds GIFs with the particle belief drawn."]
+        lines += [
+            "",
+            "## Belief entropy at the episode end (k = 1.0), nats",
+            "",
+            f"BEACON: {e['beacon_final_mean']:.2f}; billiard random search: {e['billiard_final_mean']:.2f}",
+            "",
+            "Figures: ablation.png, entropy.png; videos/ holds GIFs with the particle belief drawn.",
+        ]
     else:
-        lines += ["| Model | Features | SR % | T_exec | dtheta_H / dtheta_L (deg) | N_grasp |", "|---|---|---|---|---|---|"]
+        lines += [
+            "| Model | Features | SR % | T_exec | dtheta_H / dtheta_L (deg) | N_grasp |",
+            "|---|---|---|---|---|---|",
+        ]
         for name, m in rows.items():
             p = ROWS[name].paper
-            lines.append(f"| {ROWS[name].label} | {name} | {_rate(m, 'success_rate', 'success_ci95', p['SR'])} | "
-                         f"{_cell(m['steps_mean'], p['T_exec'])} | {m['dtheta_H_mean']:.1f} / {m['dtheta_L_mean']:.1f} "
-                         f"({p['dtheta_H']} / {p['dtheta_L']}) | {_cell(m['n_grasp_mean'], p['N_grasp'], '{:.2f}')} |")
+            lines.append(
+                f"| {ROWS[name].label} | {name} | {_rate(m, 'success_rate', 'success_ci95', p['SR'])} | "
+                f"{_cell(m['steps_mean'], p['T_exec'])} | {m['dtheta_H_mean']:.1f} / {m['dtheta_L_mean']:.1f} "
+                f"({p['dtheta_H']} / {p['dtheta_L']}) | {_cell(m['n_grasp_mean'], p['N_grasp'], '{:.2f}')} |"
+            )
         lines += ["", "Figure: door_belief.png (latch and handle beliefs over a PTHB episode); videos/ holds GIFs."]
     return "\n".join(lines) + "\n"
 
 
-def reproduce(domain: str, out, preset: Preset, seed: int = 0, logger: str = "csv", preset_name: str = "custom",
-              progress: bool = True) -> dict:
+def reproduce(
+    domain: str,
+    out,
+    preset: Preset,
+    seed: int = 0,
+    logger: str = "csv",
+    preset_name: str = "custom",
+    progress: bool = True,
+) -> dict:
     """Run the domain's whole experiment into `out`; returns results.json's content."""
     from beacon_rl.experiments import plots
     from beacon_rl.trainers.checkpoint import load_policy
@@ -207,8 +308,9 @@ def reproduce(domain: str, out, preset: Preset, seed: int = 0, logger: str = "cs
     out.mkdir(parents=True, exist_ok=True)
     group = f"reproduce_{domain}_{out.resolve().name}"
     started = time.perf_counter()
-    (out / "preset.json").write_text(json.dumps({"domain": domain, "seed": seed, "preset": preset_name,
-                                                 **dataclasses.asdict(preset)}, indent=2))
+    (out / "preset.json").write_text(
+        json.dumps({"domain": domain, "seed": seed, "preset": preset_name, **dataclasses.asdict(preset)}, indent=2)
+    )
     demos = collect_demos(domain, out, preset, seed, progress)
     config = _config(domain, preset, "1.0" if domain == "stalk" else None)
     results = {"domain": domain, "rows": {}}
@@ -222,13 +324,26 @@ def reproduce(domain: str, out, preset: Preset, seed: int = 0, logger: str = "cs
         else:  # the same training as another row (same data, keys and seed): evaluate that row's policy
             best = out / "rows" / row.trained_as / "train" / "best.pt"
         policy = load_policy(best, row=row.trained_as or name)
-        ev = evaluate_policy(row, policy, preset.episodes, seed, config, num_envs=preset.envs,
-                             particles=preset.particles, showcase=preset.showcase, progress=progress)
+        ev = evaluate_policy(
+            row,
+            policy,
+            preset.episodes,
+            seed,
+            config,
+            num_envs=preset.envs,
+            particles=preset.particles,
+            showcase=preset.showcase,
+            progress=progress,
+        )
         row_dir.mkdir(parents=True, exist_ok=True)
         (row_dir / "metrics.json").write_text(json.dumps(ev.metrics, indent=2))
         videos = save_videos(row, ev.showcase, out / "videos", config)
-        log_run(run_logger, {"row": name, "demos": row.demos, "seed": seed, **dataclasses.asdict(preset)},
-                ev.metrics, {p.stem: p for p in videos})
+        log_run(
+            run_logger,
+            {"row": name, "demos": row.demos, "seed": seed, **dataclasses.asdict(preset)},
+            ev.metrics,
+            {p.stem: p for p in videos},
+        )
         results["rows"][name], evaluations[name] = ev.metrics, (policy, ev)
         if run_logger is not None and hasattr(run_logger, "experiment") and hasattr(run_logger.experiment, "finish"):
             run_logger.experiment.finish()
@@ -237,20 +352,39 @@ def reproduce(domain: str, out, preset: Preset, seed: int = 0, logger: str = "cs
         policy, beacon = evaluations["beacon"]
         per_k, results["ablation"] = {}, {}
         for k in ABLATION_K:
-            ev = beacon if k == "1.0" else evaluate_policy(
-                ROWS["beacon"], policy, preset.episodes, seed, _config("stalk", preset, k), num_envs=preset.envs,
-                particles=preset.particles, progress=progress)
-            per_k[k] = {"steps": torch.tensor([ep.shape[0] for ep in ev.episodes]),
-                        "contacts": torch.stack([ep.get(("next", "contacts"))[-1, 0] for ep in ev.episodes])}
-            results["ablation"][k] = {"steps_mean": ev.metrics["steps_mean"], "contacts_mean": ev.metrics["contacts_mean"],
-                                      "episodes": ev.metrics["episodes"]}
+            ev = (
+                beacon
+                if k == "1.0"
+                else evaluate_policy(
+                    ROWS["beacon"],
+                    policy,
+                    preset.episodes,
+                    seed,
+                    _config("stalk", preset, k),
+                    num_envs=preset.envs,
+                    particles=preset.particles,
+                    progress=progress,
+                )
+            )
+            per_k[k] = {
+                "steps": torch.tensor([ep.shape[0] for ep in ev.episodes]),
+                "contacts": torch.stack([ep.get(("next", "contacts"))[-1, 0] for ep in ev.episodes]),
+            }
+            results["ablation"][k] = {
+                "steps_mean": ev.metrics["steps_mean"],
+                "contacts_mean": ev.metrics["contacts_mean"],
+                "episodes": ev.metrics["episodes"],
+            }
         billiard = billiard_traces(preset, seed, progress)
         beacon_traces = [entropy_trace(ep) for ep in beacon.episodes]
-        results["entropy"] = {"beacon_final_mean": beacon.metrics["entropy_final_mean"],
-                              "billiard_final_mean": float(torch.stack([t[-1] for t in billiard]).double().mean())}
+        results["entropy"] = {
+            "beacon_final_mean": beacon.metrics["entropy_final_mean"],
+            "billiard_final_mean": float(torch.stack([t[-1] for t in billiard]).double().mean()),
+        }
         figures["ablation"] = plots.ablation_bars(per_k, out / "ablation.png")
-        figures["entropy"] = plots.entropy_curves({"BEACON": beacon_traces, "billiard search": billiard},
-                                                  out / "entropy.png")
+        figures["entropy"] = plots.entropy_curves(
+            {"BEACON": beacon_traces, "billiard search": billiard}, out / "entropy.png"
+        )
     else:
         from beacon_rl.transforms.categorical_belief import CategoricalBelief
 
@@ -258,14 +392,17 @@ def reproduce(domain: str, out, preset: Preset, seed: int = 0, logger: str = "cs
         if pthb.showcase:
             episode = pthb.showcase[0]
             centres = CategoricalBelief(episode.get("belief").shape[-1] // 2, config.epsilon).bin_centres
-            figures["door_belief"] = plots.door_belief(episode.get("belief"), centres,
-                                                       episode.get(("truth", "thresholds"))[0], out / "door_belief.png")
+            figures["door_belief"] = plots.door_belief(
+                episode.get("belief"), centres, episode.get(("truth", "thresholds"))[0], out / "door_belief.png"
+            )
     (out / "results.json").write_text(json.dumps(results, indent=2))
     (out / "results.md").write_text(results_markdown(domain, results, preset_name))
     summary_logger = make_row_logger(logger, out, "figures", group)
     log_run(summary_logger, {"domain": domain, "preset": preset_name, "seed": seed}, {}, figures)
     print(format_table(results["rows"]))
-    print(f"reproduction of {domain} ({preset_name}) took {time.perf_counter() - started:.0f} s -> {out / 'results.md'}")
+    print(
+        f"reproduction of {domain} ({preset_name}) took {time.perf_counter() - started:.0f} s -> {out / 'results.md'}"
+    )
     return results
 
 
@@ -277,8 +414,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=None, help="evaluation episodes per row (full: 100)")
     parser.add_argument("--steps", type=int, default=None, help="training steps per row (full: 3000)")
     parser.add_argument("--envs", type=int, default=None, help="batch size B of the eval env")
-    parser.add_argument("--stalk-demonstrator", choices=STALK_BELIEF_DEMONSTRATORS, default=None,
-                        help="who records the stalk belief demos (default: belief, the phase machine)")
+    parser.add_argument(
+        "--stalk-demonstrator",
+        choices=STALK_BELIEF_DEMONSTRATORS,
+        default=None,
+        help="who records the stalk belief demos (default: belief, the phase machine)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--logger", choices=LOGGERS, default="csv")
     parser.add_argument("--no-progress", action="store_true")
@@ -297,6 +438,13 @@ def preset_from_args(args: argparse.Namespace) -> tuple[str, Preset]:
 
 def run(args: argparse.Namespace) -> int:
     name, preset = preset_from_args(args)
-    reproduce(args.domain, args.out, preset, seed=args.seed, logger=args.logger, preset_name=name,
-              progress=not args.no_progress)
+    reproduce(
+        args.domain,
+        args.out,
+        preset,
+        seed=args.seed,
+        logger=args.logger,
+        preset_name=name,
+        progress=not args.no_progress,
+    )
     return 0

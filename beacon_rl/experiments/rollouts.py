@@ -50,8 +50,9 @@ def first_episodes(
         # passing shared tensors by file descriptor crashes the workers here ("unable to resize file")
         torch.multiprocessing.set_sharing_strategy("file_system")
         num_envs = len(env) * envs_per_worker
-        collector = MultiSyncCollector(list(env), policy, frames_per_batch=num_envs * chunk, total_frames=-1,
-                                       cat_results="stack")
+        collector = MultiSyncCollector(
+            list(env), policy, frames_per_batch=num_envs * chunk, total_frames=-1, cat_results="stack"
+        )
     pieces, ends, elapsed = [], torch.full((num_envs,), -1, dtype=torch.long), 0
     try:
         for batch in collector:  # [B, chunk], or [W, B / W, chunk] from the workers

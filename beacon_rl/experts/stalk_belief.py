@@ -75,8 +75,16 @@ def belief_moments(states: torch.Tensor, weights: torch.Tensor) -> dict[str, tor
 def mean_clearance(m: dict[str, torch.Tensor], pose: torch.Tensor, config: StalkAlignConfig) -> torch.Tensor:
     """Gap [B] between the gripper at pose [B, 3] and the surface of the belief-mean capsule (moments `m`)."""
     mean_state = torch.stack(
-        (m["centre"][:, 0], m["centre"][:, 1], m["length"], torch.cos(2 * m["phi"]), torch.sin(2 * m["phi"]),
-         m["radius"]), -1)
+        (
+            m["centre"][:, 0],
+            m["centre"][:, 1],
+            m["length"],
+            torch.cos(2 * m["phi"]),
+            torch.sin(2 * m["phi"]),
+            m["radius"],
+        ),
+        -1,
+    )
     return capsule_gripper_distance(mean_state, gripper_segments(pose, config.gripper)).amin(-1) - m["radius"]
 
 
@@ -123,10 +131,19 @@ class BeliefStalkExpert(TensorDictModuleBase):
     # ------------------------------------------------------------- state
     def _fresh_state(self, B: int, device) -> dict[str, torch.Tensor]:
         zeros = lambda dtype: torch.zeros(B, dtype=dtype, device=device)  # noqa: E731
-        return {"phase": zeros(torch.long), "committed": zeros(torch.bool), "side": zeros(torch.float32),
-                "dir": zeros(torch.float32), "legs": zeros(torch.long), "travel": zeros(torch.float32),
-                "retreat": zeros(torch.long), "steps": zeros(torch.long), "kind": zeros(torch.long),
-                "count": zeros(torch.long), "aim": torch.zeros(B, 6, device=device)}
+        return {
+            "phase": zeros(torch.long),
+            "committed": zeros(torch.bool),
+            "side": zeros(torch.float32),
+            "dir": zeros(torch.float32),
+            "legs": zeros(torch.long),
+            "travel": zeros(torch.float32),
+            "retreat": zeros(torch.long),
+            "steps": zeros(torch.long),
+            "kind": zeros(torch.long),
+            "count": zeros(torch.long),
+            "aim": torch.zeros(B, 6, device=device),
+        }
 
     def _restart(self, starts: torch.Tensor) -> dict[str, torch.Tensor]:
         B, device = starts.shape[0], starts.device
@@ -139,7 +156,9 @@ class BeliefStalkExpert(TensorDictModuleBase):
         first = torch.randint(len(ANGLE_PROBES), (B,), generator=self._rng).to(device)
         fresh = self._fresh_state(B, device)
         fresh["side"], fresh["dir"], fresh["count"] = side, side, first
-        self._state = {k: torch.where(starts.view(-1, *[1] * (v.dim() - 1)), fresh[k], v) for k, v in self._state.items()}
+        self._state = {
+            k: torch.where(starts.view(-1, *[1] * (v.dim() - 1)), fresh[k], v) for k, v in self._state.items()
+        }
         return self._state
 
     # ----------------------------------------------------------- forward
@@ -179,8 +198,10 @@ class BeliefStalkExpert(TensorDictModuleBase):
         touching = contact >= 0
         finger = (contact == 0) | (contact == 2)
 
-        confident = (m["std_along"] < self.max_std_along) & (m["std_across"] < self.max_std_depth) & (
-            m["std_phi"] < self.max_std_phi
+        confident = (
+            (m["std_along"] < self.max_std_along)
+            & (m["std_across"] < self.max_std_depth)
+            & (m["std_phi"] < self.max_std_phi)
         )
         committed = s["committed"] | confident | (s["steps"] >= self.commit_after)
         drawn = self._draw_particle(states, tensordict.get(WEIGHTS_KEY).reshape(states.shape[:2]).to(pose.dtype))
@@ -245,8 +266,18 @@ class BeliefStalkExpert(TensorDictModuleBase):
         action[:, 3] = torch.where(s["steps"] >= c.max_steps - 1, 1.0, action[:, 3])  # the last step deploys anyway
 
         travel = travel + (nxt == SLIDE).float() * c.max_translation
-        self._state = {"phase": nxt, "committed": committed, "side": s["side"], "dir": direction, "legs": legs,
-                       "travel": travel, "retreat": retreat, "steps": s["steps"] + 1, "kind": kind, "count": count,
-                       "aim": aim}
+        self._state = {
+            "phase": nxt,
+            "committed": committed,
+            "side": s["side"],
+            "dir": direction,
+            "legs": legs,
+            "travel": travel,
+            "retreat": retreat,
+            "steps": s["steps"] + 1,
+            "kind": kind,
+            "count": count,
+            "aim": aim,
+        }
         tensordict.set("action", action.reshape(*tensordict.batch_size, 4))
         return tensordict

@@ -193,8 +193,10 @@ class MarkovianBeliefStalkExpert(TensorDictModuleBase):
         motion = torch.where((on_line & (depth > stop_depth) & ~touching)[:, None], advance, motion)
         probe = torch.cat((motion, torch.zeros_like(motion[:, :1])), -1)
 
-        confident = (m["std_along"] < self.max_std_along) & (m["std_across"] < self.max_std_depth) & (
-            (m["std_phi"] < self.max_std_phi) | exhausted
+        confident = (
+            (m["std_along"] < self.max_std_along)
+            & (m["std_across"] < self.max_std_depth)
+            & ((m["std_phi"] < self.max_std_phi) | exhausted)
         )
         clearance = mean_clearance(m, pose, c)
         insert_line = (heading < ALIGNED_ANGLE) & (lateral.abs() < ALIGNED_LATERAL)
@@ -204,4 +206,3 @@ class MarkovianBeliefStalkExpert(TensorDictModuleBase):
         action = torch.where(confident[:, None], insert, probe)
         tensordict.set("action", action.reshape(*tensordict.batch_size, 4))
         return tensordict
-

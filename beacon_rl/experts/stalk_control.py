@@ -101,7 +101,9 @@ def insertion_action(
     pre = pose_on_line(centre, u, axis, 0.0, radius + config.gripper.finger_length + PRE_APPROACH_CLEARANCE)
     final = pose_on_line(centre, u, axis, 0.0, radius + INSERT_GAP)
     in_front = depth > radius + INSERT_GAP - 1e-3  # not yet past the final pose (e.g. after a retreat)
-    motion = torch.where((on_line & in_front)[:, None], move_towards(pose, final, config), move_towards(pose, pre, config))
+    motion = torch.where(
+        (on_line & in_front)[:, None], move_towards(pose, final, config), move_towards(pose, pre, config)
+    )
     touching = contact >= 0
     back_off = torch.zeros_like(motion)
     back_off[:, 0] = -config.max_translation

@@ -59,7 +59,9 @@ class Command(enum.Enum):
     QUIT = "quit"
 
 
-def belief_heatmap(centres: torch.Tensor, weights: torch.Tensor, low: torch.Tensor, cell: float, bins: int) -> torch.Tensor:
+def belief_heatmap(
+    centres: torch.Tensor, weights: torch.Tensor, low: torch.Tensor, cell: float, bins: int
+) -> torch.Tensor:
     """Weighted 2D histogram [bins, bins] of particle centres [N, 2] over the square low + [0, bins * cell]^2.
 
     Image layout: row 0 is the top (largest y), column 0 the left (smallest x); centres
@@ -123,7 +125,9 @@ class StalkView:
 
     def _draw_gripper(self, surface, view: _WorldView, pose: torch.Tensor, contact: int, width: int = 4):
         u = torch.stack((torch.cos(pose[2]), torch.sin(pose[2])))
-        pygame.draw.line(surface, SENSOR, *view.px(torch.stack((pose[:2], pose[:2] + self.geometry.sensor_reach * u))), 1)
+        pygame.draw.line(
+            surface, SENSOR, *view.px(torch.stack((pose[:2], pose[:2] + self.geometry.sensor_reach * u))), 1
+        )
         for k, seg in enumerate(gripper_segments(pose, self.geometry)):
             pygame.draw.line(surface, TOUCH if k == contact else GRIPPER, *view.px(seg), width + 2 * (k == contact))
 
@@ -135,11 +139,11 @@ class StalkView:
         surface.fill(BACKGROUND)
         first = 5 * math.floor((view.centre[0] - view.half) / 5)
         for x in range(first, int(view.centre[0] + view.half) + 5, 5):  # 5 cm grid
-            (u, _), = view.px(torch.tensor([x, 0.0]))
+            ((u, _),) = view.px(torch.tensor([x, 0.0]))
             pygame.draw.line(surface, GRID, (u, 0), (u, SCENE))
         first = 5 * math.floor((view.centre[1] - view.half) / 5)
         for y in range(first, int(view.centre[1] + view.half) + 5, 5):
-            (_, v), = view.px(torch.tensor([0.0, y]))
+            ((_, v),) = view.px(torch.tensor([0.0, y]))
             pygame.draw.line(surface, GRID, (0, v), (SCENE, v))
         states, weights = td["particles", "states"][0], td["particles", "weights"][0]
         order = weights.argsort()[-MAX_DRAWN_PARTICLES:]  # ascending: the heaviest are drawn last, on top
@@ -163,7 +167,9 @@ class StalkView:
         low = mean - HEAT_HALF_CM
         heat = belief_heatmap(states[:, :2], weights, low, 2 * HEAT_HALF_CM / HEAT_BINS, HEAT_BINS)
         colours = matplotlib.colormaps["viridis"]((heat / heat.max().clamp_min(1e-300)).numpy())[..., :3]
-        image = pygame.image.frombuffer((colours * 255).round().astype("uint8").tobytes(), (HEAT_BINS, HEAT_BINS), "RGB")
+        image = pygame.image.frombuffer(
+            (colours * 255).round().astype("uint8").tobytes(), (HEAT_BINS, HEAT_BINS), "RGB"
+        )
         surface.blit(font.render(f"belief over the stalk centre (+-{HEAT_HALF_CM:g} cm)", True, TEXT), (8, 6))
         top, side = 26, PANEL - 16
         surface.blit(pygame.transform.scale(image, (side, side)), (8, top))
@@ -172,7 +178,7 @@ class StalkView:
         surface.set_clip(pygame.Rect(8, top, side, side))
         self._draw_gripper(surface, view, self._pose(td), int(td["contact"][0]), width=2)
         if self.show_truth:
-            (u, v), = view.px(td["truth", "state"][0, :2])
+            ((u, v),) = view.px(td["truth", "state"][0, :2])
             pygame.draw.circle(surface, MARK, (u, v), 5, 2)
         surface.set_clip(clip)
         return top + side
@@ -250,12 +256,16 @@ class DoorView:
         belief = td["belief"][0]
         thresholds = self.base.thresholds[0].tolist() if self.show_truth else (None, None)
         top = 6
-        for i, (name, colour, angle_key) in enumerate((("latch", LATCH_BARS, "latch_angle"), ("handle", HANDLE_BARS, "handle_angle"))):
+        for i, (name, colour, angle_key) in enumerate(
+            (("latch", LATCH_BARS, "latch_angle"), ("handle", HANDLE_BARS, "handle_angle"))
+        ):
             probs = belief[i * n : (i + 1) * n]
             p_ccw = float(probs[n // 2 :].sum())
             title = f"{name} threshold belief  P(CCW) {p_ccw:.2f}"
             top = self._histogram(surface, font, top, title, probs, float(td[angle_key][0]), thresholds[i], colour)
-        surface.blit(font.render("blue: current angle" + ("  green: truth" if self.show_truth else ""), True, DIM), (12, top))
+        surface.blit(
+            font.render("blue: current angle" + ("  green: truth" if self.show_truth else ""), True, DIM), (12, top)
+        )
         return top + 18
 
     def status(self, td: TensorDictBase) -> str:
@@ -298,7 +308,9 @@ class TeleopSession:
 
     def __init__(self, env: EnvBase, domain: str, out: str | os.PathLike, info: dict, show_truth: bool = False):
         if tuple(env.batch_size) != (1,):
-            raise ValueError(f"teleop drives one env: the recording env must have batch_size [1], got {list(env.batch_size)}")
+            raise ValueError(
+                f"teleop drives one env: the recording env must have batch_size [1], got {list(env.batch_size)}"
+            )
         if domain not in VIEWS:
             raise ValueError(f"unknown domain {domain!r}; choose one of {', '.join(VIEWS)}")
         self.env, self.domain, self.out = env, domain, Path(out)
@@ -352,7 +364,9 @@ class TeleopSession:
 
     def _write_episode(self) -> None:
         episode = torch.cat(self.steps, 0)
-        manifest = write_dataset(self.out, [episode], {**self.info, "discarded": self._unreported_discards}, append=True)
+        manifest = write_dataset(
+            self.out, [episode], {**self.info, "discarded": self._unreported_discards}, append=True
+        )
         self._unreported_discards = 0
         self.saved += 1
         self.message = f"saved episode {manifest['episodes'] - 1} ({episode.shape[0]} steps) to {self.out}"
@@ -387,6 +401,7 @@ class TeleopSession:
 
         `surface`, if given, is redrawn after each key (and flipped when it is the display).
         """
+
         def redraw():
             if surface is not None:
                 self.draw(surface)

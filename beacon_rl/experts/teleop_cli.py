@@ -16,7 +16,9 @@ HELP = "record human demonstrations with a keyboard teleoperation window (stalk 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--domain", choices=DOMAINS, required=True)
     parser.add_argument("--out", required=True, help="dataset folder; finished episodes are appended to it")
-    parser.add_argument("--seed", type=int, default=0, help="seeds the scenes and the filter (use a new one per session)")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seeds the scenes and the filter (use a new one per session)"
+    )
     parser.add_argument("--k", default=None, help='stalk estimate noise scale: "1.0" or a range "0:1" (default 1.0)')
     parser.add_argument("--particles", type=int, default=1000, help="particles N of the stalk filter")
     parser.add_argument("--show-truth", action="store_true", help="draw the hidden stalk / the door's unlock state")
@@ -26,7 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def make_session(domain: str, out, seed: int = 0, k: str | None = None, particles: int = 1000, show_truth: bool = False):
+def make_session(
+    domain: str, out, seed: int = 0, k: str | None = None, particles: int = 1000, show_truth: bool = False
+):
     """A TeleopSession on the recording stack of `beacon collect` (one env)."""
     from beacon_rl.experiments.collect import derive_seed
     from beacon_rl.experiments.recording_stacks import env_config, make_recording_env, parse_k

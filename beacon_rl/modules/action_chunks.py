@@ -32,7 +32,9 @@ def observation_window_transforms(
     ]
 
 
-def chunk_executor_transforms(pred_horizon: int, action_dim: int, chunk_key: NestedKey = "action_chunk") -> list[Transform]:
+def chunk_executor_transforms(
+    pred_horizon: int, action_dim: int, chunk_key: NestedKey = "action_chunk"
+) -> list[Transform]:
     """InitTracker ("is_init") plus a primer declaring the cached chunk and the step counter, so batched
     (and Serial/Parallel) envs carry them between steps and zero them for envs that reset."""
     primer = TensorDictPrimer(

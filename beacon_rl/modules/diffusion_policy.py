@@ -131,7 +131,9 @@ class DiffusionPolicy(TensorDictModuleBase):
     def _check_action(self, action: torch.Tensor) -> None:
         expected = (self.config.pred_horizon, self.config.action_dim)
         if tuple(action.shape[-2:]) != expected:
-            raise ValueError(f"'action' must be a chunk [b, T_p={expected[0]}, {expected[1]}], got {tuple(action.shape)}")
+            raise ValueError(
+                f"'action' must be a chunk [b, T_p={expected[0]}, {expected[1]}], got {tuple(action.shape)}"
+            )
 
     def loss(self, sample_td: TensorDictBase, generator: torch.Generator | None = None) -> torch.Tensor:
         """MSE(eps, eps_theta(sqrt(abar_k) a0 + sqrt(1 - abar_k) eps, k, cond)), k ~ U{0..T-1}."""

@@ -108,8 +108,9 @@ class DDIMSchedule(DDPMSchedule):
         self.eta = eta
         ratio = num_train_steps // num_inference_steps
         self._timesteps = [k * ratio for k in range(num_inference_steps - 1, -1, -1)]
-        self._prev = {t: (self._timesteps[i + 1] if i + 1 < len(self._timesteps) else -1)
-                      for i, t in enumerate(self._timesteps)}
+        self._prev = {
+            t: (self._timesteps[i + 1] if i + 1 < len(self._timesteps) else -1) for i, t in enumerate(self._timesteps)
+        }
 
     def timesteps(self) -> list[int]:
         return list(self._timesteps)

@@ -73,7 +73,9 @@ class ParticleSetEncoder(ObservationWindowEncoder):
         states, weights = td.get(STATES), td.get(WEIGHTS)
         b = weights.shape[0]
         if (
-            states.ndim != 4 or tuple(states.shape[1:2]) != (self.obs_horizon,) or states.shape[-1] != self.state_dim
+            states.ndim != 4
+            or tuple(states.shape[1:2]) != (self.obs_horizon,)
+            or states.shape[-1] != self.state_dim
             or tuple(weights.shape) != tuple(states.shape[:-1])
         ):
             raise ValueError(

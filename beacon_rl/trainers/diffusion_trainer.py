@@ -108,8 +108,9 @@ def make_logger(kind: str, out_dir: Path, exp_name: str):
         return CSVLogger(exp_name=exp_name, log_dir=str(out_dir))
     from torchrl.record.loggers.wandb import WandbLogger
 
-    return WandbLogger(exp_name, offline=wandb_offline(os.environ), save_dir=str(out_dir), project="beacon_rl",
-                       log_env_packages=False)
+    return WandbLogger(
+        exp_name, offline=wandb_offline(os.environ), save_dir=str(out_dir), project="beacon_rl", log_env_packages=False
+    )
 
 
 class DiffusionTrainer:
@@ -158,8 +159,12 @@ class DiffusionTrainer:
         """Continue from a checkpoint of the same row, dataset, policy config and trainer config."""
         state = read_checkpoint(path)
         check_checkpoint_matches(
-            state, path, row=self.dataset.row, policy_config=self.policy_config,
-            trainer_config=self.config.to_dict(), trainer_ignore=TrainerConfig.RESUMABLE,
+            state,
+            path,
+            row=self.dataset.row,
+            policy_config=self.policy_config,
+            trainer_config=self.config.to_dict(),
+            trainer_ignore=TrainerConfig.RESUMABLE,
             manifest=self.dataset.manifest,
         )
         self.policy.load_state_dict(state["model"])
@@ -215,8 +220,13 @@ class DiffusionTrainer:
             bar.update(1)
             if self.step % self.config.log_every == 0 or self.step == end:
                 elapsed = time.perf_counter() - t0
-                self._log({"loss": window_loss / window_steps, "lr": self.lr_scheduler.get_last_lr()[0],
-                           "steps_per_s": window_steps / elapsed})
+                self._log(
+                    {
+                        "loss": window_loss / window_steps,
+                        "lr": self.lr_scheduler.get_last_lr()[0],
+                        "steps_per_s": window_steps / elapsed,
+                    }
+                )
                 bar.set_postfix(loss=f"{window_loss / window_steps:.4f}")
                 window_loss, window_steps, t0 = 0.0, 0, time.perf_counter()
             if self.step % self.config.val_every == 0 or self.step == self.config.steps:
@@ -229,5 +239,10 @@ class DiffusionTrainer:
                 save_checkpoint(self.out_dir / "latest.pt", self.checkpoint_state())
         bar.close()
         save_checkpoint(self.out_dir / "latest.pt", self.checkpoint_state())
-        return {"step": self.step, "loss": last_loss, "best_val_loss": self.best_val_loss,
-                "latest": str(self.out_dir / "latest.pt"), "best": str(self.out_dir / "best.pt")}
+        return {
+            "step": self.step,
+            "loss": last_loss,
+            "best_val_loss": self.best_val_loss,
+            "latest": str(self.out_dir / "latest.pt"),
+            "best": str(self.out_dir / "best.pt"),
+        }

@@ -76,7 +76,9 @@ class CategoricalBelief(Transform):
         p_success = unlocked * (1.0 - self.epsilon)
         return torch.where(outcome, p_success, 1.0 - p_success)
 
-    def update(self, log_prior: torch.Tensor, angle: torch.Tensor, outcome: torch.Tensor, attempted: torch.Tensor) -> torch.Tensor:
+    def update(
+        self, log_prior: torch.Tensor, angle: torch.Tensor, outcome: torch.Tensor, attempted: torch.Tensor
+    ) -> torch.Tensor:
         """Normalised log posterior [B, n_bins]; rows without an attempt (or with impossible evidence) keep the prior."""
         log_posterior = log_prior + torch.log(self.likelihood(angle, outcome))
         log_total = torch.logsumexp(log_posterior, dim=-1, keepdim=True)

@@ -70,6 +70,10 @@ class GaussianSummary(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         batch, device = observation_spec.shape, observation_spec.device
         dtype = observation_spec[self.in_keys[0]].dtype
-        observation_spec[self.out_keys[0]] = Unbounded(shape=(*batch, STATE_DIM + len(_TRIU[0])), dtype=dtype, device=device)
-        ensure_composite(observation_spec, ENTROPY_KEY[0])["entropy"] = Unbounded(shape=(*batch, 1), dtype=dtype, device=device)
+        observation_spec[self.out_keys[0]] = Unbounded(
+            shape=(*batch, STATE_DIM + len(_TRIU[0])), dtype=dtype, device=device
+        )
+        ensure_composite(observation_spec, ENTROPY_KEY[0])["entropy"] = Unbounded(
+            shape=(*batch, 1), dtype=dtype, device=device
+        )
         return observation_spec

@@ -99,9 +99,7 @@ def systematic_resample(weights: torch.Tensor, num: int, generator: torch.Genera
     return systematic_draw(weights, num, offset)
 
 
-def draw_around(
-    estimate: torch.Tensor, std: torch.Tensor, num: int, generator: torch.Generator | None
-) -> torch.Tensor:
+def draw_around(estimate: torch.Tensor, std: torch.Tensor, num: int, generator: torch.Generator | None) -> torch.Tensor:
     """num particles [B, num, 6] around estimate [B, 6], Gaussian with std [B, 5] in (c_x, c_y, d, phi, r)."""
     noise = torch.randn(
         (*estimate.shape[:-1], num, 5), generator=generator, device=estimate.device, dtype=estimate.dtype
@@ -215,7 +213,9 @@ class ParticleFilter:
 
         rows = recovered.nonzero().squeeze(-1)
         if rows.numel() > 0:
-            states, log_post = _on_rows(rows, self._reseed, (states, log_post), estimate, std, gripper, contact, generator)
+            states, log_post = _on_rows(
+                rows, self._reseed, (states, log_post), estimate, std, gripper, contact, generator
+            )
 
         weights = log_post.exp()
         ess = effective_sample_size(weights)
@@ -256,7 +256,9 @@ class ParticleFilter:
         w = weights[:, None, :]
         mean = torch.bmm(w, states)
         spread = (torch.bmm(w, states.square()) - mean.square()).clamp_min(0.0).sqrt()
-        flat = (systematic_resample(weights, n, generator) + torch.arange(rows, device=weights.device)[:, None] * n).flatten()
+        flat = (
+            systematic_resample(weights, n, generator) + torch.arange(rows, device=weights.device)[:, None] * n
+        ).flatten()
         moved = states.reshape(-1, 6).index_select(0, flat).view(rows, n, 6)
         noise = torch.randn(moved.shape, generator=generator, device=moved.device, dtype=moved.dtype)
         moved = torch.addcmul(moved, self.roughening * spread, noise)
@@ -330,8 +332,14 @@ class ParticleBelief(Transform):
         batch = estimate.shape[:-1]
         flat_est, flat_std = estimate.reshape(-1, 6), std.reshape(-1, 5)
         states, weights = self.filter.initial(flat_est, flat_std, self._rng(estimate.device))
-        self._write(tensordict_reset, batch, states, weights, torch.full_like(weights[:, 0], float(weights.shape[-1])),
-                    torch.zeros_like(weights[:, 0], dtype=torch.bool))
+        self._write(
+            tensordict_reset,
+            batch,
+            states,
+            weights,
+            torch.full_like(weights[:, 0], float(weights.shape[-1])),
+            torch.zeros_like(weights[:, 0], dtype=torch.bool),
+        )
         return tensordict_reset
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
