@@ -5,11 +5,11 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs import CatTensors, Compose, DTypeCastTransform, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from beacon_rl.envs import StalkAlignEnv
-from beacon_rl.transforms import BELIEF_KINDS, GaussianSummary, gaussian_summary, stalk_belief_transforms
+from beacon_rl.transforms import GaussianSummary, InitialEstimate, ParticleBelief, PrivilegedState, gaussian_summary
 
 LOG_2PIE = math.log(2 * math.pi * math.e)
 
@@ -61,25 +61,30 @@ def test_gaussian_summary_is_batched_and_works_on_recorded_data():
     assert torch.allclose(out["belief_info", "entropy"][1, 2], h, atol=1e-4)
 
 
-def test_bad_jitter_and_kind():
+def test_bad_jitter():
     with pytest.raises(ValueError, match="jitter"):
         GaussianSummary(jitter=-1.0)
-    with pytest.raises(ValueError, match="unknown stalk belief kind 'histogram'"):
-        stalk_belief_transforms("histogram")
-    with pytest.raises(ValueError, match="no particle filter"):
-        stalk_belief_transforms("privileged", num_particles=10)
 
 
+# belief kind -> (its transforms, the keys of o_t): swapping the belief changes only this list
+BELIEFS = {
+    "init_estimate": (lambda: [InitialEstimate()], ["gripper", "contact", "belief"]),
+    "gaussian": (lambda: [ParticleBelief(num_particles=40), GaussianSummary()], ["gripper", "contact", "belief"]),
+    "privileged": (lambda: [PrivilegedState()], ["gripper", "contact", "belief"]),
+    "particles": (lambda: [ParticleBelief(num_particles=40)], ["gripper", "contact"]),
+}
 OBS_DIM = {"init_estimate": 11, "gaussian": 32, "privileged": 11, "particles": 5}
 
 
 def _env(kind, batch):
-    params = {"num_particles": 40} if kind in ("gaussian", "particles") else {}
-    return TransformedEnv(StalkAlignEnv(batch_size=[batch], seed=0), Compose(*stalk_belief_transforms(kind, **params)))
+    beliefs, keys = BELIEFS[kind]
+    cast = DTypeCastTransform(torch.int64, torch.float32, in_keys=["contact"])
+    stack = Compose(*beliefs(), cast, CatTensors(keys, "observation", del_keys=False, sort=False))
+    return TransformedEnv(StalkAlignEnv(batch_size=[batch], seed=0), stack)
 
 
 @pytest.mark.parametrize("batch", [1, 4])
-@pytest.mark.parametrize("kind", BELIEF_KINDS)
+@pytest.mark.parametrize("kind", BELIEFS)
 def test_every_stack_passes_check_env_specs(kind, batch):
     env = _env(kind, batch)
     check_env_specs(env, seed=0)

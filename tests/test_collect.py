@@ -7,13 +7,11 @@ import torch
 
 import beacon_rl.experiments.collect as collect_module
 from beacon_rl.cli import main
-from beacon_rl.data.demo_store import DatasetError, load_dataset
+from beacon_rl.data.dataset_store import DatasetError, load_dataset
 from beacon_rl.data.row_dataset import RowDataset, load_row_dataset
 from beacon_rl.envs.latched_door import LatchedDoorConfig
 from beacon_rl.experiments.collect import collect
-from beacon_rl.experiments.recording_stacks import parse_k
-from beacon_rl.experiments.rows import DOOR_ROWS, STALK_ROWS, get_row
-from beacon_rl.transforms.door_stacks import door_row_observation_size
+from beacon_rl.tasks import DOOR_ROWS, STALK_ROWS, door, get_row, parse_k
 
 PARTICLES = 16
 # Table 1 input sizes (DESIGN.md): gripper 4 + contact 1 + belief
@@ -95,9 +93,9 @@ def test_same_seed_same_bytes_other_seed_other_bytes(door_dataset, tmp_path):
 
 def test_every_door_row_reads_its_observation_size(door_dataset):
     for row in DOOR_ROWS:
-        ds = load_row_dataset(door_dataset[0], row)
+        ds = load_row_dataset(door_dataset[0], get_row(row))
         sample = ds[torch.tensor([0, len(ds) - 1])]
-        assert sample["observation"].shape == (2, 2, door_row_observation_size(row)), row
+        assert sample["observation"].shape == (2, 2, door.observation_size(row)), row
         assert sample["action"].shape == (2, 4, 5)
 
 
@@ -106,7 +104,7 @@ def test_every_stalk_row_reads_its_observation_size(stalk_dataset):
     assert manifest["k"] == "0:1" and manifest["particles"] == PARTICLES
     assert set(STALK_SIZES) == set(STALK_ROWS)
     for row in STALK_ROWS:
-        ds = load_row_dataset(path, row)
+        ds = load_row_dataset(path, get_row(row))
         sample = ds[torch.tensor([0, len(ds) - 1])]
         assert sample["observation"].shape == (2, 2, STALK_SIZES[row]), row
         assert sample["action"].shape == (2, 4, 4)
@@ -177,30 +175,30 @@ def test_broken_datasets_give_clear_errors(tmp_path):
     path = tmp_path / "d"
     _door(path, episodes=2, envs=2)
     with pytest.raises(DatasetError, match="belongs to the stalk domain"):
-        load_row_dataset(path, "beacon")
+        load_row_dataset(path, get_row("beacon"))
     with pytest.raises(DatasetError, match="does not exist"):
-        load_row_dataset(tmp_path / "missing", "PTHB")
+        load_row_dataset(tmp_path / "missing", get_row("PTHB"))
     memmap = path / "storage" / "belief.memmap"
     data = bytearray(memmap.read_bytes())
     data[5] ^= 0xFF
     memmap.write_bytes(bytes(data))
     with pytest.raises(DatasetError, match="checksum"):
-        load_row_dataset(path, "PTHB")
+        load_row_dataset(path, get_row("PTHB"))
     memmap.write_bytes(bytes(data[:-4]))
     with pytest.raises(DatasetError, match="truncated or corrupted: storage/belief.memmap"):
-        load_row_dataset(path, "PTHB")
+        load_row_dataset(path, get_row("PTHB"))
     manifest = json.loads((path / "manifest.json").read_text())
     (path / "manifest.json").write_text(json.dumps({**manifest, "format": "other"}))
     with pytest.raises(DatasetError, match="has format 'other'"):
-        load_row_dataset(path, "PTHB")
+        load_row_dataset(path, get_row("PTHB"))
     (path / "manifest.json").unlink()
     with pytest.raises(DatasetError, match="no manifest.json"):
-        load_row_dataset(path, "PTHB")
+        load_row_dataset(path, get_row("PTHB"))
 
 
 def test_every_registered_demonstrator_builds_for_its_domain():
-    from beacon_rl.experiments.recording_stacks import env_config
     from beacon_rl.experts import DEMONSTRATORS, demonstrator_names, make_demonstrator
+    from beacon_rl.tasks import env_config
 
     assert demonstrator_names("stalk") == ["belief", "belief_markov", "privileged"] and demonstrator_names("door") == [
         "belief"

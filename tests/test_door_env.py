@@ -222,9 +222,9 @@ def test_belief_reading_probe_solves_the_task(tmp_path, capsys):
     """`beacon demo --domain door`: the task is solvable within 500 steps by reading the belief."""
     import argparse
 
-    from beacon_rl.experiments import door_demo
+    from beacon_rl.experiments.filter_probe import probe_door
 
-    assert door_demo.run(argparse.Namespace(envs=16, seed=0, out=str(tmp_path))) == 0
+    assert probe_door(argparse.Namespace(envs=16, seed=0, out=str(tmp_path))) == 0
     summary = [line for line in capsys.readouterr().out.splitlines() if line.startswith("first episodes")][0]
     assert "success 1.00 (16/16)" in summary
     assert (tmp_path / "door_belief.png").stat().st_size > 0 and (tmp_path / "door_frame.png").stat().st_size > 0

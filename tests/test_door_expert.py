@@ -4,9 +4,9 @@ import torch
 from tensordict import TensorDict
 
 from beacon_rl.envs.latched_door import HANDLE, LATCH, NONE, LatchedDoorConfig
-from beacon_rl.experiments.recording_stacks import make_recording_env
 from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
 from beacon_rl.experts.door_belief import BeliefDoorExpert
+from beacon_rl.tasks import make_recording_env
 
 CONFIG = LatchedDoorConfig()
 H = 6  # bins per direction with the default 12: inner edges 60, 65, ..., 85, outer edges 65, ..., 90

@@ -5,11 +5,16 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from beacon_rl.envs.latched_door import LatchedDoorConfig
+from beacon_rl.tasks import DOOR_ROWS, door, get_row
+from beacon_rl.tasks.eval_stack import make_row_env
 from beacon_rl.transforms.door_features import DoorAttemptHistory
-from beacon_rl.transforms.door_stacks import DOOR_ROWS, door_row_observation_size, make_door_row_env
 
 DOCUMENTED = {"P": 4, "PTH": 34, "PTHB": 58, "PTHBO": 60, "PTHO": 36}
 CONFIG = LatchedDoorConfig()
+
+
+def make_door_row_env(row, batch=1, seed=0):
+    return make_row_env(get_row(row), batch, CONFIG, seed)
 
 
 @pytest.mark.parametrize("row", DOOR_ROWS)
@@ -18,14 +23,14 @@ def test_row_passes_specs_with_documented_size(row, batch):
     env = make_door_row_env(row, batch, seed=0)
     check_env_specs(env, seed=0)
     td = env.rollout(3)
-    assert td["next", "observation"].shape == (batch, 3, DOCUMENTED[row]) == (batch, 3, door_row_observation_size(row))
+    assert td["next", "observation"].shape == (batch, 3, DOCUMENTED[row]) == (batch, 3, door.observation_size(row))
     assert td["next", "observation"].dtype == torch.float32
 
 
 def test_sizes_follow_bins_and_window():
-    assert door_row_observation_size("PTHB", n_bins=8, window=2) == 4 + 6 + 12 + 16
-    env = make_door_row_env("PTHBO", 2, seed=0, n_bins=8, window=2)
-    assert env.reset()["observation"].shape == (2, 4 + 6 + 12 + 16 + 2)
+    assert door.observation_size("PTHB", n_bins=8, window=2) == 4 + 6 + 12 + 16
+    td = door.make_recording_env(2, CONFIG, 0, n_bins=8, window=2).reset()
+    assert td["belief"].shape == (2, 16) and td["attempt_history"].shape == (2, 12)
 
 
 def test_observation_layout_is_the_row_order():
@@ -38,7 +43,7 @@ def test_observation_layout_is_the_row_order():
     torch.testing.assert_close(obs[..., 34:58], td["belief"])
     torch.testing.assert_close(obs[..., 58:], td["truth", "thresholds"])
     p_only = make_door_row_env("P", 3, seed=0).reset()
-    assert "belief" not in p_only.keys() and "tactile" not in p_only.keys()
+    assert torch.equal(p_only["observation"], p_only["proprio"])
 
 
 def _step(env, td, dx=0.0, dy=0.0, dpsi=0.0, grip=-1.0, pull=0.0):
@@ -48,7 +53,7 @@ def _step(env, td, dx=0.0, dy=0.0, dpsi=0.0, grip=-1.0, pull=0.0):
 
 
 def test_tactile_and_history_record_attempts_only():
-    env = make_door_row_env("PTH", 2, seed=0, window=2)
+    env = door.make_recording_env(2, CONFIG, 0, window=2)
     td = env.reset()
     base = env.base_env
     base.ee = torch.tensor(CONFIG.handle_pos).expand(2, 2).clone()  # start at the handle

@@ -9,8 +9,6 @@ from tensordict import TensorDict
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from beacon_rl.experiments.billiard import BilliardSearch
-from beacon_rl.experiments.collect import derive_seed
 from beacon_rl.experiments.evaluate import (
     DOOR_METRICS,
     ENV_STREAM,
@@ -20,10 +18,11 @@ from beacon_rl.experiments.evaluate import (
     run_first_episodes,
     stalk_metrics,
 )
-from beacon_rl.experiments.recording_stacks import env_config, make_recording_env
 from beacon_rl.experiments.rollouts import first_episodes
-from beacon_rl.experiments.rows import ROWS
 from beacon_rl.experiments.stats import rate_with_interval, running_mean_std, wilson_interval
+from beacon_rl.experts.billiard import BilliardSearch
+from beacon_rl.seeding import derive_seed
+from beacon_rl.tasks import ROWS, env_config, make_recording_env
 
 
 def test_wilson_interval_matches_hand_computed_values():
@@ -222,11 +221,13 @@ def test_billiard_deflects_within_its_angle():
 
 def test_beacon_eval_writes_the_listed_metrics(tmp_path):
     from beacon_rl.cli import main
-    from beacon_rl.experiments.reproduce import PRESETS, collect_demos, train_row
+    from beacon_rl.experiments.reproduce import PRESETS, collect_demos
+    from beacon_rl.experiments.training import train_row
 
     tiny = PRESETS["tiny"]
     demos = collect_demos("door", tmp_path, tiny, seed=0, progress=False)
-    best = train_row(ROWS["PTHB"], demos["door_belief"], tmp_path / "train", tiny, 0, None, progress=False)
+    overrides = tiny.training_overrides(ROWS["PTHB"], 0)
+    best = train_row(ROWS["PTHB"], demos["door_belief"], tmp_path / "train", overrides, None, progress=False)
     out = tmp_path / "eval"
     assert (
         main(

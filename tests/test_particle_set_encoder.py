@@ -5,10 +5,10 @@ import torch
 from tensordict import TensorDict
 
 from beacon_rl import cli
-from beacon_rl.data.demo_store import write_dataset
-from beacon_rl.experiments.rows import get_row
+from beacon_rl.data.dataset_store import write_dataset
 from beacon_rl.modules import ParticleSetEncoder
 from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+from beacon_rl.tasks import get_row
 from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 from beacon_rl.transforms.resampling import systematic_draw
 

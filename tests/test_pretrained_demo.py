@@ -6,7 +6,7 @@ import json
 import pytest
 import torch
 
-from beacon_rl.experiments.pretrained_demo import BEACON_ROW, pretrained_checkpoint
+from beacon_rl.experiments.showcase import BEACON_ROW, pretrained_checkpoint
 from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 
 
@@ -21,7 +21,7 @@ def test_shipped_checkpoints_load_as_the_beacon_rows(domain):
 
 
 def test_demo_runs_the_pretrained_door_policy(tmp_path, capsys):
-    from beacon_rl.experiments import demo
+    from beacon_rl.cli import demo
 
     args = argparse.Namespace(domain="door", envs=4, seed=0, out=str(tmp_path), videos=1, probe=False, train=False)
     assert demo.run(args) == 0
@@ -46,8 +46,8 @@ def test_export_keeps_the_actions(tmp_path):
 
 
 def test_missing_checkpoint_is_a_clear_error(monkeypatch, tmp_path):
-    from beacon_rl.experiments import pretrained_demo
+    from beacon_rl.experiments import showcase
 
-    monkeypatch.setattr(pretrained_demo, "PRETRAINED", tmp_path)
+    monkeypatch.setattr(showcase, "PRETRAINED", tmp_path)
     with pytest.raises(FileNotFoundError, match="beacon demo --train"):
-        pretrained_demo.pretrained_checkpoint("stalk")
+        showcase.pretrained_checkpoint("stalk")

@@ -5,10 +5,11 @@ import json
 
 import pytest
 
-from beacon_rl.data.demo_store import read_manifest
+from beacon_rl.cli.reproduce import preset_from_args
+from beacon_rl.data.dataset_store import read_manifest
 from beacon_rl.experiments.evaluate import DOOR_METRICS, STALK_METRICS
-from beacon_rl.experiments.reproduce import PRESETS, collect_demos, preset_from_args, reproduce
-from beacon_rl.experiments.rows import DOOR_ROWS, ROWS, STALK_ROWS
+from beacon_rl.experiments.reproduce import PRESETS, collect_demos, reproduce
+from beacon_rl.tasks import DOOR_ROWS, ROWS, STALK_ROWS
 
 
 @pytest.mark.parametrize("domain", ["stalk", "door"])
@@ -45,7 +46,7 @@ def test_reproduce_options_are_checked(tmp_path):
     with pytest.raises(ValueError, match="--demos must be >= 1"):
         preset_from_args(argparse.Namespace(demos=0, **options))
     name, preset = preset_from_args(argparse.Namespace(demos=3, **options))
-    assert name == "quick+overrides" and preset.demos == 3 and preset.steps == PRESETS["quick"].steps
+    assert name == "quick+overrides" and preset.demos == 3 and preset.training == PRESETS["quick"].training
     assert preset.stalk_demonstrator == "belief"
     _, markov = preset_from_args(argparse.Namespace(demos=None, **{**options, "stalk_demonstrator": "belief_markov"}))
     assert markov.stalk_demonstrator == "belief_markov"

@@ -2,7 +2,7 @@
 
 import pytest
 
-from beacon_rl.experiments.rows import DEMO_SETS, DOOR_ROWS, ROWS, STALK_ROWS, get_row
+from beacon_rl.tasks import DEMO_SETS, DOOR_ROWS, ROWS, STALK_ROWS, get_row
 
 
 def test_rows_match_the_design_names():
@@ -16,7 +16,7 @@ def test_rows_match_the_design_names():
     )
     assert DOOR_ROWS == ("P", "PTH", "PTHB", "PTHBO", "PTHO")
     for row in ROWS.values():
-        assert DEMO_SETS[row.demos][0] == row.domain
+        assert DEMO_SETS[row.demos].domain == row.domain
 
 
 def test_privileged_on_init_estimate_swaps_only_the_belief_at_eval():

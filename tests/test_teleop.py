@@ -13,10 +13,10 @@ from PIL import Image  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
 from beacon_rl.cli import COMMANDS, build_parser, main  # noqa: E402
-from beacon_rl.data.demo_store import load_dataset, write_dataset  # noqa: E402
-from beacon_rl.experiments.recording_stacks import record_keys  # noqa: E402
+from beacon_rl.data.dataset_store import load_dataset, write_dataset  # noqa: E402
 from beacon_rl.experts.teleop import WINDOW_SIZE, Command, belief_heatmap, key_event  # noqa: E402
-from beacon_rl.experts.teleop_cli import make_session  # noqa: E402
+from beacon_rl.experts.teleop import make_teleop_session as make_session  # noqa: E402
+from beacon_rl.tasks import record_keys  # noqa: E402
 
 PARTICLES = 32
 
@@ -193,7 +193,7 @@ def test_door_episode_opens_the_door_and_is_saved(tmp_path):
 
 
 def test_cli_lists_keys_and_runs_from_the_event_queue(tmp_path, capsys):
-    assert COMMANDS["teleop"] == "beacon_rl.experts.teleop_cli"
+    assert COMMANDS["teleop"] == "beacon_rl.cli.teleop"
     with pytest.raises(SystemExit):
         build_parser().parse_args(["teleop", "--help"])
     text = capsys.readouterr().out
@@ -209,8 +209,8 @@ def test_cli_lists_keys_and_runs_from_the_event_queue(tmp_path, capsys):
 
 def test_truncated_episode_is_not_saved_and_counts_as_discarded(tmp_path):
     from beacon_rl.envs.stalk_align import StalkAlignConfig
-    from beacon_rl.experiments.recording_stacks import make_recording_env
     from beacon_rl.experts.teleop import TeleopSession
+    from beacon_rl.tasks import make_recording_env
 
     env = make_recording_env("stalk", 1, StalkAlignConfig(max_steps=3), seed=0, particles=PARTICLES)
     session = TeleopSession(env, "stalk", tmp_path / "demos", {"seed": 0, "k": "1.0", "particles": PARTICLES})

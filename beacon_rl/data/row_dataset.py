@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from beacon_rl.data.demo_store import DatasetError, episode_bounds, load_dataset
+from beacon_rl.data.dataset_store import DatasetError, episode_bounds, load_dataset
 
 
 def flat_features(steps: TensorDictBase, keys: Sequence) -> torch.Tensor:
@@ -75,14 +75,12 @@ class RowDataset:
         return out
 
 
-def load_row_dataset(data_dir, row: str, obs_horizon: int = 2, pred_horizon: int = 4) -> RowDataset:
-    """The samples of a named Table 1 / Table 2 row from a dataset folder written by `beacon collect`."""
-    from beacon_rl.experiments.rows import get_row
-
-    spec = get_row(row)
+def load_row_dataset(data_dir, row, obs_horizon: int = 2, pred_horizon: int = 4) -> RowDataset:
+    """The samples of a table row (a tasks.RowSpec: its name, domain, train and window keys) from a
+    dataset folder written by `beacon collect`."""
     steps, manifest = load_dataset(data_dir)
-    if manifest.get("domain") != spec.domain:
+    if manifest.get("domain") != row.domain:
         raise DatasetError(
-            f"row {row!r} belongs to the {spec.domain} domain, {data_dir} holds {manifest.get('domain')}"
+            f"row {row.name!r} belongs to the {row.domain} domain, {data_dir} holds {manifest.get('domain')}"
         )
-    return RowDataset(steps, manifest, row, spec.train_keys, spec.window_keys, obs_horizon, pred_horizon)
+    return RowDataset(steps, manifest, row.name, row.train_keys, row.window_keys, obs_horizon, pred_horizon)

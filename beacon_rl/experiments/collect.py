@@ -1,6 +1,6 @@
 """`beacon collect`: record scripted demonstrations of one domain into a dataset folder.
 
-Episodes run in batches of B envs through the recording stack (recording_stacks.py); every
+Episodes run in batches of B envs through the recording stack (tasks.make_recording_env); every
 env contributes its first episode (rollouts.first_episodes), so kept episodes are not
 biased towards short ones. Batch i seeds its env, its particle filter and its demonstrator
 from (seed, i), so one seed reproduces the dataset byte for byte. Episodes are taken in
@@ -11,15 +11,16 @@ ones before the N-th success are counted as discarded (in the manifest). With
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from beacon_rl.data.demo_store import MANIFEST, write_dataset
-from beacon_rl.experiments.recording_stacks import (
+from beacon_rl.data.dataset_store import MANIFEST, write_dataset
+from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
+from beacon_rl.experts import make_demonstrator
+from beacon_rl.tasks import (
     DOMAINS,
     env_config,
     make_recording_env,
@@ -27,10 +28,7 @@ from beacon_rl.experiments.recording_stacks import (
     record_keys,
     record_next_keys,
 )
-from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
-from beacon_rl.experts import make_demonstrator
 
-HELP = "record scripted demonstrations (one domain, one demonstrator) into a dataset folder"
 MAX_RUNS_PER_EPISODE = 10  # give up when the demonstrator needs more than this many runs per kept episode
 
 
@@ -127,46 +125,3 @@ def run_statistics(outcomes, lengths: torch.Tensor) -> dict:
     if "contacts" in outcomes.keys():
         stats["mean_contacts"] = float(outcomes.get("contacts").float().mean())
     return stats
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--domain", choices=DOMAINS, required=True)
-    parser.add_argument(
-        "--demonstrator", required=True, help="belief | belief_markov | privileged (stalk), belief (door)"
-    )
-    parser.add_argument("--episodes", type=int, required=True, help="N episodes to store")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--k", default=None, help='stalk estimate noise scale: "1.0" or a range "0:1" (default 1.0)')
-    parser.add_argument("--out", required=True, help="dataset folder to write")
-    parser.add_argument("--envs", type=int, default=50, help="batch size B of the env")
-    parser.add_argument("--keep-failed", action="store_true", help="also store failed episodes")
-    parser.add_argument("--particles", type=int, default=1000, help="particles N of the stalk filter")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
-
-
-def run(args: argparse.Namespace) -> int:
-    manifest = collect(
-        args.domain,
-        args.demonstrator,
-        args.episodes,
-        args.seed,
-        args.out,
-        k=args.k,
-        envs=args.envs,
-        keep_failed=args.keep_failed,
-        particles=args.particles,
-        overwrite=args.overwrite,
-    )
-    s = manifest["expert"]
-    extra = "".join(
-        f", {label} {s[key]:.2f}"
-        for key, label in (("mean_n_grasp", "mean n_grasp"), ("mean_contacts", "mean contacts"))
-        if key in s
-    )
-    print(
-        f"{manifest['domain']}/{manifest['demonstrator']}: success {s['success_rate']:.1%} over "
-        f"{manifest['episodes_run']} episodes, mean length {s['mean_steps']:.1f} steps{extra}; "
-        f"stored {manifest['episodes']} episodes ({manifest['steps']} steps), discarded {manifest['discarded']} "
-        f"-> {args.out}"
-    )
-    return 0

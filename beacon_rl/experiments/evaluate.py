@@ -1,6 +1,6 @@
 """`beacon eval`: evaluate a trained row on seeded episodes, each counted exactly once.
 
-Episodes run in batches of B envs (the row's eval stack, eval_stacks.py) through a TorchRL
+Episodes run in batches of B envs (the row's eval stack, tasks/eval_stack.py) through a TorchRL
 Collector; every env contributes its first episode, whatever its length (rollouts.first_episodes),
 so the rates are over all N episodes, not over the first ones to finish. Batch i seeds its env,
 its particle filter and the policy's sampling noise from (seed, i) on streams of their own, so
@@ -17,10 +17,7 @@ Metrics (metrics.json), over the N episodes, at each one's last step:
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import functools
-import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -29,14 +26,11 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from beacon_rl.experiments.collect import derive_seed
-from beacon_rl.experiments.eval_stacks import eval_policy, make_eval_env
-from beacon_rl.experiments.recording_stacks import env_config, parse_k, record_next_keys
 from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
-from beacon_rl.experiments.rows import RowSpec, get_row
 from beacon_rl.experiments.stats import rate_with_interval, running_mean_std
-
-HELP = "evaluate a trained row's checkpoint on N seeded episodes (each counted once): metrics.json, videos"
+from beacon_rl.seeding import derive_seed
+from beacon_rl.tasks import RowSpec, env_config, record_next_keys
+from beacon_rl.tasks.eval_stack import eval_policy, make_eval_env
 
 ENTROPY = ("belief_info", "entropy")
 STALK_METRICS = (
@@ -254,25 +248,6 @@ def save_videos(row: RowSpec, episodes: list, out, config, size: int = 256, fps:
     ]
 
 
-def log_run(logger, config: dict, metrics: dict, media: dict[str, Path] | None = None) -> None:
-    """Config, scalar metrics and media files (PNG plots, GIFs) of a run to a torchrl logger (None: nothing)."""
-    if logger is None:
-        return
-    logger.log_hparams({k: json.dumps(v) if isinstance(v, (list, tuple, dict)) else v for k, v in config.items()})
-    for name, value in metrics.items():
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            logger.log_scalar(f"eval/{name}", float(value))
-    for name, path in (media or {}).items():
-        path = Path(path)
-        if type(logger).__name__ == "WandbLogger":
-            import wandb
-
-            item = wandb.Video(str(path), format="gif") if path.suffix == ".gif" else wandb.Image(str(path))
-            logger.experiment.log({name: item})
-        else:  # CSV: the file stays in the run folder, the log records where
-            logger.experiment.add_text(name, str(path))
-
-
 def format_table(rows: dict[str, dict]) -> str:
     """A short fixed-width table of rows -> metrics (rates with their 95% interval and trial count)."""
     lines = []
@@ -300,81 +275,3 @@ def format_table(rows: dict[str, dict]) -> str:
 def checkpoint_particles(state: dict) -> int:
     """The filter size the row's demonstrations were recorded with (1000 if the manifest does not say)."""
     return int(state.get("manifest", {}).get("particles", 1000))
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from beacon_rl.modules.diffusion_policy import SAMPLERS
-    from beacon_rl.trainers.diffusion_trainer import LOGGERS
-
-    parser.add_argument("--checkpoint", required=True, help="best.pt / latest.pt written by `beacon train`")
-    parser.add_argument("--episodes", type=int, default=100, help="N evaluation episodes (each counted once)")
-    parser.add_argument("--seed", type=int, default=0, help="seeds the N initial states (same for every row)")
-    parser.add_argument("--k", default=None, help="stalk initial-estimate noise scale (default 1.0); none for the door")
-    parser.add_argument("--out", required=True, help="run folder: metrics.json, config.json, videos")
-    parser.add_argument("--envs", type=int, default=50, help="batch size B of the env")
-    parser.add_argument(
-        "--workers",
-        type=int,
-        default=1,
-        help="W processes (MultiSyncCollector), each running B / W envs; 1: one batched env here",
-    )
-    parser.add_argument("--sampler", choices=SAMPLERS, default=None, help="override the stored sampler")
-    parser.add_argument("--inference-steps", type=int, default=None, help="override the stored DDIM step count")
-    parser.add_argument("--particles", type=int, default=None, help="filter particles N (default: the demos')")
-    parser.add_argument(
-        "--max-steps", type=int, default=None, help="cap episodes at this many steps (default: the env's)"
-    )
-    parser.add_argument("--videos", type=int, default=0, help="V extra episodes saved as GIFs with the belief")
-    parser.add_argument("--logger", choices=LOGGERS, default="csv")
-    parser.add_argument("--no-progress", action="store_true")
-
-
-def run(args: argparse.Namespace) -> int:
-    from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
-    from beacon_rl.trainers.diffusion_trainer import make_logger
-
-    state = read_checkpoint(args.checkpoint)
-    row = get_row(state["row"])
-    k = parse_k(args.k, row.domain)
-    policy = load_policy(args.checkpoint, sampler=args.sampler, num_inference_steps=args.inference_steps)
-    particles = args.particles if args.particles is not None else checkpoint_particles(state)
-    config = env_config(row.domain, k)
-    if args.max_steps is not None:
-        if args.max_steps < 1:
-            raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
-        config = dataclasses.replace(config, max_steps=args.max_steps)
-    result = evaluate_policy(
-        row,
-        policy,
-        args.episodes,
-        args.seed,
-        config,
-        num_envs=args.envs,
-        particles=particles,
-        showcase=args.videos,
-        progress=not args.no_progress,
-        workers=args.workers,
-    )
-    metrics = result.metrics
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    run_config = {
-        "checkpoint": str(args.checkpoint),
-        "row": row.name,
-        "episodes": args.episodes,
-        "seed": args.seed,
-        "k": k,
-        "max_steps": config.max_steps,
-        "envs": args.envs,
-        "workers": args.workers,
-        "particles": particles,
-        "sampler": policy.config.sampler,
-        "inference_steps": policy.config.num_inference_steps,
-    }
-    (out / "config.json").write_text(json.dumps(run_config, indent=2))
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    videos = save_videos(row, result.showcase, out / "videos", config)
-    log_run(make_logger(args.logger, out, f"eval_{row.name}"), run_config, metrics, {p.stem: p for p in videos})
-    print(format_table({row.name: metrics}))
-    print(f"wrote {out / 'metrics.json'}" + (f" and {len(videos)} GIF(s) in {out / 'videos'}" if videos else ""))
-    return 0

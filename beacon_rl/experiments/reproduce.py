@@ -18,98 +18,81 @@ row); "quick" finishes in under 15 minutes on 2 cores; "tiny" is the test's smok
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from beacon_rl.data.demo_store import MANIFEST
-from beacon_rl.experiments.billiard import BilliardSearch
+from beacon_rl.data.dataset_store import MANIFEST
 from beacon_rl.experiments.collect import collect
 from beacon_rl.experiments.evaluate import (
     ENTROPY,
     entropy_trace,
     evaluate_policy,
     format_table,
-    log_run,
     run_first_episodes,
     save_videos,
 )
-from beacon_rl.experiments.recording_stacks import env_config, make_recording_env, parse_k
-from beacon_rl.experiments.rows import DEMO_SETS, DOOR_ROWS, ROWS, STALK_ROWS
+from beacon_rl.experiments.training import train_row
+from beacon_rl.experts.billiard import BilliardSearch
+from beacon_rl.tasks import DEMO_SETS, DOMAIN_ROWS, ROWS, env_config, make_recording_env, parse_k
+from beacon_rl.trainers.loggers import finish, log_run, make_logger
 
-HELP = "run a domain's whole experiment: collect demos, train and evaluate every row, write results.md/json and plots"
-DOMAIN_ROWS = {"stalk": STALK_ROWS, "door": DOOR_ROWS}
 ABLATION_K = ("0.1", "0.5", "1.0")
 STALK_BELIEF_DEMONSTRATORS = ("belief", "belief_markov")  # the phase machine, the Markovian one
-LOGGERS = ("csv", "wandb", "none")
 
 
 @dataclass(frozen=True)
 class Preset:
-    """Sizes of one reproduction. eval_max_steps caps evaluation episodes (None: the env's own cap,
-    400 stalk / 500 door steps); showcase: GIF episodes per row; stalk_demonstrator: which
-    belief-reading stalk demonstrator records the belief sets (STALK_BELIEF_DEMONSTRATORS)."""
+    """Sizes of one reproduction. training: overrides of the policy and trainer configs (see
+    experiments.training.build_configs); encoder: overrides of the particle-set encoder's settings
+    (rows whose condition is "particle_set"); eval_max_steps caps evaluation episodes (None: the
+    env's own cap, 400 stalk / 500 door steps); showcase: GIF episodes per row; stalk_demonstrator:
+    which belief-reading stalk demonstrator records the belief sets (STALK_BELIEF_DEMONSTRATORS)."""
 
     demos: int
-    steps: int
     episodes: int
     envs: int
     particles: int
-    batch_size: int
-    lr: float = 1e-3
-    down_dims: tuple = (32, 64, 128)
-    sampler: str = "ddpm"
-    inference_steps: int = 10
-    encoder: dict = dataclasses.field(default_factory=dict)  # particle-set encoder kwargs
+    training: dict
+    encoder: dict = dataclasses.field(default_factory=dict)
     showcase: int = 2
     eval_max_steps: int | None = None
     keep_failed: bool = False
     stalk_demonstrator: str = "belief"
 
+    def training_overrides(self, row, seed: int) -> dict:
+        """The row's training settings under this preset."""
+        encoder = (
+            {"condition_kwargs": {**row.condition_kwargs, **self.encoder}} if row.condition == "particle_set" else {}
+        )
+        return {**self.training, **encoder, "seed": seed}
+
 
 PRESETS = {
     # the paper: 50 demos per setting; >= 100 eval episodes per row (ablation: 100 per k). Evaluation samples
     # with DDIM-10 (the paper: DDPM-100, 10x the time here; `beacon eval --sampler ddpm` runs it)
-    "full": Preset(
-        demos=50,
-        steps=3000,
-        episodes=100,
-        envs=50,
-        particles=1000,
-        batch_size=256,
-        sampler="ddim",
-        encoder={"num_particles": 64},
-    ),
+    "full": Preset(demos=50, episodes=100, envs=50, particles=1000, training={"steps": 3000, "sampler": "ddim"}),
     # < 15 min on 2 cores: 20 demos, 1500 steps, 20 episodes, 200 particles, DDIM-10, small U-Net
     "quick": Preset(
         demos=20,
-        steps=1500,
         episodes=20,
         envs=20,
         particles=200,
-        batch_size=64,
-        down_dims=(16, 32),
-        sampler="ddim",
+        training={"steps": 1500, "batch_size": 64, "down_dims": (16, 32), "sampler": "ddim"},
         encoder={"latent_dim": 32, "embed_dim": 32, "num_particles": 64},
         showcase=1,
     ),
     # the end-to-end test: everything tiny, episodes capped at 30 steps
     "tiny": Preset(
         demos=2,
-        steps=2,
         episodes=2,
         envs=2,
         particles=16,
-        batch_size=8,
-        down_dims=(8, 16),
-        sampler="ddim",
-        inference_steps=2,
+        training={"steps": 2, "batch_size": 8, "down_dims": (8, 16), "sampler": "ddim", "num_inference_steps": 2},
         encoder={"latent_dim": 8, "embed_dim": 8, "num_heads": 2, "num_particles": 8},
         showcase=1,
         eval_max_steps=30,
@@ -118,34 +101,11 @@ PRESETS = {
 }
 
 
-def make_row_logger(kind: str, out: Path, row: str, group: str):
-    """The row's logger run: CSV under out/logs/ROW, or a wandb run in the reproduction's group."""
-    if kind not in LOGGERS:
-        raise ValueError(f"logger must be one of {LOGGERS}, got {kind!r}")
-    if kind == "none":
-        return None
-    if kind == "csv":
-        from torchrl.record.loggers.csv import CSVLogger
-
-        return CSVLogger(exp_name=row, log_dir=str(out / "logs"))
-    from torchrl.record.loggers.wandb import WandbLogger
-
-    from beacon_rl.trainers.diffusion_trainer import wandb_offline
-
-    return WandbLogger(
-        f"{group}/{row}",
-        offline=wandb_offline(os.environ),
-        save_dir=str(out / "logs"),
-        project="beacon_rl",
-        group=group,
-        log_env_packages=False,
-    )
-
-
 def collect_demos(domain: str, out: Path, preset: Preset, seed: int, progress: bool) -> dict[str, Path]:
     """Every demonstration set of the domain (kept if already written), by name -> folder."""
     folders = {}
-    for i, (name, (set_domain, demonstrator, k)) in enumerate(DEMO_SETS.items()):
+    for i, (name, demo_set) in enumerate(DEMO_SETS.items()):
+        set_domain, demonstrator, k = demo_set.domain, demo_set.demonstrator, demo_set.k
         if set_domain != domain:
             continue
         folder = out / "demos" / name
@@ -166,40 +126,6 @@ def collect_demos(domain: str, out: Path, preset: Preset, seed: int, progress: b
             )
         folders[name] = folder
     return folders
-
-
-def train_row(row, data: Path, out: Path, preset: Preset, seed: int, logger, progress: bool) -> Path:
-    """Train (or resume) the row's policy; returns its best.pt."""
-    from beacon_rl.data.row_dataset import load_row_dataset
-    from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
-    from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer, TrainerConfig
-
-    dataset = load_row_dataset(data, row.name)
-    sample = dataset[dataset.episode_index.new_zeros(1)]
-    policy_config = DiffusionPolicyConfig(
-        obs_dim=sample["observation"].shape[-1],
-        action_dim=sample["action"].shape[-1],
-        down_dims=preset.down_dims,
-        sampler=preset.sampler,
-        num_inference_steps=preset.inference_steps,
-        condition=row.condition,
-        condition_kwargs=dict(preset.encoder) if row.condition == "particle_set" else {},
-    )
-    steps = preset.steps
-    trainer_config = TrainerConfig(
-        steps=steps,
-        batch_size=preset.batch_size,
-        lr=preset.lr,
-        warmup_steps=max(1, min(200, steps // 10)),
-        val_every=min(250, steps),
-        checkpoint_every=min(500, steps),
-        seed=seed,
-    )
-    trainer = DiffusionTrainer(dataset, policy_config, trainer_config, out, logger)
-    if (out / "latest.pt").exists():
-        trainer.resume(out / "latest.pt")
-    trainer.fit(progress=progress)
-    return out / "best.pt"
 
 
 def _config(domain: str, preset: Preset, k: str | None = None):
@@ -318,9 +244,11 @@ def reproduce(
     for name in DOMAIN_ROWS[domain]:
         row = ROWS[name]
         row_dir = out / "rows" / name
-        run_logger = make_row_logger(logger, out, name, group)
+        run_logger = make_logger(logger, out / "logs", name, group=group)
         if row.trained_as is None:
-            best = train_row(row, demos[row.demos], row_dir / "train", preset, seed, run_logger, progress)
+            best = train_row(
+                row, demos[row.demos], row_dir / "train", preset.training_overrides(row, seed), run_logger, progress
+            )
         else:  # the same training as another row (same data, keys and seed): evaluate that row's policy
             best = out / "rows" / row.trained_as / "train" / "best.pt"
         policy = load_policy(best, row=row.trained_as or name)
@@ -345,8 +273,7 @@ def reproduce(
             {p.stem: p for p in videos},
         )
         results["rows"][name], evaluations[name] = ev.metrics, (policy, ev)
-        if run_logger is not None and hasattr(run_logger, "experiment") and hasattr(run_logger.experiment, "finish"):
-            run_logger.experiment.finish()
+        finish(run_logger)
     figures = {}
     if domain == "stalk":
         policy, beacon = evaluations["beacon"]
@@ -397,54 +324,10 @@ def reproduce(
             )
     (out / "results.json").write_text(json.dumps(results, indent=2))
     (out / "results.md").write_text(results_markdown(domain, results, preset_name))
-    summary_logger = make_row_logger(logger, out, "figures", group)
+    summary_logger = make_logger(logger, out / "logs", "figures", group=group)
     log_run(summary_logger, {"domain": domain, "preset": preset_name, "seed": seed}, {}, figures)
     print(format_table(results["rows"]))
     print(
         f"reproduction of {domain} ({preset_name}) took {time.perf_counter() - started:.0f} s -> {out / 'results.md'}"
     )
     return results
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--domain", choices=sorted(DOMAIN_ROWS), required=True)
-    parser.add_argument("--quick", action="store_true", help="the quick preset (< 15 min on 2 cores); see README")
-    parser.add_argument("--out", required=True, help="reproduction folder")
-    parser.add_argument("--demos", type=int, default=None, help="demonstrations per set (full: 50)")
-    parser.add_argument("--episodes", type=int, default=None, help="evaluation episodes per row (full: 100)")
-    parser.add_argument("--steps", type=int, default=None, help="training steps per row (full: 3000)")
-    parser.add_argument("--envs", type=int, default=None, help="batch size B of the eval env")
-    parser.add_argument(
-        "--stalk-demonstrator",
-        choices=STALK_BELIEF_DEMONSTRATORS,
-        default=None,
-        help="who records the stalk belief demos (default: belief, the phase machine)",
-    )
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--logger", choices=LOGGERS, default="csv")
-    parser.add_argument("--no-progress", action="store_true")
-
-
-def preset_from_args(args: argparse.Namespace) -> tuple[str, Preset]:
-    name = "quick" if args.quick else "full"
-    overrides = {f: getattr(args, f) for f in ("demos", "episodes", "steps", "envs") if getattr(args, f) is not None}
-    for field, value in overrides.items():
-        if value < 1:
-            raise ValueError(f"--{field} must be >= 1, got {value}")
-    if args.stalk_demonstrator is not None:
-        overrides["stalk_demonstrator"] = args.stalk_demonstrator
-    return (name if not overrides else f"{name}+overrides"), dataclasses.replace(PRESETS[name], **overrides)
-
-
-def run(args: argparse.Namespace) -> int:
-    name, preset = preset_from_args(args)
-    reproduce(
-        args.domain,
-        args.out,
-        preset,
-        seed=args.seed,
-        logger=args.logger,
-        preset_name=name,
-        progress=not args.no_progress,
-    )
-    return 0

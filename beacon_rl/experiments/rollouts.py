@@ -15,7 +15,7 @@ from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase
 
-DEFAULT_NEXT_KEYS = ("reward", "done", "terminated", "truncated", "metrics")
+from beacon_rl.tasks import OUTCOME_KEYS
 
 
 def first_episodes(
@@ -23,7 +23,7 @@ def first_episodes(
     policy,
     chunk: int = 16,
     keys: Sequence | None = None,
-    next_keys: Sequence = DEFAULT_NEXT_KEYS,
+    next_keys: Sequence = OUTCOME_KEYS,
     progress=None,
     envs_per_worker: int | None = None,
 ) -> list[TensorDictBase]:

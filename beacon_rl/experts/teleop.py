@@ -2,7 +2,7 @@
 
 The operator sees the gripper, the belief (particle capsules, alpha by weight, and a
 heatmap of the stalk centre; for the door the latch and handle histograms) and drives the
-recording stack of `beacon collect` (experiments/recording_stacks.py) with the keys of
+recording stack of `beacon collect` (tasks.make_recording_env) with the keys of
 teleop_keys.py. Each step records the same keys as `beacon collect`. An episode the
 operator ends (stalk: deploy; door: the door opens) is appended to the dataset at once
 with write_dataset(append=True), so a crash or Ctrl-C loses only the running episode; a
@@ -28,13 +28,14 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
-from beacon_rl.data.demo_store import MANIFEST, read_manifest, write_dataset
+from beacon_rl.data.dataset_store import MANIFEST, read_manifest, write_dataset
 from beacon_rl.envs.door_render import render_door
 from beacon_rl.envs.geometry import gripper_segments
 from beacon_rl.envs.latched_door import past_threshold
 from beacon_rl.envs.stalk_render import capsule_outlines
-from beacon_rl.experiments.recording_stacks import record_keys, record_next_keys
 from beacon_rl.experts.teleop_keys import DISCARD_KEYS, FINE_STEP, KEY_MAPS, QUIT_KEYS, TOGGLE_GRIP, key_table
+from beacon_rl.seeding import derive_seed
+from beacon_rl.tasks import env_config, make_recording_env, parse_k, record_keys, record_next_keys
 from beacon_rl.transforms.categorical_belief import CategoricalBelief
 
 SCENE = 560  # square scene, px
@@ -436,3 +437,17 @@ def pygame_events():
     """The window's event queue as an endless iterable (blocks until the next event)."""
     while True:
         yield pygame.event.wait()
+
+
+def make_teleop_session(
+    domain: str, out, seed: int = 0, k: str | None = None, particles: int = 1000, show_truth: bool = False
+):
+    """A TeleopSession on the recording stack of `beacon collect` (one env)."""
+    if particles < 1:
+        raise ValueError(f"--particles must be >= 1, got {particles}")
+    config = env_config(domain, parse_k(k, domain))
+    env = make_recording_env(domain, 1, config, derive_seed(seed, 0, 0), derive_seed(seed, 0, 1), particles)
+    info = {"seed": seed, "k": None if domain == "door" else (k or "1.0")}
+    if domain == "stalk":
+        info["particles"] = particles
+    return TeleopSession(env, domain, out, info, show_truth=show_truth)

@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import time
-from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,8 +21,6 @@ from tqdm.auto import tqdm
 from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from beacon_rl.trainers.checkpoint import check_checkpoint_matches, read_checkpoint, save_checkpoint
 from beacon_rl.trainers.ema import EMA
-
-LOGGERS = ("csv", "wandb", "none")
 
 
 @dataclass
@@ -85,32 +81,6 @@ def warmup_cosine(step: int, warmup: int, total: int) -> float:
         return (step + 1) / warmup
     progress = min(1.0, (step - warmup) / max(1, total - warmup))
     return 0.5 * (1 + math.cos(math.pi * progress))
-
-
-def wandb_offline(environ: Mapping[str, str]) -> bool:
-    """wandb runs offline unless the user asked for online: WANDB_MODE=online, or an API key without
-    an offline WANDB_MODE."""
-    mode = environ.get("WANDB_MODE", "")
-    if mode in ("offline", "dryrun", "disabled"):
-        return True
-    return not (mode == "online" or bool(environ.get("WANDB_API_KEY")))
-
-
-def make_logger(kind: str, out_dir: Path, exp_name: str):
-    """torchrl logger writing under out_dir: CSV files, wandb (see `wandb_offline`), or none."""
-    if kind not in LOGGERS:
-        raise ValueError(f"logger must be one of {LOGGERS}, got {kind!r}")
-    if kind == "none":
-        return None
-    if kind == "csv":
-        from torchrl.record.loggers.csv import CSVLogger
-
-        return CSVLogger(exp_name=exp_name, log_dir=str(out_dir))
-    from torchrl.record.loggers.wandb import WandbLogger
-
-    return WandbLogger(
-        exp_name, offline=wandb_offline(os.environ), save_dir=str(out_dir), project="beacon_rl", log_env_packages=False
-    )
 
 
 class DiffusionTrainer:

@@ -5,7 +5,6 @@ from beacon_rl.transforms.gaussian_summary import GaussianSummary, gaussian_summ
 from beacon_rl.transforms.initial_estimate import InitialEstimate
 from beacon_rl.transforms.particle_belief import ParticleBelief, ParticleFilter, contact_log_likelihood
 from beacon_rl.transforms.privileged_state import PrivilegedState
-from beacon_rl.transforms.stalk_stacks import BELIEF_KINDS, stalk_belief_transforms
 
 __all__ = [
     "CategoricalBelief",
@@ -16,6 +15,4 @@ __all__ = [
     "ParticleFilter",
     "contact_log_likelihood",
     "PrivilegedState",
-    "BELIEF_KINDS",
-    "stalk_belief_transforms",
 ]

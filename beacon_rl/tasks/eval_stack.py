@@ -1,6 +1,6 @@
-"""The evaluation env stack of a row: the domain's recording stack plus the policy's input window.
+"""The env stack of a row: the domain's recording stack plus the row's observation and the policy's windows.
 
-Evaluation runs the very stack the demonstrations were recorded with (recording_stacks), so
+Evaluation runs the very stack the demonstrations were recorded with (tasks.make_recording_env), so
 every row of a domain meets the same seeded episodes and the same filter, and then adds:
 - the stalk's contact label cast to float (the dataset casts it the same way);
 - CatTensors(row.observation_keys_at_eval -> "observation"), in the row's key order (as the
@@ -19,9 +19,9 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs import CatFrames, CatTensors, DTypeCastTransform, TransformedEnv, UnsqueezeTransform
 
-from beacon_rl.experiments.recording_stacks import make_recording_env
-from beacon_rl.experiments.rows import RowSpec
 from beacon_rl.modules.action_chunks import chunk_executor_transforms, chunked_policy, observation_window_transforms
+from beacon_rl.tasks import make_recording_env
+from beacon_rl.tasks.row_spec import RowSpec
 
 WINDOW = "window"
 
@@ -29,6 +29,15 @@ WINDOW = "window"
 def window_key(key: NestedKey) -> tuple:
     """Where the eval stack keeps the T_o window of a per-step key."""
     return (WINDOW, *((key,) if isinstance(key, str) else key))
+
+
+def make_row_env(row: RowSpec, num_envs: int, config, seed: int, particles: int = 1000, filter_seed: int = 0):
+    """The recording stack of the row's domain plus the row's float "observation" (in the row's key order)."""
+    env = make_recording_env(row.domain, num_envs, config, seed, filter_seed=filter_seed, particles=particles)
+    if row.domain == "stalk":
+        env.append_transform(DTypeCastTransform(torch.int64, torch.float32, in_keys=["contact"]))
+    env.append_transform(CatTensors(list(row.observation_keys_at_eval), "observation", del_keys=False, sort=False))
+    return env
 
 
 def make_eval_env(
@@ -43,10 +52,7 @@ def make_eval_env(
     filter_seed: int = 0,
 ) -> TransformedEnv:
     """The batched evaluation env of `row` (see the module docstring); `config` is the base env's."""
-    env = make_recording_env(row.domain, num_envs, config, seed, filter_seed=filter_seed, particles=particles)
-    if row.domain == "stalk":
-        env.append_transform(DTypeCastTransform(torch.int64, torch.float32, in_keys=["contact"]))
-    env.append_transform(CatTensors(list(row.observation_keys_at_eval), "observation", del_keys=False, sort=False))
+    env = make_row_env(row, num_envs, config, seed, particles=particles, filter_seed=filter_seed)
     for transform in observation_window_transforms(obs_horizon):
         env.append_transform(transform)
     for key in row.window_keys:

@@ -7,10 +7,7 @@ import importlib
 
 HELP = "evaluate the shipped pretrained BEACON policy (default), or --probe: the belief filter on a scripted probe"
 
-_PROBES = {
-    "stalk": "beacon_rl.experiments.stalk_demo",
-    "door": "beacon_rl.experiments.door_demo",
-}
+_PROBES = {"stalk": "probe_stalk", "door": "probe_door"}  # functions of experiments/filter_probe.py
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,5 +38,5 @@ def run(args: argparse.Namespace) -> int:
         reproduce(args.domain, args.out, PRESETS["quick"], seed=args.seed, preset_name="quick")
         return 0
     if args.probe:
-        return importlib.import_module(_PROBES[args.domain]).run(args)
-    return importlib.import_module("beacon_rl.experiments.pretrained_demo").run(args)
+        return getattr(importlib.import_module("beacon_rl.experiments.filter_probe"), _PROBES[args.domain])(args)
+    return importlib.import_module("beacon_rl.experiments.showcase").showcase_pretrained(args)

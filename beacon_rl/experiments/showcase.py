@@ -1,4 +1,4 @@
-"""`beacon demo`: the shipped pretrained BEACON policy of a domain, evaluated on a batch of episodes.
+"""The showcase of `beacon demo`: the shipped pretrained BEACON policy of a domain, evaluated on a batch of episodes.
 
 The checkpoints under beacon_rl/pretrained/ were made by `beacon reproduce` and exported with
 `beacon_rl.trainers.checkpoint.export_policy` (the commands are in beacon_rl/pretrained/README.md).
@@ -11,8 +11,7 @@ import json
 from pathlib import Path
 
 from beacon_rl.experiments.evaluate import evaluate_policy, format_table, save_videos
-from beacon_rl.experiments.recording_stacks import env_config
-from beacon_rl.experiments.rows import get_row
+from beacon_rl.tasks import env_config, get_row
 
 PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
 BEACON_ROW = {"stalk": "beacon", "door": "PTHB"}
@@ -26,7 +25,7 @@ def pretrained_checkpoint(domain: str) -> Path:
     return path
 
 
-def run(args: argparse.Namespace) -> int:
+def showcase_pretrained(args: argparse.Namespace) -> int:
     from beacon_rl.trainers.checkpoint import load_policy
 
     row = get_row(BEACON_ROW[args.domain])

@@ -1,10 +1,11 @@
-"""`beacon demo --domain door`: a scripted belief-reading probe on a batch of latched doors.
+"""`beacon demo --probe`: a scripted probe of each domain with its belief filter listening.
 
-The probe turns the latch to 95 degrees in the direction its latch belief favours, then
-turns the handle the way the handle belief favours while pulling; a failed handle turn
-flips the latch belief (o_H = 0), a failed pull at full turn flips the handle belief
-(o_D = 0), and the probe follows. It prints the belief over directions as it sharpens
-and writes the two histograms over time (env 0) and a frame of the final state.
+Stalk: the blind ProbeScript (experts/stalk_probe.py) on a batch of stalks, the particle filter
+(ParticleBelief + GaussianSummary) listening; printed every 20 steps: mean belief entropy, error
+of the belief mean against the truth (centre in cm, angle in degrees) and contacts so far;
+written: a PNG of env 0 at a few steps. Door: the belief-reading DoorProbe (experts/door_probe.py);
+printed: the belief over directions as it sharpens; written: both histograms over time (env 0)
+and a frame of the final state.
 """
 
 from __future__ import annotations
@@ -15,62 +16,66 @@ import os
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import TransformedEnv
+from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import step_mdp
 
-from beacon_rl.envs.latched_door import HANDLE, LATCH, NONE, LatchedDoorConfig, LatchedDoorEnv
+from beacon_rl.envs.latched_door import LatchedDoorConfig, LatchedDoorEnv
+from beacon_rl.envs.stalk_align import StalkAlignConfig, StalkAlignEnv
+from beacon_rl.experts.door_probe import DoorProbe
+from beacon_rl.experts.stalk_probe import ProbeScript, belief_errors
 from beacon_rl.transforms.categorical_belief import CategoricalBelief
+from beacon_rl.transforms.gaussian_summary import GaussianSummary
+from beacon_rl.transforms.particle_belief import ParticleBelief
 
-FULL_TURN = 95.0  # past every threshold (<= 90) and inside the part limit
-COMMIT = 0.1  # the handle turns back once its current side has less than this probability
+
+def _report(step: int, td: TensorDictBase) -> tuple[float, float]:
+    centre, angle = belief_errors(td)
+    entropy = td.get(("belief_info", "entropy")).mean().item()
+    contacts = td.get("contacts").float().mean().item()
+    print(
+        f"step {step:4d}  entropy {entropy:7.3f}  centre error mean {centre.mean().item():5.2f} / median "
+        f"{centre.median().item():5.2f} cm  angle error median {angle.median().item():5.1f} deg  contacts/env {contacts:4.1f}"
+    )
+    return entropy, centre.mean().item(), centre.median().item()
 
 
-class DoorProbe:
-    """Stateless batched probe: its next action follows from the observation and the belief."""
+def probe_stalk(args: argparse.Namespace) -> int:
+    """The stalk probe with the particle filter listening: entropy and belief error every 20 steps, a PNG strip."""
+    torch.manual_seed(args.seed)
+    steps, frame_steps = 240, (0, 30, 90, 240)
+    config = StalkAlignConfig(max_steps=steps + 1)
+    base = StalkAlignEnv(config, batch_size=[args.envs], seed=args.seed)
+    env = TransformedEnv(base, Compose(ParticleBelief(1000, gripper=config.gripper, seed=args.seed), GaussianSummary()))
+    probe = ProbeScript(args.envs, config)
+    td = env.reset()
+    print(f"stalk demo: B={args.envs} envs, N=1000 particles, k={config.k}, {steps} steps of a scripted probe")
+    start = _report(0, td)
+    frames = [base.render(0, td)]
+    for t in range(1, steps + 1):
+        td.set("action", probe(td.get("contact")))
+        td = step_mdp(env.step(td))
+        if t % 20 == 0:
+            end = _report(t, td)
+        if t in frame_steps:
+            frames.append(base.render(0, td))
+    print(f"start: mean entropy {start[0]:.3f}, centre error mean {start[1]:.2f} cm, median {start[2]:.2f} cm")
+    print(f"end:   mean entropy {end[0]:.3f}, centre error mean {end[1]:.2f} cm, median {end[2]:.2f} cm")
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, "stalk_probe.png")
+    _save_strip(frames, frame_steps, path)
+    print(f"wrote {path}")
+    return 0
 
-    def __init__(self, config: LatchedDoorConfig, n_bins: int):
-        self.config, self.half = config, n_bins // 2
-        self.latch_xy = torch.tensor(config.latch_pos)
-        self.handle_xy = torch.tensor(config.handle_pos)
 
-    def directions(self, belief: torch.Tensor, handle: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Signs (+1 CCW / -1 CW) to turn the latch and the handle, [B] each.
+def _save_strip(frames: list[np.ndarray], labels: tuple[int, ...], path: str) -> None:
+    from PIL import Image, ImageDraw
 
-        The latch goes the more probable way. The handle keeps the way it is already turned
-        until that side drops below COMMIT: failed pulls at small angles only rule out the
-        small thresholds of that side, which would otherwise flip a greedy choice half way.
-        """
-        h = self.half
-        p_ccw_latch = belief[:, h : 2 * h].sum(-1)
-        p_ccw_handle = belief[:, 3 * h :].sum(-1)
-        sign = lambda p: torch.where(p >= 0.5 - 1e-4, 1.0, -1.0)  # noqa: E731  (a tie, up to rounding, turns CCW)
-        side = torch.sign(handle)
-        p_side = torch.where(side > 0, p_ccw_handle, 1.0 - p_ccw_handle)
-        handle_dir = torch.where((side != 0) & (p_side > COMMIT), side, sign(p_ccw_handle))
-        return sign(p_ccw_latch), handle_dir
-
-    def __call__(self, td: TensorDictBase) -> TensorDictBase:
-        c = self.config
-        ee, closed = td["proprio"][:, :2], td["proprio"][:, 3] > 0.5
-        held = td["grasp"][:, 0]
-        latch, handle = td["latch_angle"][:, 0], td["handle_angle"][:, 0]
-        dir_latch, dir_handle = self.directions(td["belief"], handle)
-        latch_target, handle_target = FULL_TURN * dir_latch, FULL_TURN * dir_handle
-
-        latch_set = (latch - latch_target).abs() < 0.5
-        goal = torch.where(latch_set, HANDLE, LATCH)
-        goal_xy = torch.where((goal == LATCH)[:, None], self.latch_xy, self.handle_xy)
-        at_goal = (goal_xy - ee).norm(dim=-1) <= 0.5 * c.grasp_radius
-        holding_goal = held == goal
-
-        move = (goal_xy - ee).clamp(-c.max_move, c.max_move) * (~holding_goal)[:, None]
-        closed_on_nothing = closed & (held == NONE)
-        grip = torch.where(holding_goal | (at_goal & ~closed_on_nothing), 1.0, -1.0)
-        turn_to = torch.where(goal == LATCH, latch_target - latch, handle_target - handle)
-        dpsi = (turn_to * holding_goal).clamp(-c.max_rotation, c.max_rotation)
-        pull = ((held == HANDLE) & (handle * dir_handle >= c.threshold_min)).float()
-        td.set("action", torch.cat((move, dpsi[:, None], grip[:, None], pull[:, None]), dim=-1))
-        return td
+    strip = Image.fromarray(np.concatenate(frames, axis=1))
+    draw = ImageDraw.Draw(strip)
+    width = frames[0].shape[1]
+    for i, step in enumerate(labels):
+        draw.text((i * width + 8, 8), f"env 0, step {step}", fill=(0, 0, 0))
+    strip.save(path)
 
 
 def _plot(
@@ -102,7 +107,8 @@ def _plot(
     plt.close(fig)
 
 
-def run(args: argparse.Namespace) -> int:
+def probe_door(args: argparse.Namespace) -> int:
+    """The door probe with the histogram belief listening: the beliefs as they sharpen, a PNG of both."""
     config = LatchedDoorConfig()
     belief = CategoricalBelief(n_bins=12, epsilon=config.epsilon)
     base = LatchedDoorEnv(args.envs, config, seed=args.seed)

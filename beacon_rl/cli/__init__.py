@@ -7,12 +7,12 @@ import importlib
 
 # subcommand -> module with `HELP: str`, `add_arguments(parser)` and `run(args) -> int | None`
 COMMANDS = {
-    "demo": "beacon_rl.experiments.demo",
-    "collect": "beacon_rl.experiments.collect",
-    "teleop": "beacon_rl.experts.teleop_cli",
-    "train": "beacon_rl.trainers.train_cli",
-    "eval": "beacon_rl.experiments.evaluate",
-    "reproduce": "beacon_rl.experiments.reproduce",
+    "demo": "beacon_rl.cli.demo",
+    "collect": "beacon_rl.cli.collect",
+    "teleop": "beacon_rl.cli.teleop",
+    "train": "beacon_rl.cli.train",
+    "eval": "beacon_rl.cli.eval",
+    "reproduce": "beacon_rl.cli.reproduce",
 }
 
 

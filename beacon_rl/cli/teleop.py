@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import argparse
 
-from beacon_rl.experiments.recording_stacks import DOMAINS
 from beacon_rl.experts.teleop_keys import key_help
+from beacon_rl.tasks import DOMAINS
 
 HELP = "record human demonstrations with a keyboard teleoperation window (stalk or door)"
 
@@ -28,30 +28,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def make_session(
-    domain: str, out, seed: int = 0, k: str | None = None, particles: int = 1000, show_truth: bool = False
-):
-    """A TeleopSession on the recording stack of `beacon collect` (one env)."""
-    from beacon_rl.experiments.collect import derive_seed
-    from beacon_rl.experiments.recording_stacks import env_config, make_recording_env, parse_k
-    from beacon_rl.experts.teleop import TeleopSession
-
-    if particles < 1:
-        raise ValueError(f"--particles must be >= 1, got {particles}")
-    config = env_config(domain, parse_k(k, domain))
-    env = make_recording_env(domain, 1, config, derive_seed(seed, 0, 0), derive_seed(seed, 0, 1), particles)
-    info = {"seed": seed, "k": None if domain == "door" else (k or "1.0")}
-    if domain == "stalk":
-        info["particles"] = particles
-    return TeleopSession(env, domain, out, info, show_truth=show_truth)
-
-
 def run(args: argparse.Namespace) -> int:
     import pygame
 
-    from beacon_rl.experts.teleop import WINDOW_SIZE, pygame_events
+    from beacon_rl.experts.teleop import WINDOW_SIZE, make_teleop_session, pygame_events
 
-    session = make_session(args.domain, args.out, args.seed, args.k, args.particles, args.show_truth)
+    session = make_teleop_session(args.domain, args.out, args.seed, args.k, args.particles, args.show_truth)
     screen = pygame.display.set_mode(WINDOW_SIZE)
     pygame.display.set_caption(f"beacon teleop: {args.domain} -> {args.out}")
     pygame.key.set_repeat(300, 80)  # a held key keeps stepping

@@ -1,27 +1,18 @@
-"""`beacon demo` (stalk): a scripted tactile probe on a batch of stalks, with the particle belief.
+"""A scripted tactile probe of the stalk: blind, batched, for showing the particle belief at work.
 
 Each env runs the same blind probing script in the gripper frame: approach until contact
 (or 6 cm past the estimate), back off to the start line, slide sideways while turning a little (so the next
 approach comes from another direction), approach again; the slides alternate sides and
-widen. The particle filter (ParticleBelief + GaussianSummary) listens. Printed every
-few steps: mean belief entropy, mean error of the belief mean against the truth (centre in
-cm, angle in degrees) and contacts so far; written: a PNG of env 0 at a few steps.
+widen. `beacon demo --probe` runs it with the particle filter listening (experiments/filter_probe.py).
 """
 
 from __future__ import annotations
 
-import argparse
-import os
-
-import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import Compose, TransformedEnv
-from torchrl.envs.utils import step_mdp
 
-from beacon_rl.envs import StalkAlignConfig, StalkAlignEnv
 from beacon_rl.envs.geometry import stalk_angle
-from beacon_rl.transforms import GaussianSummary, ParticleBelief
+from beacon_rl.envs.stalk_align import StalkAlignConfig
 
 APPROACH, BACK_OFF, SLIDE = 0, 1, 2
 MAX_APPROACH = 16  # steps of max_translation before giving up on an approach
@@ -68,52 +59,3 @@ def belief_errors(td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
     dphi = stalk_angle(mean) - stalk_angle(truth)
     angle = torch.rad2deg(torch.atan2(torch.sin(2 * dphi), torch.cos(2 * dphi)).abs() / 2)
     return centre, angle
-
-
-def _report(step: int, td: TensorDictBase) -> tuple[float, float]:
-    centre, angle = belief_errors(td)
-    entropy = td.get(("belief_info", "entropy")).mean().item()
-    contacts = td.get("contacts").float().mean().item()
-    print(
-        f"step {step:4d}  entropy {entropy:7.3f}  centre error mean {centre.mean().item():5.2f} / median "
-        f"{centre.median().item():5.2f} cm  angle error median {angle.median().item():5.1f} deg  contacts/env {contacts:4.1f}"
-    )
-    return entropy, centre.mean().item(), centre.median().item()
-
-
-def run(args: argparse.Namespace) -> int:
-    torch.manual_seed(args.seed)
-    steps, frame_steps = 240, (0, 30, 90, 240)
-    config = StalkAlignConfig(max_steps=steps + 1)
-    base = StalkAlignEnv(config, batch_size=[args.envs], seed=args.seed)
-    env = TransformedEnv(base, Compose(ParticleBelief(1000, gripper=config.gripper, seed=args.seed), GaussianSummary()))
-    probe = ProbeScript(args.envs, config)
-    td = env.reset()
-    print(f"stalk demo: B={args.envs} envs, N=1000 particles, k={config.k}, {steps} steps of a scripted probe")
-    start = _report(0, td)
-    frames = [base.render(0, td)]
-    for t in range(1, steps + 1):
-        td.set("action", probe(td.get("contact")))
-        td = step_mdp(env.step(td))
-        if t % 20 == 0:
-            end = _report(t, td)
-        if t in frame_steps:
-            frames.append(base.render(0, td))
-    print(f"start: mean entropy {start[0]:.3f}, centre error mean {start[1]:.2f} cm, median {start[2]:.2f} cm")
-    print(f"end:   mean entropy {end[0]:.3f}, centre error mean {end[1]:.2f} cm, median {end[2]:.2f} cm")
-    os.makedirs(args.out, exist_ok=True)
-    path = os.path.join(args.out, "stalk_demo.png")
-    _save_strip(frames, frame_steps, path)
-    print(f"wrote {path}")
-    return 0
-
-
-def _save_strip(frames: list[np.ndarray], labels: tuple[int, ...], path: str) -> None:
-    from PIL import Image, ImageDraw
-
-    strip = Image.fromarray(np.concatenate(frames, axis=1))
-    draw = ImageDraw.Draw(strip)
-    width = frames[0].shape[1]
-    for i, step in enumerate(labels):
-        draw.text((i * width + 8, 8), f"env 0, step {step}", fill=(0, 0, 0))
-    strip.save(path)

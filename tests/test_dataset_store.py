@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from beacon_rl.data.demo_store import DatasetError, load_dataset, read_manifest, write_dataset
+from beacon_rl.data.dataset_store import DatasetError, load_dataset, read_manifest, write_dataset
 from beacon_rl.data.row_dataset import RowDataset
 
 

@@ -1,0 +1,74 @@
+"""`beacon train`: train the diffusion policy of one table row on a demonstration folder."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from beacon_rl.cli.config_args import add_config_arguments, overrides
+from beacon_rl.data import row_dataset
+from beacon_rl.experiments.training import build_configs
+from beacon_rl.modules.diffusion_policy import SAMPLERS, DiffusionPolicyConfig
+from beacon_rl.tasks import get_row
+from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer, TrainerConfig
+from beacon_rl.trainers.loggers import LOGGERS, make_logger
+
+HELP = "train a row's diffusion policy (DDPM, EMA, checkpoints latest.pt / best.pt) on a demonstration folder"
+TRAINER_FLAGS = ("steps", "seed", "batch_size", "lr", "warmup_steps", "val_every", "checkpoint_every")
+POLICY_FLAGS = ("obs_horizon", "pred_horizon", "action_horizon", "down_dims", "sampler", "num_inference_steps")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="dataset folder written by `beacon collect`")
+    parser.add_argument("--row", required=True, help="table row name (e.g. beacon, init_estimate, PTHB)")
+    parser.add_argument("--out", required=True, help="run folder for checkpoints, config and logs")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/latest.pt (same data and config)")
+    parser.add_argument(
+        "--stop-at",
+        type=int,
+        default=None,
+        help="stop after this step but keep the lr schedule of --steps (time-sliced jobs; resume later)",
+    )
+    parser.add_argument("--logger", choices=LOGGERS, default="csv")
+    add_config_arguments(parser, TrainerConfig, TRAINER_FLAGS, helps={"warmup_steps": "at most steps / 10"})
+    add_config_arguments(
+        parser,
+        DiffusionPolicyConfig,
+        POLICY_FLAGS,
+        helps={"sampler": "stored with the policy (evaluation may override it)", "num_inference_steps": "DDIM steps"},
+        choices={"sampler": SAMPLERS},
+    )
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    row = get_row(args.row)
+    given = overrides(args, TRAINER_FLAGS + POLICY_FLAGS)
+    horizons = {k: given[k] for k in ("obs_horizon", "pred_horizon") if k in given}
+    dataset = row_dataset.load_row_dataset(args.data, row, **horizons)
+    policy_config, trainer_config = build_configs(row, dataset, given)
+    out = Path(args.out)
+    latest = out / "latest.pt"
+    if latest.exists() and not args.resume:
+        raise ValueError(f"{latest} exists: pass --resume to continue that run or choose another --out")
+    logger = make_logger(args.logger, out, exp_name=f"{args.row}_seed{trainer_config.seed}")
+    trainer = DiffusionTrainer(dataset, policy_config, trainer_config, out, logger)
+    if args.resume:
+        trainer.resume(latest)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(
+        json.dumps(
+            {
+                "row": dataset.row,
+                "policy": policy_config.to_dict(),
+                "trainer": trainer_config.to_dict(),
+                "parameters": trainer.policy.num_parameters(),
+            },
+            indent=2,
+        )
+    )
+    summary = trainer.fit(stop_at=args.stop_at, progress=not args.no_progress)
+    (out / "train_summary.json").write_text(json.dumps(summary, indent=2))
+    print(json.dumps(summary))
+    return 0

@@ -1,0 +1,60 @@
+"""The latched door task (Table 2): its rows, demonstration set and env stack.
+
+Recording stack: LatchedDoorEnv + InitTracker + DoorTactile + DoorAttemptHistory +
+CategoricalBelief. Feature groups (key, size with the defaults n_bins = 12, window = 4):
+  P  "proprio"                 4   end-effector x, y (cm), wrist angle (deg), gripper closed
+  T  "tactile"                 6   o_H, o_D, attempt_H, attempt_D, holds latch, holds handle
+  H  "attempt_history"  6 window   last attempts and outcomes with latch/handle angles
+  B  "belief"           2 n_bins   latch then handle histogram (CategoricalBelief)
+  O  ("truth","thresholds")    2   the hidden signed thresholds (deg): the oracle
+A row is named by its groups: P 4, PTH 34, PTHB 58 (BEACON), PTHBO 60, PTHO 36 numbers.
+"""
+
+from __future__ import annotations
+
+from torchrl.envs import Compose, InitTracker, TransformedEnv
+
+from beacon_rl.envs.latched_door import LatchedDoorConfig, LatchedDoorEnv
+from beacon_rl.tasks.row_spec import DemoSet, RowSpec
+from beacon_rl.transforms.categorical_belief import CategoricalBelief
+from beacon_rl.transforms.door_features import EVENT_SIZE, DoorAttemptHistory, DoorTactile
+
+FEATURE_KEYS = {"P": "proprio", "T": "tactile", "H": "attempt_history", "B": "belief", "O": ("truth", "thresholds")}
+
+DEMO_SETS = {"door_belief": DemoSet("door", "belief", None)}
+
+_PAPER = {
+    "P": ("DP (baseline)", {"SR": 30, "T_exec": 341, "dtheta_H": 0.1, "dtheta_L": 0.9, "N_grasp": 7.3}),
+    "PTH": ("+ tactile, history", {"SR": 55, "T_exec": 254, "dtheta_H": 0.1, "dtheta_L": 0.1, "N_grasp": 3.5}),
+    "PTHB": ("+ belief (BEACON)", {"SR": 85, "T_exec": 225, "dtheta_H": 0.1, "dtheta_L": 0.0, "N_grasp": 3.3}),
+    "PTHBO": ("+ oracle", {"SR": 80, "T_exec": 191, "dtheta_H": 0.0, "dtheta_L": 0.2, "N_grasp": 2.3}),
+    "PTHO": ("- belief (oracle)", {"SR": 80, "T_exec": 222, "dtheta_H": 0.0, "dtheta_L": 0.1, "N_grasp": 2.9}),
+}
+ROWS = tuple(
+    RowSpec(name, "door", tuple(FEATURE_KEYS[g] for g in name), "door_belief", label, paper)
+    for name, (label, paper) in _PAPER.items()
+)
+
+EXTRA_KEYS = ("grasp", "latch_angle", "handle_angle", ("belief_info", "entropy"))
+EXTRA_NEXT_KEYS = ()
+
+
+def observation_size(row: str, n_bins: int = 12, window: int = 4) -> int:
+    """Length of the row's "observation" vector."""
+    sizes = {"P": 4, "T": 6, "H": EVENT_SIZE * window, "B": 2 * n_bins, "O": 2}
+    return sum(sizes[group] for group in row)
+
+
+def env_config() -> LatchedDoorConfig:
+    return LatchedDoorConfig()
+
+
+def belief_transforms(epsilon: float, n_bins: int = 12, window: int = 4) -> list:
+    """The T, H and B feature groups (P and O come from the env itself)."""
+    return [DoorTactile(), DoorAttemptHistory(window), CategoricalBelief(n_bins, epsilon)]
+
+
+def make_recording_env(num_envs: int, config: LatchedDoorConfig, seed: int, n_bins: int = 12, window: int = 4):
+    """The batched recording stack (see the module docstring)."""
+    base = LatchedDoorEnv(num_envs, config, seed=seed)
+    return TransformedEnv(base, Compose(InitTracker(), *belief_transforms(config.epsilon, n_bins, window)))

@@ -1,0 +1,39 @@
+"""What a named row of the paper's tables is: its inputs, its demonstrations, the paper's figures.
+
+A row says which recorded keys form the policy's observation at training, which keys form
+it at evaluation (they differ only for `privileged_on_init_estimate`), which demonstration
+set trains it, and the paper's figures that results tables print beside ours. Demonstrations
+record every key any row of a domain needs, so all rows of a domain train from the same folders.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class RowSpec:
+    name: str
+    domain: str
+    train_keys: tuple
+    demos: str  # the demonstration set: see the task's DEMO_SETS
+    label: str  # how the paper's table names the row
+    paper: dict = field(default_factory=dict)
+    eval_keys: tuple | None = None  # None: the train keys
+    window_keys: tuple = ()  # per-step keys the policy reads besides "observation" (particle clouds)
+    condition: str = "observation_window"  # the policy's condition encoder (CONDITION_ENCODERS)
+    condition_kwargs: dict = field(default_factory=dict)  # the encoder's settings
+    trained_as: str | None = None  # a row whose trained policy this row evaluates instead of training its own
+
+    @property
+    def observation_keys_at_eval(self) -> tuple:
+        return self.eval_keys if self.eval_keys is not None else self.train_keys
+
+
+@dataclass(frozen=True)
+class DemoSet:
+    """A demonstration set: who records it, and the stalk's k it is recorded at (None for the door)."""
+
+    domain: str
+    demonstrator: str
+    k: str | None

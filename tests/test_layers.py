@@ -1,0 +1,43 @@
+"""Imports only go down the layers of DESIGN.md, lazy (function-level) imports included."""
+
+import ast
+from pathlib import Path
+
+import beacon_rl
+
+# lowest first; a module may import its own layer and those before it
+LAYERS = ("seeding", "envs", "transforms", "modules", "data", "trainers", "tasks", "experts", "experiments", "cli")
+PACKAGE = Path(beacon_rl.__file__).parent
+
+
+def _layer(module: str) -> int | None:
+    parts = module.split(".")
+    return LAYERS.index(parts[1]) if parts[0] == "beacon_rl" and len(parts) > 1 and parts[1] in LAYERS else None
+
+
+def upward_imports(root: Path = PACKAGE) -> list[str]:
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root.parent).with_suffix("")
+        own = _layer(".".join(rel.parts))
+        if own is None:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names = [node.module]
+            for name in names:
+                layer = _layer(name)
+                if layer is not None and layer > own:
+                    found.append(f"{rel}: imports {name} ({LAYERS[layer]} is above {LAYERS[own]})")
+    return found
+
+
+def test_no_module_imports_a_higher_layer():
+    assert upward_imports() == []
+
+
+def test_the_check_sees_an_upward_import(tmp_path):
+    (tmp_path / "beacon_rl" / "envs").mkdir(parents=True)
+    (tmp_path / "beacon_rl" / "envs" / "bad.py").write_text("def f():\n    from beacon_rl.cli import main\n")
+    assert upward_imports(tmp_path / "beacon_rl") == ["beacon_rl/envs/bad: imports beacon_rl.cli (cli is above envs)"]
