@@ -24,9 +24,7 @@ TRAINER_FIELDS = tuple(f.name for f in dataclasses.fields(TrainerConfig))
 _PERIODS = {"warmup_steps": 0.1, "val_every": 1.0, "checkpoint_every": 1.0}
 
 
-def build_configs(
-    row: RowSpec, dataset, overrides: dict | None = None
-) -> tuple[DiffusionPolicyConfig, TrainerConfig]:
+def build_configs(row: RowSpec, dataset, overrides: dict | None = None) -> tuple[DiffusionPolicyConfig, TrainerConfig]:
     """The policy and trainer configs of `row` trained on `dataset`; `overrides` maps config field
     names to values."""
     overrides = dict(overrides or {})
