@@ -1,4 +1,4 @@
-"""RGB frames of the stalk alignment scene with PIL (fast enough for videos: a few ms a frame).
+"""RGB frames of the stalk alignment scene with PIL (fast enough for videos; timings: docs/benchmarks.md).
 
 Drawn back to front: particles (capsule outlines, alpha by weight), the estimate (dashed
 outline), the true stalk (filled), the gripper (touching segment in red), the sensor ray.

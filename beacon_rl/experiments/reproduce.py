@@ -1,7 +1,7 @@
 """`beacon reproduce`: the paper's experiment of one domain, end to end, into one folder.
 
 Stages (each skipped or resumed when its output is already there, so an interrupted run continues):
-1. demonstrations: every set of rows.DEMO_SETS of the domain, via collect.collect -> DIR/demos/SET;
+1. demonstrations: every set of the domain's DEMO_SETS (tasks/), via collect.collect -> DIR/demos/SET;
 2. training: every row of the domain's table via DiffusionTrainer -> DIR/rows/ROW/train (resumed
    from latest.pt when present); the EMA weights of best.pt (lowest validation loss) are evaluated;
 3. evaluation: every row on the same seeded episodes (evaluate.evaluate_policy) at k = 1.0, with
@@ -13,7 +13,7 @@ Stages (each skipped or resumed when its output is already there, so an interrup
    DIR/logs (wandb: grouped by the reproduction, offline unless wandb is configured).
 
 Presets (`PRESETS`): "full" is the paper's protocol (50 demos per set, >= 100 eval episodes per
-row); "quick" finishes in under 15 minutes on 2 cores; "tiny" is the test's smoke run.
+row); "quick" is the short check (its run time: docs/benchmarks.md); "tiny" is the test's smoke run.
 """
 
 from __future__ import annotations
@@ -74,9 +74,9 @@ class Preset:
 
 PRESETS = {
     # the paper: 50 demos per setting; >= 100 eval episodes per row (ablation: 100 per k). Evaluation samples
-    # with DDIM-10 (the paper: DDPM-100, 10x the time here; `beacon eval --sampler ddpm` runs it)
+    # with DDIM-10 (the paper: DDPM-100, 10x the network calls; `beacon eval --sampler ddpm` runs it)
     "full": Preset(demos=50, episodes=100, envs=50, particles=1000, training={"steps": 3000, "sampler": "ddim"}),
-    # < 15 min on 2 cores: 20 demos, 1500 steps, 20 episodes, 200 particles, DDIM-10, small U-Net
+    # the short check: 20 demos, 1500 steps, 20 episodes, 200 particles, DDIM-10, small U-Net
     "quick": Preset(
         demos=20,
         episodes=20,

@@ -29,7 +29,7 @@ def showcase_pretrained(args: argparse.Namespace) -> int:
     from beacon_rl.trainers.checkpoint import load_policy
 
     row = get_row(BEACON_ROW[args.domain])
-    # DDIM-10 keeps the demo within a couple of minutes on 2 cores (DDPM-100 takes ~10x as long)
+    # DDIM-10: 10 network calls per chunk where DDPM-100 makes 100 (timings: docs/benchmarks.md)
     policy = load_policy(pretrained_checkpoint(args.domain), row=row.name, sampler="ddim", num_inference_steps=10)
     config = env_config(args.domain, 1.0 if args.domain == "stalk" else None)
     print(

@@ -28,8 +28,8 @@ class ParticleSetEncoder(ObservationWindowEncoder):
 
     num_particles (K): attend over K particles drawn from the weights by systematic resampling
     (each drawn copy then has weight 1/K and no bias, so the attention is a consistent estimate of the
-    full-set one, whose bias log w the multiplicities replace); None attends over the full set. Default 128: with N = 1000 it cuts the attention and
-    embedding cost ~8x on CPU. The draw is random in training (torch's global RNG, which the trainer
+    full-set one, whose bias log w the multiplicities replace); None attends over the full set. Default 128: with N = 1000 the attention and
+    embedding see ~8x fewer particles. The draw is random in training (torch's global RNG, which the trainer
     checkpoints) and deterministic in eval mode (a generator seeded with `eval_seed` at every call).
     The full set gives an output invariant to the particle order; a drawn subset depends on the order
     only through which copies the K positions land on (invariant in distribution).

@@ -131,9 +131,8 @@ class ParticleFilter:
     roughening: std of the post-resampling jitter, as a fraction of the weighted std.
     min_evidence: below this marginal likelihood of an observation the set is re-drawn.
     gripper: the gripper's segments (must match the env's).
-    compile: run eq. 1-2 and the manifold projection through torch.compile (fused loops,
-        ~10x faster on CPU for B x N = 64 x 1000; the first call compiles, ~10-50 s, later
-        processes reuse the on-disk cache).
+    compile: run eq. 1-2 and the manifold projection through torch.compile (fused loops; timings
+        in docs/benchmarks.md); the first call compiles, later processes reuse the on-disk cache.
     """
 
     num_particles: int = 1000
