@@ -226,6 +226,7 @@ def test_end_extents_and_first_touch_hand_computed():
     assert abs(tilted.item() - expected) < 0.02  # the capsule is sampled at TOUCH_SAMPLES disks
 
 
+@pytest.mark.slow
 def test_markovian_belief_expert_commits_at_k01_and_probes_at_k1():
     config_tight, config_wide = StalkAlignConfig(k=0.1), StalkAlignConfig(k=1.0)
     tight = first_episodes(belief_env(0.1, 16, seed=5), MarkovianBeliefStalkExpert(config_tight))

@@ -151,6 +151,7 @@ def _same_moments_clouds(num_sets: int, n: int, g: torch.Generator) -> tuple[tor
     return states.float(), weights.float(), labels
 
 
+@pytest.mark.slow
 def test_latent_separates_clouds_whose_gaussian_summaries_are_equal():
     g = torch.Generator().manual_seed(0)
     states, weights, labels = _same_moments_clouds(256, 64, g)

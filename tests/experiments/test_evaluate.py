@@ -274,6 +274,7 @@ def _door_env(size, env_seed, filter_seed):
     return make_recording_env("door", size, LatchedDoorConfig(), env_seed)
 
 
+@pytest.mark.slow
 def test_worker_processes_give_the_episodes_of_their_seeded_envs():
     """--workers: W processes of B / W envs each; every env's first episode, seeded as batch i * W + w."""
     from beacon_rl.envs.latched_door import LatchedDoorConfig

@@ -12,6 +12,7 @@ from beacon_rl.experiments.reproduce import PRESETS, collect_demos, reproduce
 from beacon_rl.tasks import DOOR_ROWS, ROWS, STALK_ROWS
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("domain", ["stalk", "door"])
 def test_tiny_reproduction_writes_every_row_and_the_schema(tmp_path, domain):
     reproduce(domain, tmp_path, PRESETS["tiny"], seed=0, logger="csv", preset_name="tiny", progress=False)

@@ -29,19 +29,6 @@ def _door(path, seed=0, episodes=6, envs=3, **kw):
     return collect("door", "belief", episodes, seed, path, envs=envs, progress=False, **kw)
 
 
-@pytest.fixture(scope="module")
-def door_dataset(tmp_path_factory):
-    path = tmp_path_factory.mktemp("door") / "demos"
-    return path, _door(path)
-
-
-@pytest.fixture(scope="module")
-def stalk_dataset(tmp_path_factory):
-    path = tmp_path_factory.mktemp("stalk") / "demos"
-    manifest = collect("stalk", "privileged", 4, 0, path, k="0:1", envs=2, particles=PARTICLES, progress=False)
-    return path, manifest
-
-
 def test_door_round_trip_and_manifest(door_dataset):
     path, manifest = door_dataset
     steps, loaded = load_dataset(path)

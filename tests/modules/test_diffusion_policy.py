@@ -153,6 +153,7 @@ def test_sampled_actions_lie_in_the_bounds(sampler):
     assert (actions >= torch.tensor([-0.1, -0.2, 0.0])).all() and (actions <= torch.tensor([0.1, 0.0, 0.05])).all()
 
 
+@pytest.mark.slow
 def test_ddpm_and_ddim_reproduce_both_modes_of_a_bimodal_action():
     torch.manual_seed(0)
     ds = synthetic_row_dataset(episodes=4, steps_per_episode=64, obs_dim=2, action_dim=1, bimodal=True)

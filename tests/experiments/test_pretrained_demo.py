@@ -20,6 +20,7 @@ def test_shipped_checkpoints_load_as_the_beacon_rows(domain):
     assert policy.action_normalizer.fitted
 
 
+@pytest.mark.slow
 def test_demo_runs_the_pretrained_door_policy(tmp_path, capsys):
     from beacon_rl.cli import demo
 
