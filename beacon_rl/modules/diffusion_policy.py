@@ -82,6 +82,9 @@ class DiffusionPolicy(TensorDictModuleBase):
     "action_chunk" [T_p, act_dim] (unnormalized, clipped to the action bounds) and "action"
     (the chunk's first action). `loss(sample_td)` is the DDPM training objective.
     Sampling draws from `self.generator` when one is set (`set_seed`), so a seed fixes the actions.
+    `fast` (default True) runs the U-Net's fast path (`ConditionalUnet1D.prepare` / `denoise`: the
+    condition's FiLM share and the timesteps' embeddings computed once per query); False runs the
+    plain module forward at every step, the reference the tests and benchmarks compare it with.
     """
 
     def __init__(self, config: DiffusionPolicyConfig):
@@ -112,6 +115,7 @@ class DiffusionPolicy(TensorDictModuleBase):
         self.register_buffer("action_low", torch.tensor(config.action_low) if bounds else torch.empty(0))
         self.register_buffer("action_high", torch.tensor(config.action_high) if bounds else torch.empty(0))
         self.generator: torch.Generator | None = None
+        self.fast = True
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
@@ -145,7 +149,12 @@ class DiffusionPolicy(TensorDictModuleBase):
         noise = torch.randn(x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
         k = torch.randint(self.config.num_train_steps, (b,), generator=generator, device=x0.device)
         x_k = self.train_schedule.add_noise(x0, noise, k)
-        return torch.nn.functional.mse_loss(self.noise_net(x_k, k, cond), noise)
+        if self.fast:
+            plan = self.noise_net.prepare(cond)
+            eps = self.noise_net.denoise(plan, x_k, self.noise_net.step_film(plan, k))
+        else:
+            eps = self.noise_net(x_k, k, cond)
+        return torch.nn.functional.mse_loss(eps, noise)
 
     @torch.no_grad()
     def sample_chunk(self, td: TensorDictBase, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -155,9 +164,16 @@ class DiffusionPolicy(TensorDictModuleBase):
         cond = self.condition_encoder(td.reshape(-1))
         shape = (cond.shape[0], self.config.pred_horizon, self.config.action_dim)
         x = torch.randn(shape, generator=generator, device=cond.device, dtype=cond.dtype)
-        for t in self.sample_schedule.timesteps():
-            k = torch.full((1,), t, device=cond.device, dtype=torch.long)
-            x = self.sample_schedule.step(self.noise_net(x, k, cond), t, x, generator)
+        timesteps = self.sample_schedule.timesteps()
+        if self.fast:
+            plan = self.noise_net.prepare(cond)
+            step_films = self.noise_net.step_film(plan, torch.tensor(timesteps, device=cond.device))
+        for i, t in enumerate(timesteps):
+            if self.fast:
+                eps = self.noise_net.denoise(plan, x, step_films[i : i + 1])
+            else:
+                eps = self.noise_net(x, torch.full((1,), t, device=cond.device, dtype=torch.long), cond)
+            x = self.sample_schedule.step(eps, t, x, generator)
         action = self.action_normalizer.unnormalize(x.clamp(-1, 1))
         if self.action_low.numel():
             low, high = self.action_low, self.action_high

@@ -13,14 +13,73 @@ stays >= `min_length` (2 by default) and the length is even; otherwise it keeps 
 back up 2 -> 4 (every level but the deepest fuses its skip); any horizon >= 1 works, odd ones simply do not downsample.
 At length L a conv kernel wider than 2L - 1 only adds taps that read zero padding, so each block's
 kernel is min(kernel_size, 2L - 1): at L = 2 a kernel of 3 sees the same inputs as 5 at 60% of the cost.
+
+Two ways to run the same weights. `forward` is the plain module path (the reference). `prepare` +
+`denoise` is the fast path a policy query and a training step use: at lengths 2-4, a conv is a
+small dense matrix over the flattened [C, L] input (`dense_conv`; one GEMM, 3-5x faster on CPU than
+the convolution kernel and skipping the taps that only read padding); every block's FiLM linear
+is one concatenated linear split into its step and condition columns, so the condition part is
+computed once per query and the step part once per timestep; Mish is `fast_mish`. Both paths give
+the same outputs to float rounding (tests/test_unet.py).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 from torch import nn
+
+
+def fast_mish(x: torch.Tensor) -> torch.Tensor:
+    """Mish x tanh(softplus(x)) as x n / (n + 2), n = e^x (e^x + 2): one exp, ~3x faster than aten::mish
+    on CPU without autograd (x is clamped at 20 inside the exp, where n / (n + 2) is 1 in float32).
+    Under autograd it is aten::mish, whose fused backward beats differentiating the formula."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return F.mish(x)
+    e = torch.exp(x.clamp(max=20.0))
+    n = e * (e + 2)
+    return x * n / (n + 2)
+
+
+def dense_conv(conv: nn.Conv1d | nn.ConvTranspose1d, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(matrix [C_in * L, C_out * L_out], bias [C_out * L_out]) such that
+    x.flatten(1) @ matrix + bias == conv(x).flatten(1) for x [b, C_in, L]: entry (c_in, s; c_out, t)
+    is the tap of the kernel that links input position s to output position t (zero if none);
+    differentiable in the conv's weights."""
+    if conv.dilation[0] != 1 or conv.groups != 1 or (isinstance(conv, nn.ConvTranspose1d) and conv.output_padding[0]):
+        raise ValueError(f"dense_conv handles plain convolutions only, got {conv}")
+    k, stride, pad = conv.kernel_size[0], conv.stride[0], conv.padding[0]
+    s = torch.arange(length, device=conv.weight.device)[:, None]
+    if isinstance(conv, nn.ConvTranspose1d):
+        weight = conv.weight  # [C_in, C_out, k]: out[t] += W[:, :, t - stride s + pad] x[s]
+        t = torch.arange((length - 1) * stride - 2 * pad + k, device=s.device)[None, :]
+        taps = t - stride * s + pad
+    else:
+        weight = conv.weight.transpose(0, 1)  # [C_in, C_out, k]: out[t] += W[:, :, s - stride t + pad] x[s]
+        t = torch.arange((length + 2 * pad - k) // stride + 1, device=s.device)[None, :]
+        taps = s - stride * t + pad
+    valid = (taps >= 0) & (taps < k)
+    length_out = taps.shape[1]
+    # index_select (not advanced indexing): ~7x faster forward, and index_add_ backward
+    matrix = weight.index_select(2, taps.clamp(0, k - 1).flatten()) * valid.flatten().to(weight.dtype)
+    c_in, c_out = weight.shape[:2]
+    matrix = matrix.view(c_in, c_out, length, length_out).permute(0, 2, 1, 3).reshape(c_in * length, -1)
+    bias = conv.bias.repeat_interleave(length_out) if conv.bias is not None else matrix.new_zeros(matrix.shape[1])
+    return matrix, bias
+
+
+class DenseConvBlock(NamedTuple):
+    """A conv -> GroupNorm -> Mish block as the fast path runs it: the conv's `dense_conv` pair and the
+    GroupNorm affine repeated over the L positions of the flat channel-major layout."""
+
+    matrix: torch.Tensor
+    bias: torch.Tensor
+    norm_weight: torch.Tensor
+    norm_bias: torch.Tensor
 
 
 class SinusoidalStepEmbedding(nn.Module):
@@ -51,13 +110,36 @@ class Conv1dBlock(nn.Sequential):
             nn.Mish(),
         )
 
+    def dense(self, length: int) -> DenseConvBlock:
+        """The block at sequence length `length` in the fast path's flat layout."""
+        matrix, bias = dense_conv(self[0], length)
+        norm = self[1]
+        return DenseConvBlock(matrix, bias, norm.weight.repeat_interleave(length), norm.bias.repeat_interleave(length))
+
+    def forward_dense(self, x: torch.Tensor, dense: DenseConvBlock) -> torch.Tensor:
+        """The block on flat x [b, C_in * L] -> [b, C_out * L] (`dense` from `self.dense(L)`)."""
+        return self.norm_act(torch.addmm(dense.bias, x, dense.matrix), dense)
+
+    def norm_act(self, h: torch.Tensor, dense: DenseConvBlock) -> torch.Tensor:
+        """GroupNorm -> Mish of the flat conv output h [b, C * L]. A group is a contiguous run of the
+        channel-major flattening, so it is layer_norm over [b, groups, C / groups * L] with the
+        affine applied flat (~1.6x faster than group_norm at L = 2-4, where its per-channel loop is 2-4 long)."""
+        norm = self[1]
+        grouped = h.view(h.shape[0], norm.num_groups, -1)
+        normed = F.layer_norm(grouped, grouped.shape[-1:], eps=norm.eps).view_as(h)
+        return fast_mish(torch.addcmul(dense.norm_bias, normed, dense.norm_weight))
+
 
 class FiLMResidualBlock(nn.Module):
     """Two conv blocks; the first one's output is modulated as scale * h + bias, with (scale, bias)
-    a linear function of the global condition; 1x1 conv on the skip when the width changes."""
+    a linear function of the global condition; 1x1 conv on the skip when the width changes.
+    `length` is the sequence length the block runs at (its dense matrices are built for it)."""
 
-    def __init__(self, in_channels: int, out_channels: int, cond_dim: int, kernel_size: int, n_groups: int):
+    def __init__(
+        self, in_channels: int, out_channels: int, cond_dim: int, kernel_size: int, n_groups: int, length: int
+    ):
         super().__init__()
+        self.out_channels, self.length = out_channels, length
         self.block1 = Conv1dBlock(in_channels, out_channels, kernel_size, n_groups)
         self.block2 = Conv1dBlock(out_channels, out_channels, kernel_size, n_groups)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * out_channels))
@@ -67,6 +149,47 @@ class FiLMResidualBlock(nn.Module):
         scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
         h = self.block1(x) * scale + bias
         return self.block2(h) + self.skip(x)
+
+    def dense(self) -> tuple[DenseConvBlock, DenseConvBlock]:
+        """Both conv blocks at the block's length; block1's matrix also holds the skip's 1x1 conv
+        (side by side: one GEMM reads x for both)."""
+        first, second = self.block1.dense(self.length), self.block2.dense(self.length)
+        if isinstance(self.skip, nn.Conv1d):
+            m_skip, b_skip = dense_conv(self.skip, self.length)
+            first = first._replace(matrix=torch.cat([first.matrix, m_skip], 1), bias=torch.cat([first.bias, b_skip]))
+        return first, second
+
+    def forward_dense(
+        self, x: torch.Tensor, film: torch.Tensor, dense: tuple[DenseConvBlock, DenseConvBlock]
+    ) -> torch.Tensor:
+        """The block on flat x [b, C_in * L] with its flat FiLM output film [b, 2 C L] (scale, bias)."""
+        first, second = dense
+        width = self.out_channels * self.length
+        out = torch.addmm(first.bias, x, first.matrix)
+        skip = out[:, width:] if out.shape[1] > width else x
+        h = torch.addcmul(film[:, width:], self.block1.norm_act(out[:, :width], first), film[:, :width])
+        return self.block2.forward_dense(h, second) + skip
+
+
+@dataclass
+class DenoiserPlan:
+    """What `ConditionalUnet1D.prepare` computes once per query (or training step) from the weights and the condition.
+
+    Activations are flat [b, C * L] (channel-major). cond_film [b, F]: every FiLM block's linear on
+    the condition columns plus its bias, with each output repeated over the block's L positions and
+    the blocks side by side (F = sum of 2 C L, `film_sizes`); step_weight [F, step_embed_dim]: the
+    columns the step embedding multiplies, rows likewise; blocks: each FiLM block's `dense()`; down /
+    up: the resampling convs as `dense_conv` pairs (None where a level keeps its length); final: the
+    output head's conv block and its 1x1 conv.
+    """
+
+    cond_film: torch.Tensor
+    step_weight: torch.Tensor
+    film_sizes: list[int]
+    blocks: list[tuple[DenseConvBlock, DenseConvBlock]]
+    down: list[tuple[torch.Tensor, torch.Tensor] | None]
+    up: list[tuple[torch.Tensor, torch.Tensor] | None]
+    final: tuple[DenseConvBlock, tuple[torch.Tensor, torch.Tensor]]
 
 
 class ConditionalUnet1D(nn.Module):
@@ -98,7 +221,7 @@ class ConditionalUnet1D(nn.Module):
 
         def res(cin: int, cout: int, length: int) -> FiLMResidualBlock:
             # a kernel wider than 2 * length - 1 only adds taps that always read zero padding
-            return FiLMResidualBlock(cin, cout, film_dim, min(kernel_size, 2 * length - 1), n_groups)
+            return FiLMResidualBlock(cin, cout, film_dim, min(kernel_size, 2 * length - 1), n_groups, length)
 
         # lengths[i] is the sequence length entering level i of the down path
         lengths = [horizon]
@@ -141,3 +264,66 @@ class ConditionalUnet1D(nn.Module):
             h = torch.cat([upsample(h), skip], dim=1)
             h = block2(block1(h, film), film)
         return self.final(h).transpose(-1, -2)
+
+    def film_blocks(self) -> list[FiLMResidualBlock]:
+        """The FiLM blocks in the order the forward pass runs them."""
+        down = [block for level in self.down for block in level[:2]]
+        return [*down, *self.mid, *(block for level in self.up for block in level[1:])]
+
+    def prepare(self, cond: torch.Tensor) -> DenoiserPlan:
+        """The fast path's per-query work (see the module docstring) for the condition cond [b, cond_dim]."""
+        blocks = self.film_blocks()
+        # each FiLM output (scale or bias of channel c) repeated over the L positions of its block
+        repeats = torch.tensor([block.length for block in blocks for _ in range(2 * block.out_channels)])
+        weight = torch.cat([block.film[1].weight for block in blocks]).repeat_interleave(repeats.to(cond.device), 0)
+        bias = torch.cat([block.film[1].bias for block in blocks]).repeat_interleave(repeats.to(cond.device))
+        step_dim = weight.shape[1] - cond.shape[-1]
+        # Mish acts elementwise on [step embedding, cond], so the linear splits into the two column blocks
+        cond_film = torch.addmm(bias, fast_mish(cond), weight[:, step_dim:].t())
+
+        def resample(conv: nn.Module, length: int):
+            return dense_conv(conv, length) if isinstance(conv, (nn.Conv1d, nn.ConvTranspose1d)) else None
+
+        head, out = self.final
+        return DenoiserPlan(
+            cond_film=cond_film,
+            step_weight=weight[:, :step_dim],
+            film_sizes=[2 * block.out_channels * block.length for block in blocks],
+            blocks=[block.dense() for block in blocks],
+            down=[resample(level[2], length) for level, length in zip(self.down, self.lengths)],
+            # an up level that resamples doubles the length back to its blocks' length
+            up=[resample(level[0], level[1].length // 2) for level in self.up],
+            final=(head.dense(self.horizon), dense_conv(out, self.horizon)),
+        )
+
+    def step_film(self, plan: DenoiserPlan, k: torch.Tensor) -> torch.Tensor:
+        """The step embedding's share [n, F] of every FiLM output, for steps k [n]."""
+        return fast_mish(self.step_embedding(k)) @ plan.step_weight.t()
+
+    def denoise(self, plan: DenoiserPlan, x: torch.Tensor, step_film: torch.Tensor) -> torch.Tensor:
+        """epsilon_theta on x [b, T_p, act_dim] with `step_film(plan, k)` ([b, F], or [1, F] for one k): == forward."""
+        if x.shape[-2] != self.horizon:
+            raise ValueError(f"ConditionalUnet1D built for horizon {self.horizon}, got input shape {tuple(x.shape)}")
+        films = iter((plan.cond_film + step_film).split(plan.film_sizes, dim=1))
+        blocks = iter(zip(self.film_blocks(), plan.blocks))
+
+        def run_block(h):
+            block, dense = next(blocks)
+            return block.forward_dense(h, next(films), dense)
+
+        def resample(h, dense):
+            return h if dense is None else torch.addmm(dense[1], h, dense[0])
+
+        h = x.transpose(-1, -2).flatten(1)  # [b, act_dim * T_p], channel-major
+        skips = []
+        for dense in plan.down:
+            h = run_block(run_block(h))
+            skips.append(h)
+            h = resample(h, dense)
+        for _ in self.mid:
+            h = run_block(h)
+        for dense, skip in zip(plan.up, reversed(skips[:-1])):
+            h = run_block(run_block(torch.cat([resample(h, dense), skip], dim=1)))
+        head, (m_out, b_out) = plan.final
+        h = torch.addmm(b_out, self.final[0].forward_dense(h, head), m_out)
+        return h.view(x.shape[0], -1, self.horizon).transpose(-1, -2)
