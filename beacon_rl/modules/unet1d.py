@@ -25,6 +25,7 @@ the same outputs to float rounding (tests/test_unet.py).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -45,29 +46,44 @@ def fast_mish(x: torch.Tensor) -> torch.Tensor:
     return x * n / (n + 2)
 
 
+@functools.lru_cache(maxsize=256)
+def _dense_conv_index(
+    weight_shape: tuple[int, int, int], transposed: bool, stride: int, pad: int, length: int, device: torch.device
+) -> torch.Tensor:
+    """Index [C_in * L, C_out * L_out] into the flattened conv weight with a zero appended: entry
+    (c_in, s; c_out, t) points at the tap linking input position s to output position t, or at the
+    zero when no tap does. Depends on shapes only, hence cached."""
+    k = weight_shape[2]
+    c_in, c_out = (weight_shape[0], weight_shape[1]) if transposed else (weight_shape[1], weight_shape[0])
+    s = torch.arange(length, device=device)[:, None]
+    if transposed:  # weight [C_in, C_out, k]: out[t] += W[:, :, t - stride s + pad] x[s]
+        t = torch.arange((length - 1) * stride - 2 * pad + k, device=device)[None, :]
+        taps = t - stride * s + pad
+    else:  # weight [C_out, C_in, k]: out[t] += W[:, :, s - stride t + pad] x[s]
+        t = torch.arange((length + 2 * pad - k) // stride + 1, device=device)[None, :]
+        taps = s - stride * t + pad
+    ci = torch.arange(c_in, device=device)[:, None, None, None]
+    co = torch.arange(c_out, device=device)[None, None, :, None]
+    tap = taps[None, :, None, :]
+    flat = (ci * c_out + co) * k + tap if transposed else (co * c_in + ci) * k + tap
+    flat = torch.where((tap >= 0) & (tap < k), flat, c_in * c_out * k)  # -> the appended zero
+    return flat.reshape(c_in * length, -1)
+
+
 def dense_conv(conv: nn.Conv1d | nn.ConvTranspose1d, length: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(matrix [C_in * L, C_out * L_out], bias [C_out * L_out]) such that
-    x.flatten(1) @ matrix + bias == conv(x).flatten(1) for x [b, C_in, L]: entry (c_in, s; c_out, t)
-    is the tap of the kernel that links input position s to output position t (zero if none);
-    differentiable in the conv's weights."""
+    x.flatten(1) @ matrix + bias == conv(x).flatten(1) for x [b, C_in, L]; differentiable in the
+    conv's weights. One gather of the weights (a permute of a [.., L, L] layout, the obvious way to
+    build it, copies ~20x slower at L = 2 in both directions)."""
     if conv.dilation[0] != 1 or conv.groups != 1 or (isinstance(conv, nn.ConvTranspose1d) and conv.output_padding[0]):
         raise ValueError(f"dense_conv handles plain convolutions only, got {conv}")
-    k, stride, pad = conv.kernel_size[0], conv.stride[0], conv.padding[0]
-    s = torch.arange(length, device=conv.weight.device)[:, None]
-    if isinstance(conv, nn.ConvTranspose1d):
-        weight = conv.weight  # [C_in, C_out, k]: out[t] += W[:, :, t - stride s + pad] x[s]
-        t = torch.arange((length - 1) * stride - 2 * pad + k, device=s.device)[None, :]
-        taps = t - stride * s + pad
-    else:
-        weight = conv.weight.transpose(0, 1)  # [C_in, C_out, k]: out[t] += W[:, :, s - stride t + pad] x[s]
-        t = torch.arange((length + 2 * pad - k) // stride + 1, device=s.device)[None, :]
-        taps = s - stride * t + pad
-    valid = (taps >= 0) & (taps < k)
-    length_out = taps.shape[1]
-    # index_select (not advanced indexing): ~7x faster forward, and index_add_ backward
-    matrix = weight.index_select(2, taps.clamp(0, k - 1).flatten()) * valid.flatten().to(weight.dtype)
-    c_in, c_out = weight.shape[:2]
-    matrix = matrix.view(c_in, c_out, length, length_out).permute(0, 2, 1, 3).reshape(c_in * length, -1)
+    transposed = isinstance(conv, nn.ConvTranspose1d)
+    index = _dense_conv_index(
+        tuple(conv.weight.shape), transposed, conv.stride[0], conv.padding[0], length, conv.weight.device
+    )
+    padded = torch.cat([conv.weight.flatten(), conv.weight.new_zeros(1)])
+    matrix = padded.index_select(0, index.flatten()).view(index.shape)
+    length_out = index.shape[1] // (conv.weight.shape[1] if transposed else conv.weight.shape[0])
     bias = conv.bias.repeat_interleave(length_out) if conv.bias is not None else matrix.new_zeros(matrix.shape[1])
     return matrix, bias
 
