@@ -139,6 +139,25 @@ def test_writes_chunk_and_first_action_deterministically_per_seed():
     assert not torch.equal(a["action_chunk"], c["action_chunk"])
 
 
+def test_fast_path_gives_the_reference_loss_gradients_and_actions():
+    ds = synthetic_row_dataset(episodes=2, steps_per_episode=16)
+    policy = _policy(ds, sampler="ddim", num_inference_steps=5)
+    batch = ds[torch.arange(32)]
+    losses, grads, chunks = {}, {}, {}
+    for fast in (False, True):
+        policy.fast = fast
+        policy.zero_grad()
+        losses[fast] = policy.loss(batch, torch.Generator().manual_seed(0))
+        losses[fast].backward()
+        grads[fast] = [p.grad.clone() for p in policy.parameters() if p.grad is not None]
+        chunks[fast] = policy.sample_chunk(batch.select("observation"), torch.Generator().manual_seed(1))
+    torch.testing.assert_close(losses[True], losses[False])
+    assert len(grads[True]) == len(grads[False]) == len(list(policy.parameters()))
+    for fast_grad, reference_grad in zip(grads[True], grads[False]):
+        torch.testing.assert_close(fast_grad, reference_grad, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(chunks[True], chunks[False], atol=1e-5, rtol=0)
+
+
 @pytest.mark.parametrize("sampler", ["ddpm", "ddim"])
 def test_sampled_actions_lie_in_the_bounds(sampler):
     ds = synthetic_row_dataset(episodes=2, steps_per_episode=16)

@@ -51,3 +51,17 @@ def test_missing_checkpoint_is_a_clear_error(monkeypatch, tmp_path):
     monkeypatch.setattr(pretrained_demo, "PRETRAINED", tmp_path)
     with pytest.raises(FileNotFoundError, match="beacon demo --train"):
         pretrained_demo.pretrained_checkpoint("stalk")
+
+
+@pytest.mark.parametrize("domain", ["stalk", "door"])
+def test_fast_path_gives_the_reference_actions_of_the_shipped_checkpoints(domain):
+    from tensordict import TensorDict
+
+    policy = load_policy(pretrained_checkpoint(domain))
+    obs = torch.randn(8, policy.config.obs_horizon, policy.config.obs_dim, generator=torch.Generator().manual_seed(0))
+    actions = {}
+    for fast in (False, True):
+        policy.fast = fast
+        td = TensorDict(observation=obs, batch_size=[8])
+        actions[fast] = policy.sample_chunk(td, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(actions[True], actions[False], atol=1e-5, rtol=0)

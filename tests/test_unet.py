@@ -1,11 +1,13 @@
-"""ConditionalUnet1D: shapes for short horizons, FiLM conditioning, and it can overfit a tiny batch."""
+"""ConditionalUnet1D: shapes for short horizons, FiLM conditioning, the fast path against the plain forward, and it
+can overfit a tiny batch."""
 
 import math
 
 import pytest
 import torch
+from torch import nn
 
-from beacon_rl.modules.unet1d import ConditionalUnet1D, SinusoidalStepEmbedding
+from beacon_rl.modules.unet1d import ConditionalUnet1D, SinusoidalStepEmbedding, dense_conv, fast_mish
 
 TINY = dict(down_dims=(16, 32), kernel_size=3, n_groups=4, step_embed_dim=16)
 
@@ -61,3 +63,76 @@ def test_overfits_a_tiny_fixed_batch():
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < losses[0] / 10, (losses[0], losses[-1])
+
+
+def _conv_with(conv: nn.Module, weight: list[float]) -> nn.Module:
+    with torch.no_grad():
+        conv.weight.copy_(torch.tensor(weight).view_as(conv.weight))
+        conv.bias.fill_(0.5)
+    return conv
+
+
+def test_dense_conv_hand_matrices():
+    # same padding, k = 3, L = 2: out0 = w1 x0 + w2 x1, out1 = w0 x0 + w1 x1 (rows: input position s)
+    matrix, bias = dense_conv(_conv_with(nn.Conv1d(1, 1, 3, padding=1), [1.0, 2.0, 3.0]), 2)
+    torch.testing.assert_close(matrix, torch.tensor([[2.0, 1.0], [3.0, 2.0]]))
+    torch.testing.assert_close(bias, torch.tensor([0.5, 0.5]))
+    # stride 2, L = 4 -> 2: out_t = sum_s w[s - 2t + 1] x_s
+    matrix, _ = dense_conv(_conv_with(nn.Conv1d(1, 1, 3, stride=2, padding=1), [1.0, 2.0, 3.0]), 4)
+    torch.testing.assert_close(matrix, torch.tensor([[2.0, 0.0], [3.0, 1.0], [0.0, 2.0], [0.0, 3.0]]))
+    # transposed k = 4, stride 2, L = 1 -> 2: out_t = w[t + 1] x_0
+    matrix, _ = dense_conv(_conv_with(nn.ConvTranspose1d(1, 1, 4, stride=2, padding=1), [1.0, 2.0, 3.0, 4.0]), 1)
+    torch.testing.assert_close(matrix, torch.tensor([[2.0, 3.0]]))
+
+
+@pytest.mark.parametrize(
+    "conv, length",
+    [
+        (nn.Conv1d(3, 5, 5, padding=2), 4),
+        (nn.Conv1d(3, 5, 1), 2),
+        (nn.Conv1d(4, 4, 3, stride=2, padding=1), 6),
+        (nn.ConvTranspose1d(4, 3, 4, stride=2, padding=1), 3),
+    ],
+)
+def test_dense_conv_matches_the_module_with_channels(conv, length):
+    torch.manual_seed(0)
+    x = torch.randn(6, conv.in_channels, length)
+    matrix, bias = dense_conv(conv, length)
+    torch.testing.assert_close(torch.addmm(bias, x.flatten(1), matrix), conv(x).flatten(1))
+
+
+def test_fast_mish_hand_values_and_autograd_path():
+    x = torch.tensor([-30.0, -1.0, 0.0, 1.0, 30.0])
+    # mish(1) = tanh(log(1 + e)) = 0.865098; mish(-1) = -tanh(log(1 + 1/e)) = -0.303401; saturates at +-30
+    expected = torch.tensor([-30 * math.exp(-30), -0.3034014, 0.0, 0.8650984, 30.0])
+    with torch.no_grad():
+        torch.testing.assert_close(fast_mish(x), expected)
+    x.requires_grad_(True)
+    torch.testing.assert_close(fast_mish(x), torch.nn.functional.mish(x))
+
+
+@pytest.mark.parametrize("horizon", [1, 3, 4, 8])
+def test_fast_path_equals_the_plain_forward_on_the_same_weights(horizon):
+    torch.manual_seed(0)
+    net = ConditionalUnet1D(action_dim=3, cond_dim=6, horizon=horizon, **TINY)
+    x, k, c = torch.randn(5, horizon, 3), torch.randint(100, (5,)), torch.randn(5, 6)
+    with torch.no_grad():
+        plan = net.prepare(c)
+        torch.testing.assert_close(net.denoise(plan, x, net.step_film(plan, k)), net(x, k, c), atol=1e-5, rtol=0)
+        # one k for the whole batch (a sampling step): a [1, F] step share broadcasts
+        same_k = torch.full((5,), 40)
+        fast = net.denoise(plan, x, net.step_film(plan, same_k[:1]))
+        torch.testing.assert_close(fast, net(x, same_k, c), atol=1e-5, rtol=0)
+
+
+def test_fast_path_gradients_equal_the_plain_forward_gradients():
+    torch.manual_seed(0)
+    net = ConditionalUnet1D(action_dim=2, cond_dim=4, horizon=4, **TINY)
+    x, k, c = torch.randn(8, 4, 2), torch.randint(100, (8,)), torch.randn(8, 4)
+    net(x, k, c).square().mean().backward()
+    reference = [p.grad.clone() for p in net.parameters()]
+    net.zero_grad()
+    plan = net.prepare(c)
+    net.denoise(plan, x, net.step_film(plan, k)).square().mean().backward()
+    for (name, p), g in zip(net.named_parameters(), reference):
+        torch.testing.assert_close(p.grad, g, atol=1e-5, rtol=1e-4, msg=name)
