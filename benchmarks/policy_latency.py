@@ -1,11 +1,17 @@
 """Policy query latency (DDPM-100 vs DDIM-10, batch 1 and 64) and training throughput, in one run.
 
-Prints the machine, per-row medians and parameter counts, `encoder_ratio: <ratio>x` (DDIM-10 at
-batch 64 of the particle-set encoder row, N = 1000 particles and its default K, over the
-Gaussian-summary default network; the encoder runs once per query, not per denoising step) and last
-`ddim_speedup: <ratio>x` (DDPM-100 over DDIM-10 at batch 64, default network), the baselines being
-measured in the same run.
-Targets: DDIM-10 at batch 64 under 100 ms with the default network; DDIM-10 >= 8x faster than DDPM-100.
+Prints the machine, per-row medians and parameter counts (the default, fast path:
+`DiffusionPolicy.fast`), `encoder_ratio: <ratio>x` (DDIM-10 at batch 64 of the particle-set encoder
+row, N = 1000 particles and its default K, over the Gaussian-summary default network; the encoder
+runs once per query, not per denoising step), then for the default row the reference path
+(`fast = False`: the plain module forward at every step; the per-module, per-parameter trainer) on
+the same weights, and last `query_speedup: <ratio>x` (reference over fast, DDIM-10 at batch 64),
+`train_speedup: <ratio>x` (`DiffusionTrainer.train_step` steps/s at batch 256, fast over reference,
+both trainers stepping in lockstep on the same batches and noise; their losses are compared) and
+`ddim_speedup: <ratio>x` (DDPM-100 over DDIM-10 at batch 64, default network, fast path), the
+baselines being measured in the same run.
+Targets: DDIM-10 at batch 64 under 100 ms with the default network; DDIM-10 >= 8x faster than DDPM-100;
+query_speedup >= 2x; train_speedup >= 1.5x.
 Rows are network variants: add one to `ROWS` (e.g. the particle-set encoder's condition) to time it
 against the same baseline.
 
@@ -16,14 +22,18 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
+import tempfile
+import time
 
 import torch
 from tensordict import TensorDict
 from timing import cpu_model, median_seconds  # benchmarks/timing.py (run as scripts)
 
+from beacon_rl.data.synthetic import synthetic_row_dataset
 from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from beacon_rl.modules.noise_schedules import DDIMSchedule
-from beacon_rl.trainers.diffusion_trainer import TrainerConfig
+from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer, TrainerConfig
 
 OBS_DIM, ACTION_DIM = 32, 4  # the paper's Gaussian-belief observation and action
 NUM_PARTICLES = 1000  # the paper's particle count, read by the particle-set encoder rows
@@ -71,7 +81,7 @@ def time_row(name: str, overrides: dict, reps: int, train_reps: int) -> dict[str
             result[f"{label} b{batch}"] = median_seconds(lambda obs=obs, g=g: policy.sample_chunk(obs, g), reps)
     batch_size = TrainerConfig().batch_size
     policy.train()
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, fused=True)  # as DiffusionTrainer (fast) builds it
     g = torch.Generator().manual_seed(0)
 
     def train_step():
@@ -95,6 +105,45 @@ def time_row(name: str, overrides: dict, reps: int, train_reps: int) -> dict[str
     return result
 
 
+def time_reference(reps: int, train_reps: int) -> dict[str, float]:
+    """The default row's reference path against its fast path on the same weights: one DDIM-10 query
+    at batch 64 each (same noise, actions compared), and the two trainers' steps in lockstep."""
+    policy, data = make_policy({})
+    policy.sample_schedule = DDIMSchedule(100, 10, clip_sample=True)
+    obs = data[:64].select(*policy.in_keys)
+    result, chunks = {}, {}
+    for fast in (False, True):
+        policy.fast = fast
+        chunks[fast] = policy.sample_chunk(obs, torch.Generator().manual_seed(0))
+        g = torch.Generator().manual_seed(0)
+        result[f"query fast={fast}"] = median_seconds(lambda g=g: policy.sample_chunk(obs, g), reps)
+    result["action_diff"] = float((chunks[True] - chunks[False]).abs().max())
+    config = DiffusionPolicyConfig(obs_dim=OBS_DIM, action_dim=ACTION_DIM)
+    dataset = synthetic_row_dataset(episodes=64, steps_per_episode=64, obs_dim=OBS_DIM, action_dim=ACTION_DIM)
+    with tempfile.TemporaryDirectory() as out:
+        trainers = {fast: DiffusionTrainer(dataset, config, TrainerConfig(), out, fast=fast) for fast in (False, True)}
+        times, losses = {False: [], True: []}, {False: [], True: []}
+        for _ in range(train_reps + 1):  # the first step of each is a warm-up
+            for fast, trainer in trainers.items():
+                t0 = time.perf_counter()
+                losses[fast].append(trainer.train_step())
+                times[fast].append(time.perf_counter() - t0)
+    for fast in (False, True):
+        result[f"train fast={fast}"] = 1 / statistics.median(times[fast][1:])
+    result["loss_rel_diff"] = max(abs(a - b) / abs(b) for a, b in zip(losses[True], losses[False]))
+    print("default, reference path (fast = False) vs fast path, same weights:")
+    print(
+        f"  DDIM-10 batch 64: reference {result['query fast=False'] * 1e3:.1f} ms, "
+        f"fast {result['query fast=True'] * 1e3:.1f} ms; max |action difference| {result['action_diff']:.2e}"
+    )
+    print(
+        f"  trainer steps/s at batch {TrainerConfig().batch_size}: reference {result['train fast=False']:.1f}, "
+        f"fast {result['train fast=True']:.1f}; max relative loss difference over {train_reps + 1} lockstep steps "
+        f"{result['loss_rel_diff']:.1e}"
+    )
+    return result
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
@@ -115,6 +164,9 @@ def main() -> None:
         f"target speedup >= 8x: {'met' if speedup >= 8 else 'MISSED'}"
     )
     print(f"encoder_ratio: {results[ENCODER_ROW]['DDIM-10 b64'] / default['DDIM-10 b64']:.2f}x")
+    reference = time_reference(args.reps, args.train_reps)
+    print(f"query_speedup: {reference['query fast=False'] / reference['query fast=True']:.2f}x")
+    print(f"train_speedup: {reference['train fast=True'] / reference['train fast=False']:.2f}x")
     print(f"ddim_speedup: {speedup:.1f}x")
 
 

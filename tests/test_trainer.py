@@ -63,6 +63,31 @@ def test_ema_decay_hand_values_and_update():
     assert math.isclose(ema.model.weight.item(), 2.0 * (1 - 2**-0.75), rel_tol=1e-6)
 
 
+def test_ema_foreach_update_is_bit_identical_to_the_loop():
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.Linear(4, 2))
+    loop, foreach = EMA(model), EMA(model, foreach=True)
+    for _ in range(3):
+        with torch.no_grad():
+            for p in model.parameters():
+                p.add_(torch.randn_like(p))
+        loop.update(model)
+        foreach.update(model)
+    for x, y in zip(loop.model.parameters(), foreach.model.parameters()):
+        assert torch.equal(x, y)
+
+
+def test_fast_trainer_steps_like_the_reference_trainer(tmp_path):
+    ds, pcfg, tcfg, _ = _setup(tmp_path)
+    fast = DiffusionTrainer(ds, pcfg, tcfg, tmp_path / "fast")
+    reference = DiffusionTrainer(ds, pcfg, tcfg, tmp_path / "reference", fast=False)
+    assert fast.policy.fast and not reference.policy.fast
+    for _ in range(5):
+        assert math.isclose(fast.train_step(), reference.train_step(), rel_tol=1e-4)
+    for (name, x), y in zip(fast.ema.model.named_parameters(), reference.ema.model.parameters()):
+        torch.testing.assert_close(x, y, atol=1e-5, rtol=1e-4, msg=name)
+
+
 def test_wandb_stays_offline_unless_configured():
     assert wandb_offline({}) is True
     assert wandb_offline({"WANDB_API_KEY": "k"}) is False

@@ -114,23 +114,42 @@ def make_logger(kind: str, out_dir: Path, exp_name: str):
 
 
 class DiffusionTrainer:
-    """Trains a `DiffusionPolicy` on a row dataset, writing latest.pt / best.pt into `out_dir`."""
+    """Trains a `DiffusionPolicy` on a row dataset, writing latest.pt / best.pt into `out_dir`.
 
-    def __init__(self, dataset, policy_config: DiffusionPolicyConfig, config: TrainerConfig, out_dir, logger=None):
-        self.dataset, self.policy_config, self.config = dataset, policy_config, config
+    `fast` (default True): the policy's fast loss path (`DiffusionPolicy.fast`), a fused AdamW (one
+    kernel over all parameters, ~4x faster on CPU than the per-parameter loop) and multi-tensor
+    gradient clipping and EMA. False runs the plain per-module, per-parameter reference the tests and
+    benchmarks/policy_latency.py compare it with; both give the same steps to float rounding.
+    """
+
+    def __init__(
+        self,
+        dataset,
+        policy_config: DiffusionPolicyConfig,
+        config: TrainerConfig,
+        out_dir,
+        logger=None,
+        fast: bool = True,
+    ):
+        self.dataset, self.policy_config, self.config, self.fast = dataset, policy_config, config, fast
         self.out_dir = Path(out_dir)
         self.logger = logger
         self.train_idx, self.val_idx = split_by_episode(dataset.episode_index, config.val_fraction, config.seed)
         torch.manual_seed(config.seed)
         self.policy = DiffusionPolicy(policy_config)
+        self.policy.fast = fast
         self.policy.fit_normalizers(dataset[self.train_idx])
         self.optimizer = torch.optim.AdamW(
-            self.policy.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
+            self.policy.parameters(),
+            lr=config.lr,
+            betas=config.betas,
+            weight_decay=config.weight_decay,
+            fused=fast,
         )
         self.lr_scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lambda s: warmup_cosine(s, config.warmup_steps, config.steps)
         )
-        self.ema = EMA(self.policy, power=config.ema_power, max_decay=config.ema_max_decay)
+        self.ema = EMA(self.policy, power=config.ema_power, max_decay=config.ema_max_decay, foreach=fast)
         self.generator = torch.Generator().manual_seed(config.seed)
         self.step = 0
         self.best_val_loss = math.inf
@@ -184,7 +203,7 @@ class DiffusionTrainer:
         loss = self.policy.loss(batch, self.generator)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.config.grad_clip)
+        torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.config.grad_clip, foreach=self.fast)
         self.optimizer.step()
         self.lr_scheduler.step()
         self.ema.update(self.policy)
