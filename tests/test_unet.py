@@ -101,14 +101,20 @@ def test_dense_conv_matches_the_module_with_channels(conv, length):
     torch.testing.assert_close(torch.addmm(bias, x.flatten(1), matrix), conv(x).flatten(1))
 
 
-def test_fast_mish_hand_values_and_autograd_path():
+def test_fast_mish_hand_values_and_derivative():
     x = torch.tensor([-30.0, -1.0, 0.0, 1.0, 30.0])
     # mish(1) = tanh(log(1 + e)) = 0.865098; mish(-1) = -tanh(log(1 + 1/e)) = -0.303401; saturates at +-30
     expected = torch.tensor([-30 * math.exp(-30), -0.3034014, 0.0, 0.8650984, 30.0])
-    with torch.no_grad():
-        torch.testing.assert_close(fast_mish(x), expected)
+    torch.testing.assert_close(fast_mish(x), expected)
+    # derivative: mish'(0) = tanh(log 2) = 0.6; mish'(1) = 1.0490362; -> 1 at +30, -> 0 at -30
     x.requires_grad_(True)
-    torch.testing.assert_close(fast_mish(x), torch.nn.functional.mish(x))
+    fast_mish(x).sum().backward()
+    torch.testing.assert_close(x.grad, torch.tensor([0.0, 0.0592168, 0.6, 1.0490362, 1.0]))
+    grid = torch.linspace(-40, 40, 801, requires_grad=True)
+    (fast_grad,) = torch.autograd.grad(fast_mish(grid).sum(), grid)
+    (aten_grad,) = torch.autograd.grad(torch.nn.functional.mish(grid).sum(), grid)
+    torch.testing.assert_close(fast_mish(grid), torch.nn.functional.mish(grid))
+    torch.testing.assert_close(fast_grad, aten_grad)
 
 
 @pytest.mark.parametrize("horizon", [1, 3, 4, 8])

@@ -35,15 +35,30 @@ import torch.nn.functional as F
 from torch import nn
 
 
+class _FastMish(torch.autograd.Function):
+    """Mish x tanh(softplus(x)) = x t, t = n q, n = e^x (e^x + 2), q = 1 / (n + 2), with one exp, and
+    its derivative t + 4 x e^x (e^x + 1) q^2: aten::mish and its backward evaluate log1p/tanh/exp
+    per element and are ~2-3x slower each on CPU. x is clamped at 20 inside the exp, where t is 1
+    and the derivative 1 in float32; nothing cancels for x << 0."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        e = torch.exp(x.clamp(max=20.0))
+        n = e * (e + 2)
+        q = (n + 2).reciprocal_()
+        t = n.mul_(q)
+        ctx.save_for_backward(x, e, q, t)
+        return x * t
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        x, e, q, t = ctx.saved_tensors
+        return grad * torch.addcmul(t, x * torch.addcmul(e, e, e), q * q, value=4)
+
+
 def fast_mish(x: torch.Tensor) -> torch.Tensor:
-    """Mish x tanh(softplus(x)) as x n / (n + 2), n = e^x (e^x + 2): one exp, ~3x faster than aten::mish
-    on CPU without autograd (x is clamped at 20 inside the exp, where n / (n + 2) is 1 in float32).
-    Under autograd it is aten::mish, whose fused backward beats differentiating the formula."""
-    if torch.is_grad_enabled() and x.requires_grad:
-        return F.mish(x)
-    e = torch.exp(x.clamp(max=20.0))
-    n = e * (e + 2)
-    return x * n / (n + 2)
+    """Mish (== F.mish to float rounding) at ~2-3x its speed on CPU, forward and backward (`_FastMish`)."""
+    return _FastMish.apply(x)
 
 
 @functools.lru_cache(maxsize=256)
@@ -182,8 +197,10 @@ class FiLMResidualBlock(nn.Module):
         first, second = dense
         width = self.out_channels * self.length
         out = torch.addmm(first.bias, x, first.matrix)
-        skip = out[:, width:] if out.shape[1] > width else x
-        h = torch.addcmul(film[:, width:], self.block1.norm_act(out[:, :width], first), film[:, :width])
+        # split (not slices): its backward is one cat, where each slice's backward fills a zero tensor
+        out, skip = out.split([width, out.shape[1] - width], dim=1) if out.shape[1] > width else (out, x)
+        scale, bias = film.split(width, dim=1)
+        h = torch.addcmul(bias, self.block1.norm_act(out, first), scale)
         return self.block2.forward_dense(h, second) + skip
 
 
