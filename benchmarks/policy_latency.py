@@ -106,17 +106,21 @@ def time_row(name: str, overrides: dict, reps: int, train_reps: int) -> dict[str
 
 
 def time_reference(reps: int, train_reps: int) -> dict[str, float]:
-    """The default row's reference path against its fast path on the same weights: one DDIM-10 query
-    at batch 64 each (same noise, actions compared), and the two trainers' steps in lockstep."""
+    """The default row's reference path against its fast path on the same weights: DDIM-10 queries at
+    batch 64 (alternating, same noise, actions compared), and the two trainers' steps in lockstep."""
     policy, data = make_policy({})
     policy.sample_schedule = DDIMSchedule(100, 10, clip_sample=True)
     obs = data[:64].select(*policy.in_keys)
-    result, chunks = {}, {}
+    result, chunks, times = {}, {}, {False: [], True: []}
+    for rep in range(reps + 1):  # alternating, so a load change hits both paths alike; rep 0 is a warm-up
+        for fast in (False, True):
+            policy.fast = fast
+            t0 = time.perf_counter()
+            chunk = policy.sample_chunk(obs, torch.Generator().manual_seed(rep))
+            times[fast].append(time.perf_counter() - t0)
+            chunks[fast] = chunk
     for fast in (False, True):
-        policy.fast = fast
-        chunks[fast] = policy.sample_chunk(obs, torch.Generator().manual_seed(0))
-        g = torch.Generator().manual_seed(0)
-        result[f"query fast={fast}"] = median_seconds(lambda g=g: policy.sample_chunk(obs, g), reps)
+        result[f"query fast={fast}"] = statistics.median(times[fast][1:])
     result["action_diff"] = float((chunks[True] - chunks[False]).abs().max())
     config = DiffusionPolicyConfig(obs_dim=OBS_DIM, action_dim=ACTION_DIM)
     dataset = synthetic_row_dataset(episodes=64, steps_per_episode=64, obs_dim=OBS_DIM, action_dim=ACTION_DIM)

@@ -35,18 +35,20 @@ import torch.nn.functional as F
 from torch import nn
 
 
+def _mish_terms(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(e, q, t) of `fast_mish`: e = e^x, n = e (e + 2), q = 1 / (n + 2), t = n q = tanh(softplus(x))."""
+    e = torch.exp(x.clamp(max=20.0))
+    n = e * (e + 2)
+    q = (n + 2).reciprocal_()
+    return e, q, n.mul_(q)
+
+
 class _FastMish(torch.autograd.Function):
-    """Mish x tanh(softplus(x)) = x t, t = n q, n = e^x (e^x + 2), q = 1 / (n + 2), with one exp, and
-    its derivative t + 4 x e^x (e^x + 1) q^2: aten::mish and its backward evaluate log1p/tanh/exp
-    per element and are ~2-3x slower each on CPU. x is clamped at 20 inside the exp, where t is 1
-    and the derivative 1 in float32; nothing cancels for x << 0."""
+    """Mish with the derivative t + 4 x e (e + 1) q^2 (terms of `_mish_terms`)."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor) -> torch.Tensor:
-        e = torch.exp(x.clamp(max=20.0))
-        n = e * (e + 2)
-        q = (n + 2).reciprocal_()
-        t = n.mul_(q)
+        e, q, t = _mish_terms(x)
         ctx.save_for_backward(x, e, q, t)
         return x * t
 
@@ -57,8 +59,13 @@ class _FastMish(torch.autograd.Function):
 
 
 def fast_mish(x: torch.Tensor) -> torch.Tensor:
-    """Mish (== F.mish to float rounding) at ~2-3x its speed on CPU, forward and backward (`_FastMish`)."""
-    return _FastMish.apply(x)
+    """Mish x tanh(softplus(x)) = x t with one exp (`_mish_terms`), == F.mish to float rounding:
+    aten::mish and its backward evaluate log1p/tanh/exp per element and are ~2-3x slower each on
+    CPU. x is clamped at 20 inside the exp, where t and the derivative are 1 in float32; nothing
+    cancels for x << 0. Without autograd it skips the Function (whose call overhead is per call)."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _FastMish.apply(x)
+    return x * _mish_terms(x)[2]
 
 
 @functools.lru_cache(maxsize=256)
