@@ -142,3 +142,23 @@ def test_fast_path_gradients_equal_the_plain_forward_gradients():
     net.denoise(plan, x, net.step_film(plan, k)).square().mean().backward()
     for (name, p), g in zip(net.named_parameters(), reference):
         torch.testing.assert_close(p.grad, g, atol=1e-5, rtol=1e-4, msg=name)
+
+
+def test_cached_dense_weights_follow_in_place_weight_changes():
+    torch.manual_seed(0)
+    net = ConditionalUnet1D(action_dim=2, cond_dim=4, horizon=4, **TINY)
+    other = ConditionalUnet1D(action_dim=2, cond_dim=4, horizon=4, **TINY)
+    x, k, c = torch.randn(3, 4, 2), torch.full((3,), 7), torch.randn(3, 4)
+
+    def fast():
+        plan = net.prepare(c)
+        return net.denoise(plan, x, net.step_film(plan, k))
+
+    with torch.no_grad():
+        assert net.dense_weights() is net.dense_weights()  # unchanged weights: the cached plan
+        fast()
+        net.down[0][0].block1[0].weight.add_(0.5)  # an optimizer-like in-place step
+        torch.testing.assert_close(fast(), net(x, k, c), atol=1e-5, rtol=0)
+    net.load_state_dict(other.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(fast(), other(x, k, c), atol=1e-5, rtol=0)

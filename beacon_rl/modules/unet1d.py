@@ -25,6 +25,7 @@ the same outputs to float rounding (tests/test_unet.py).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -217,14 +218,16 @@ class DenoiserPlan:
 
     Activations are flat [b, C * L] (channel-major). cond_film [b, F]: every FiLM block's linear on
     the condition columns plus its bias, with each output repeated over the block's L positions and
-    the blocks side by side (F = sum of 2 C L, `film_sizes`); step_weight [F, step_embed_dim]: the
-    columns the step embedding multiplies, rows likewise; blocks: each FiLM block's `dense()`; down /
+    the blocks side by side (F = sum of 2 C L, `film_sizes`); step_weight [F, step_embed_dim],
+    cond_weight [F, cond_dim] and film_bias [F]: the FiLM linears' columns and bias, rows likewise; blocks: each FiLM block's `dense()`; down /
     up: the resampling convs as `dense_conv` pairs (None where a level keeps its length); final: the
     output head's conv block and its 1x1 conv.
     """
 
     cond_film: torch.Tensor
     step_weight: torch.Tensor
+    cond_weight: torch.Tensor
+    film_bias: torch.Tensor
     film_sizes: list[int]
     blocks: list[tuple[DenseConvBlock, DenseConvBlock]]
     down: list[tuple[torch.Tensor, torch.Tensor] | None]
@@ -249,7 +252,8 @@ class ConditionalUnet1D(nn.Module):
         super().__init__()
         if not down_dims:
             raise ValueError("down_dims must name at least one level width")
-        self.horizon = horizon
+        self.horizon, self.step_embed_dim = horizon, step_embed_dim
+        self._dense_cache: tuple | None = None  # (parameter versions, DenoiserPlan) of `dense_weights`
         self.step_embedding = nn.Sequential(
             SinusoidalStepEmbedding(step_embed_dim),
             nn.Linear(step_embed_dim, 4 * step_embed_dim),
@@ -310,24 +314,30 @@ class ConditionalUnet1D(nn.Module):
         down = [block for level in self.down for block in level[:2]]
         return [*down, *self.mid, *(block for level in self.up for block in level[1:])]
 
-    def prepare(self, cond: torch.Tensor) -> DenoiserPlan:
-        """The fast path's per-query work (see the module docstring) for the condition cond [b, cond_dim]."""
+    def dense_weights(self) -> DenoiserPlan:
+        """The condition-independent part of `prepare` (cond_film left empty). Without autograd it is
+        cached until a parameter changes (in place, as an optimizer step, an EMA update or
+        load_state_dict do, or is replaced): at batch 1 building it costs as much as the denoising."""
+        params = list(self.parameters())
+        cacheable = not (torch.is_grad_enabled() and any(p.requires_grad for p in params))
+        key = tuple((p.data_ptr(), p._version) for p in params)
+        if cacheable and self._dense_cache is not None and self._dense_cache[0] == key:
+            return self._dense_cache[1]
         blocks = self.film_blocks()
+        device = params[0].device
         # each FiLM output (scale or bias of channel c) repeated over the L positions of its block
-        repeats = torch.tensor([block.length for block in blocks for _ in range(2 * block.out_channels)])
-        weight = torch.cat([block.film[1].weight for block in blocks]).repeat_interleave(repeats.to(cond.device), 0)
-        bias = torch.cat([block.film[1].bias for block in blocks]).repeat_interleave(repeats.to(cond.device))
-        step_dim = weight.shape[1] - cond.shape[-1]
-        # Mish acts elementwise on [step embedding, cond], so the linear splits into the two column blocks
-        cond_film = torch.addmm(bias, fast_mish(cond), weight[:, step_dim:].t())
+        repeats = torch.tensor([block.length for block in blocks for _ in range(2 * block.out_channels)], device=device)
+        weight = torch.cat([block.film[1].weight for block in blocks]).repeat_interleave(repeats, 0)
 
         def resample(conv: nn.Module, length: int):
             return dense_conv(conv, length) if isinstance(conv, (nn.Conv1d, nn.ConvTranspose1d)) else None
 
         head, out = self.final
-        return DenoiserPlan(
-            cond_film=cond_film,
-            step_weight=weight[:, :step_dim],
+        plan = DenoiserPlan(
+            cond_film=weight.new_empty(0),
+            step_weight=weight[:, : self.step_embed_dim],
+            cond_weight=weight[:, self.step_embed_dim :],
+            film_bias=torch.cat([block.film[1].bias for block in blocks]).repeat_interleave(repeats),
             film_sizes=[2 * block.out_channels * block.length for block in blocks],
             blocks=[block.dense() for block in blocks],
             down=[resample(level[2], length) for level, length in zip(self.down, self.lengths)],
@@ -335,6 +345,16 @@ class ConditionalUnet1D(nn.Module):
             up=[resample(level[0], level[1].length // 2) for level in self.up],
             final=(head.dense(self.horizon), dense_conv(out, self.horizon)),
         )
+        if cacheable:
+            self._dense_cache = (key, plan)
+        return plan
+
+    def prepare(self, cond: torch.Tensor) -> DenoiserPlan:
+        """The fast path's per-query work (see the module docstring) for the condition cond [b, cond_dim]."""
+        plan = self.dense_weights()
+        # Mish acts elementwise on [step embedding, cond], so the linear splits into the two column blocks
+        cond_film = torch.addmm(plan.film_bias, fast_mish(cond), plan.cond_weight.t())
+        return dataclasses.replace(plan, cond_film=cond_film)
 
     def step_film(self, plan: DenoiserPlan, k: torch.Tensor) -> torch.Tensor:
         """The step embedding's share [n, F] of every FiLM output, for steps k [n]."""
