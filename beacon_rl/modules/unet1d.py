@@ -13,14 +13,114 @@ stays >= `min_length` (2 by default) and the length is even; otherwise it keeps 
 back up 2 -> 4 (every level but the deepest fuses its skip); any horizon >= 1 works, odd ones simply do not downsample.
 At length L a conv kernel wider than 2L - 1 only adds taps that read zero padding, so each block's
 kernel is min(kernel_size, 2L - 1): at L = 2 a kernel of 3 sees the same inputs as 5 at 60% of the cost.
+
+Two ways to run the same weights. `forward` is the plain module path (the reference). `prepare` +
+`denoise` is the fast path a policy query and a training step use: at lengths 2-4, a conv is a
+small dense matrix over the flattened [C, L] input (`dense_conv`; one GEMM, 3-5x faster on CPU than
+the convolution kernel and skipping the taps that only read padding); every block's FiLM linear
+is one concatenated linear split into its step and condition columns, so the condition part is
+computed once per query and the step part once per timestep; Mish is `fast_mish` and GroupNorm a
+flat layer_norm. Without autograd the matrices are cached until a weight changes. A dense matrix
+grows as L^2, so for long horizons (T_p >= 16) the plain forward does fewer FLOPs. Both paths give
+the same outputs to float rounding (tests/test_unet.py).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 from torch import nn
+
+
+def _mish_terms(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(e, q, t) of `fast_mish`: e = e^x, n = e (e + 2), q = 1 / (n + 2), t = n q = tanh(softplus(x))."""
+    e = torch.exp(x.clamp(max=20.0))
+    n = e * (e + 2)
+    q = (n + 2).reciprocal_()
+    return e, q, n.mul_(q)
+
+
+class _FastMish(torch.autograd.Function):
+    """Mish with the derivative t + 4 x e (e + 1) q^2 (terms of `_mish_terms`)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        e, q, t = _mish_terms(x)
+        ctx.save_for_backward(x, e, q, t)
+        return x * t
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        x, e, q, t = ctx.saved_tensors
+        return grad * torch.addcmul(t, x * torch.addcmul(e, e, e), q * q, value=4)
+
+
+def fast_mish(x: torch.Tensor) -> torch.Tensor:
+    """Mish x tanh(softplus(x)) = x t with one exp (`_mish_terms`), == F.mish to float rounding:
+    aten::mish and its backward evaluate log1p/tanh/exp per element and are ~2-3x slower each on
+    CPU. x is clamped at 20 inside the exp, where t and the derivative are 1 in float32; nothing
+    cancels for x << 0. Without autograd it skips the Function (whose call overhead is per call)."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _FastMish.apply(x)
+    return x * _mish_terms(x)[2]
+
+
+@functools.lru_cache(maxsize=256)
+def _dense_conv_index(
+    weight_shape: tuple[int, int, int], transposed: bool, stride: int, pad: int, length: int, device: torch.device
+) -> torch.Tensor:
+    """Index [C_in * L, C_out * L_out] into the flattened conv weight with a zero appended: entry
+    (c_in, s; c_out, t) points at the tap linking input position s to output position t, or at the
+    zero when no tap does. Depends on shapes only, hence cached."""
+    k = weight_shape[2]
+    c_in, c_out = (weight_shape[0], weight_shape[1]) if transposed else (weight_shape[1], weight_shape[0])
+    s = torch.arange(length, device=device)[:, None]
+    if transposed:  # weight [C_in, C_out, k]: out[t] += W[:, :, t - stride s + pad] x[s]
+        t = torch.arange((length - 1) * stride - 2 * pad + k, device=device)[None, :]
+        taps = t - stride * s + pad
+    else:  # weight [C_out, C_in, k]: out[t] += W[:, :, s - stride t + pad] x[s]
+        t = torch.arange((length + 2 * pad - k) // stride + 1, device=device)[None, :]
+        taps = s - stride * t + pad
+    ci = torch.arange(c_in, device=device)[:, None, None, None]
+    co = torch.arange(c_out, device=device)[None, None, :, None]
+    tap = taps[None, :, None, :]
+    flat = (ci * c_out + co) * k + tap if transposed else (co * c_in + ci) * k + tap
+    flat = torch.where((tap >= 0) & (tap < k), flat, c_in * c_out * k)  # -> the appended zero
+    return flat.reshape(c_in * length, -1)
+
+
+def dense_conv(conv: nn.Conv1d | nn.ConvTranspose1d, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(matrix [C_in * L, C_out * L_out], bias [C_out * L_out]) such that
+    x.flatten(1) @ matrix + bias == conv(x).flatten(1) for x [b, C_in, L]; differentiable in the
+    conv's weights. One gather of the weights (a permute of a [.., L, L] layout, the obvious way to
+    build it, copies ~20x slower at L = 2 in both directions)."""
+    if conv.dilation[0] != 1 or conv.groups != 1 or (isinstance(conv, nn.ConvTranspose1d) and conv.output_padding[0]):
+        raise ValueError(f"dense_conv handles plain convolutions only, got {conv}")
+    transposed = isinstance(conv, nn.ConvTranspose1d)
+    index = _dense_conv_index(
+        tuple(conv.weight.shape), transposed, conv.stride[0], conv.padding[0], length, conv.weight.device
+    )
+    padded = torch.cat([conv.weight.flatten(), conv.weight.new_zeros(1)])
+    matrix = padded.index_select(0, index.flatten()).view(index.shape)
+    length_out = index.shape[1] // (conv.weight.shape[1] if transposed else conv.weight.shape[0])
+    bias = conv.bias.repeat_interleave(length_out) if conv.bias is not None else matrix.new_zeros(matrix.shape[1])
+    return matrix, bias
+
+
+class DenseConvBlock(NamedTuple):
+    """A conv -> GroupNorm -> Mish block as the fast path runs it: the conv's `dense_conv` pair and the
+    GroupNorm affine repeated over the L positions of the flat channel-major layout."""
+
+    matrix: torch.Tensor
+    bias: torch.Tensor
+    norm_weight: torch.Tensor
+    norm_bias: torch.Tensor
 
 
 class SinusoidalStepEmbedding(nn.Module):
@@ -51,13 +151,36 @@ class Conv1dBlock(nn.Sequential):
             nn.Mish(),
         )
 
+    def dense(self, length: int) -> DenseConvBlock:
+        """The block at sequence length `length` in the fast path's flat layout."""
+        matrix, bias = dense_conv(self[0], length)
+        norm = self[1]
+        return DenseConvBlock(matrix, bias, norm.weight.repeat_interleave(length), norm.bias.repeat_interleave(length))
+
+    def forward_dense(self, x: torch.Tensor, dense: DenseConvBlock) -> torch.Tensor:
+        """The block on flat x [b, C_in * L] -> [b, C_out * L] (`dense` from `self.dense(L)`)."""
+        return self.norm_act(torch.addmm(dense.bias, x, dense.matrix), dense)
+
+    def norm_act(self, h: torch.Tensor, dense: DenseConvBlock) -> torch.Tensor:
+        """GroupNorm -> Mish of the flat conv output h [b, C * L]. A group is a contiguous run of the
+        channel-major flattening, so it is layer_norm over [b, groups, C / groups * L] with the
+        affine applied flat (~1.6x faster than group_norm at L = 2-4, where its per-channel loop is 2-4 long)."""
+        norm = self[1]
+        grouped = h.view(h.shape[0], norm.num_groups, -1)
+        normed = F.layer_norm(grouped, grouped.shape[-1:], eps=norm.eps).view_as(h)
+        return fast_mish(torch.addcmul(dense.norm_bias, normed, dense.norm_weight))
+
 
 class FiLMResidualBlock(nn.Module):
     """Two conv blocks; the first one's output is modulated as scale * h + bias, with (scale, bias)
-    a linear function of the global condition; 1x1 conv on the skip when the width changes."""
+    a linear function of the global condition; 1x1 conv on the skip when the width changes.
+    `length` is the sequence length the block runs at (its dense matrices are built for it)."""
 
-    def __init__(self, in_channels: int, out_channels: int, cond_dim: int, kernel_size: int, n_groups: int):
+    def __init__(
+        self, in_channels: int, out_channels: int, cond_dim: int, kernel_size: int, n_groups: int, length: int
+    ):
         super().__init__()
+        self.out_channels, self.length = out_channels, length
         self.block1 = Conv1dBlock(in_channels, out_channels, kernel_size, n_groups)
         self.block2 = Conv1dBlock(out_channels, out_channels, kernel_size, n_groups)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * out_channels))
@@ -67,6 +190,51 @@ class FiLMResidualBlock(nn.Module):
         scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
         h = self.block1(x) * scale + bias
         return self.block2(h) + self.skip(x)
+
+    def dense(self) -> tuple[DenseConvBlock, DenseConvBlock]:
+        """Both conv blocks at the block's length; block1's matrix also holds the skip's 1x1 conv
+        (side by side: one GEMM reads x for both)."""
+        first, second = self.block1.dense(self.length), self.block2.dense(self.length)
+        if isinstance(self.skip, nn.Conv1d):
+            m_skip, b_skip = dense_conv(self.skip, self.length)
+            first = first._replace(matrix=torch.cat([first.matrix, m_skip], 1), bias=torch.cat([first.bias, b_skip]))
+        return first, second
+
+    def forward_dense(
+        self, x: torch.Tensor, film: torch.Tensor, dense: tuple[DenseConvBlock, DenseConvBlock]
+    ) -> torch.Tensor:
+        """The block on flat x [b, C_in * L] with its flat FiLM output film [b, 2 C L] (scale, bias)."""
+        first, second = dense
+        width = self.out_channels * self.length
+        out = torch.addmm(first.bias, x, first.matrix)
+        # split (not slices): its backward is one cat, where each slice's backward fills a zero tensor
+        out, skip = out.split([width, out.shape[1] - width], dim=1) if out.shape[1] > width else (out, x)
+        scale, bias = film.split(width, dim=1)
+        h = torch.addcmul(bias, self.block1.norm_act(out, first), scale)
+        return self.block2.forward_dense(h, second) + skip
+
+
+@dataclass
+class DenoiserPlan:
+    """What `ConditionalUnet1D.prepare` computes once per query (or training step) from the weights and the condition.
+
+    Activations are flat [b, C * L] (channel-major). cond_film [b, F]: every FiLM block's linear on
+    the condition columns plus its bias, with each output repeated over the block's L positions and
+    the blocks side by side (F = sum of 2 C L, `film_sizes`); step_weight [F, step_embed_dim],
+    cond_weight [F, cond_dim] and film_bias [F]: the FiLM linears' columns and bias, rows likewise; blocks: each FiLM block's `dense()`; down /
+    up: the resampling convs as `dense_conv` pairs (None where a level keeps its length); final: the
+    output head's conv block and its 1x1 conv.
+    """
+
+    cond_film: torch.Tensor
+    step_weight: torch.Tensor
+    cond_weight: torch.Tensor
+    film_bias: torch.Tensor
+    film_sizes: list[int]
+    blocks: list[tuple[DenseConvBlock, DenseConvBlock]]
+    down: list[tuple[torch.Tensor, torch.Tensor] | None]
+    up: list[tuple[torch.Tensor, torch.Tensor] | None]
+    final: tuple[DenseConvBlock, tuple[torch.Tensor, torch.Tensor]]
 
 
 class ConditionalUnet1D(nn.Module):
@@ -86,7 +254,8 @@ class ConditionalUnet1D(nn.Module):
         super().__init__()
         if not down_dims:
             raise ValueError("down_dims must name at least one level width")
-        self.horizon = horizon
+        self.horizon, self.step_embed_dim = horizon, step_embed_dim
+        self._dense_cache: tuple | None = None  # (parameter versions, DenoiserPlan) of `dense_weights`
         self.step_embedding = nn.Sequential(
             SinusoidalStepEmbedding(step_embed_dim),
             nn.Linear(step_embed_dim, 4 * step_embed_dim),
@@ -98,7 +267,7 @@ class ConditionalUnet1D(nn.Module):
 
         def res(cin: int, cout: int, length: int) -> FiLMResidualBlock:
             # a kernel wider than 2 * length - 1 only adds taps that always read zero padding
-            return FiLMResidualBlock(cin, cout, film_dim, min(kernel_size, 2 * length - 1), n_groups)
+            return FiLMResidualBlock(cin, cout, film_dim, min(kernel_size, 2 * length - 1), n_groups, length)
 
         # lengths[i] is the sequence length entering level i of the down path
         lengths = [horizon]
@@ -141,3 +310,82 @@ class ConditionalUnet1D(nn.Module):
             h = torch.cat([upsample(h), skip], dim=1)
             h = block2(block1(h, film), film)
         return self.final(h).transpose(-1, -2)
+
+    def film_blocks(self) -> list[FiLMResidualBlock]:
+        """The FiLM blocks in the order the forward pass runs them."""
+        down = [block for level in self.down for block in level[:2]]
+        return [*down, *self.mid, *(block for level in self.up for block in level[1:])]
+
+    def dense_weights(self) -> DenoiserPlan:
+        """The condition-independent part of `prepare` (cond_film left empty). Without autograd it is
+        cached until a parameter changes (in place, as an optimizer step, an EMA update or
+        load_state_dict do, or is replaced): at batch 1 building it costs as much as the denoising."""
+        params = list(self.parameters())
+        cacheable = not (torch.is_grad_enabled() and any(p.requires_grad for p in params))
+        key = tuple((p.data_ptr(), p._version) for p in params)
+        if cacheable and self._dense_cache is not None and self._dense_cache[0] == key:
+            return self._dense_cache[1]
+        blocks = self.film_blocks()
+        device = params[0].device
+        # each FiLM output (scale or bias of channel c) repeated over the L positions of its block
+        repeats = torch.tensor([block.length for block in blocks for _ in range(2 * block.out_channels)], device=device)
+        weight = torch.cat([block.film[1].weight for block in blocks]).repeat_interleave(repeats, 0)
+
+        def resample(conv: nn.Module, length: int):
+            return dense_conv(conv, length) if isinstance(conv, (nn.Conv1d, nn.ConvTranspose1d)) else None
+
+        head, out = self.final
+        plan = DenoiserPlan(
+            cond_film=weight.new_empty(0),
+            step_weight=weight[:, : self.step_embed_dim],
+            cond_weight=weight[:, self.step_embed_dim :],
+            film_bias=torch.cat([block.film[1].bias for block in blocks]).repeat_interleave(repeats),
+            film_sizes=[2 * block.out_channels * block.length for block in blocks],
+            blocks=[block.dense() for block in blocks],
+            down=[resample(level[2], length) for level, length in zip(self.down, self.lengths)],
+            # an up level that resamples doubles the length back to its blocks' length
+            up=[resample(level[0], level[1].length // 2) for level in self.up],
+            final=(head.dense(self.horizon), dense_conv(out, self.horizon)),
+        )
+        if cacheable:
+            self._dense_cache = (key, plan)
+        return plan
+
+    def prepare(self, cond: torch.Tensor) -> DenoiserPlan:
+        """The fast path's per-query work (see the module docstring) for the condition cond [b, cond_dim]."""
+        plan = self.dense_weights()
+        # Mish acts elementwise on [step embedding, cond], so the linear splits into the two column blocks
+        cond_film = torch.addmm(plan.film_bias, fast_mish(cond), plan.cond_weight.t())
+        return dataclasses.replace(plan, cond_film=cond_film)
+
+    def step_film(self, plan: DenoiserPlan, k: torch.Tensor) -> torch.Tensor:
+        """The step embedding's share [n, F] of every FiLM output, for steps k [n]."""
+        return fast_mish(self.step_embedding(k)) @ plan.step_weight.t()
+
+    def denoise(self, plan: DenoiserPlan, x: torch.Tensor, step_film: torch.Tensor) -> torch.Tensor:
+        """epsilon_theta on x [b, T_p, act_dim] with `step_film(plan, k)` ([b, F], or [1, F] for one k): == forward."""
+        if x.shape[-2] != self.horizon:
+            raise ValueError(f"ConditionalUnet1D built for horizon {self.horizon}, got input shape {tuple(x.shape)}")
+        films = iter((plan.cond_film + step_film).split(plan.film_sizes, dim=1))
+        blocks = iter(zip(self.film_blocks(), plan.blocks))
+
+        def run_block(h):
+            block, dense = next(blocks)
+            return block.forward_dense(h, next(films), dense)
+
+        def resample(h, dense):
+            return h if dense is None else torch.addmm(dense[1], h, dense[0])
+
+        h = x.transpose(-1, -2).flatten(1)  # [b, act_dim * T_p], channel-major
+        skips = []
+        for dense in plan.down:
+            h = run_block(run_block(h))
+            skips.append(h)
+            h = resample(h, dense)
+        for _ in self.mid:
+            h = run_block(h)
+        for dense, skip in zip(plan.up, reversed(skips[:-1])):
+            h = run_block(run_block(torch.cat([resample(h, dense), skip], dim=1)))
+        head, (m_out, b_out) = plan.final
+        h = torch.addmm(b_out, self.final[0].forward_dense(h, head), m_out)
+        return h.view(x.shape[0], -1, self.horizon).transpose(-1, -2)
