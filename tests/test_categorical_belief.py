@@ -129,6 +129,36 @@ def test_belief_sums_to_one_in_a_rollout_and_resets_partially():
     torch.testing.assert_close(td["belief"][[1, 2]], before[[1, 2]])
 
 
+def _handle_turner(config, env):
+    """Set the latches past any threshold of their sign, grasp the handle and turn it while pulling."""
+
+    def policy(td):
+        env.base_env.latch_angle = torch.tensor([95.0, -95.0, 95.0])[: env.batch_size[0]]
+        xy = torch.tensor(config.handle_pos) - td["proprio"][..., :2]
+        grip = torch.where(xy.norm(dim=-1, keepdim=True) < 0.5, 1.0, -1.0)
+        ones = torch.ones_like(grip)
+        return td.set("action", torch.cat((xy.clamp(-2, 2), 7.5 * ones, grip, ones), dim=-1))
+
+    return policy
+
+
+@pytest.mark.parametrize("batch", [3, None])
+def test_forward_refilters_a_recorded_rollout_to_the_same_beliefs(batch):
+    # [B, T] with 16-step episodes auto-reset inside 40 steps, or one env's episode [T]
+    config = LatchedDoorConfig(epsilon=0.3, max_steps=16)
+    env = TransformedEnv(LatchedDoorEnv(batch or 1, config, seed=1), CategoricalBelief(6, config.epsilon))
+    recorded = env.rollout(40, _handle_turner(config, env), break_when_any_done=False)
+    recorded = recorded if batch else recorded[0]
+    keys = ["belief", ("belief_info", "entropy"), ("belief_info", "log_belief")]
+    assert recorded.get(("next", "done")).any() and recorded.get(("next", "attempt_H")).any()
+    assert recorded.get(("next", "belief")).sub(1 / 6).abs().max() > 0.01  # the belief moved
+    offline = recorded.exclude(*keys, *[("next", k) for k in keys])
+    out = CategoricalBelief(6, config.epsilon)(offline)
+    for key in keys:
+        torch.testing.assert_close(out.get(key), recorded.get(key))
+        torch.testing.assert_close(out.get(("next", key)), recorded.get(("next", key)))
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [

@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.envs import Compose, TransformedEnv
 
@@ -16,7 +17,7 @@ from beacon_rl.envs.geometry import (
     stalk_state,
 )
 from beacon_rl.transforms import ParticleBelief, ParticleFilter, contact_log_likelihood
-from beacon_rl.transforms.particle_belief import effective_sample_size, systematic_resample
+from beacon_rl.transforms.particle_belief import FilterDraws, effective_sample_size, systematic_resample
 
 GEO = GripperGeometry(palm_width=6.0, finger_length=5.0)
 AT_ORIGIN = torch.tensor([[0.0, 0.0, 1.0, 0.0]])  # gripper at (0, 0) facing +x: palm x = 0, fingers y = +-3
@@ -73,7 +74,7 @@ def test_likelihood_is_batched_per_env_and_handles_epsilon_zero():
 def test_systematic_resampling_counts():
     weights = torch.tensor([[0.5, 0.25, 0.25, 0.0], [0.0, 0.0, 0.0, 1.0]])
     for seed in range(5):
-        idx = systematic_resample(weights, 4, torch.Generator().manual_seed(seed))
+        idx = systematic_resample(weights, 4, FilterDraws(torch.Generator().manual_seed(seed), weights.dtype, None))
         assert idx[0].tolist() == [0, 0, 1, 2]  # one offset per row: exactly N w_i copies when N w_i is whole
         assert idx[1].tolist() == [3, 3, 3, 3]
     assert torch.allclose(effective_sample_size(weights), torch.tensor([1 / 0.375, 1.0]))
@@ -187,8 +188,8 @@ def test_bad_parameters_raise(kwargs, message):
         ParticleBelief(**kwargs)
 
 
-def _env(batch, n=64, seed=0, k=1.0):
-    base = StalkAlignEnv(StalkAlignConfig(k=k), batch_size=[batch], seed=seed)
+def _env(batch, n=64, seed=0, k=1.0, max_steps=400):
+    base = StalkAlignEnv(StalkAlignConfig(k=k, max_steps=max_steps), batch_size=[batch], seed=seed)
     return TransformedEnv(base, Compose(ParticleBelief(n, gripper=base.config.gripper, seed=seed)))
 
 
@@ -200,6 +201,39 @@ def test_partial_reset_changes_only_the_reset_env():
     after = env.reset(td).get(("particles", "states"))
     assert torch.equal(after[[0, 2, 3]], before[[0, 2, 3]])
     assert not torch.equal(after[1], before[1])
+
+
+def test_reset_hook_masks_the_rows_itself():
+    # called directly (no EnvBase to restore the other rows), only the "_reset" row is redrawn
+    belief = ParticleBelief(16, gripper=GEO, seed=0)
+    estimate = _capsule(0.0, 0.0, 2.0, 0.0, 1.0).expand(3, 6)
+    prior = TensorDict({"prior": {"estimate": estimate, "std": torch.full((3, 5), 0.5)}}, batch_size=[3])
+    first = belief._reset(None, prior.clone())
+    first.set(("belief_info", "ess"), torch.tensor([[3.0], [4.0], [5.0]]))
+    first.set("_reset", torch.tensor([[False], [True], [False]]))
+    second = belief._reset(first, prior.clone())
+    states, old = second.get(("particles", "states")), first.get(("particles", "states"))
+    assert torch.equal(states[[0, 2]], old[[0, 2]])
+    assert not torch.equal(states[1], old[1])
+    assert second.get(("belief_info", "ess")).flatten().tolist() == [3.0, 16.0, 5.0]
+
+
+BELIEF_KEYS = [("particles", "states"), ("particles", "weights"), ("belief_info", "ess"), ("belief_info", "recovered")]
+
+
+@pytest.mark.parametrize("batch", [2, None])
+def test_forward_refilters_a_recorded_rollout_to_the_same_beliefs(batch):
+    # [B, T] with 5-step episodes auto-reset inside 12 steps, or one env's episode [T]
+    env = _env(batch or 1, n=48, seed=5, max_steps=5)
+    actions = _probe_actions(1, batch or 1)[0]
+    recorded = env.rollout(12, lambda td: td.set("action", actions), break_when_any_done=False)
+    recorded = recorded if batch else recorded[0]
+    assert recorded.get(("next", "done")).any() and recorded.get(("next", "contact")).ge(0).any()
+    offline = recorded.exclude(*BELIEF_KEYS, *[("next", *k) for k in BELIEF_KEYS])
+    out = ParticleBelief(48, gripper=env.base_env.config.gripper, seed=5)(offline)
+    for key in BELIEF_KEYS:
+        torch.testing.assert_close(out.get(key), recorded.get(key))
+        torch.testing.assert_close(out.get(("next", *key)), recorded.get(("next", *key)))
 
 
 def _probe_actions(steps, batch):

@@ -33,6 +33,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import Transform
 
 from beacon_rl.envs.latched_door import past_threshold
+from beacon_rl.transforms.refilter import refilter
 
 
 class CategoricalBelief(Transform):
@@ -127,6 +128,10 @@ class CategoricalBelief(Transform):
             next_tensordict.get("attempt_D"),
         )
         return self._write(next_tensordict, latch, handle)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Re-filters recorded steps [..., T] from a uniform belief, as the env stack did (see refilter)."""
+        return refilter(self, tensordict)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         batch = observation_spec.shape

@@ -49,6 +49,7 @@ from beacon_rl.envs.geometry import (
     stalk_params,
     stalk_state,
 )
+from beacon_rl.transforms.refilter import refilter
 from beacon_rl.transforms.resampling import systematic_draw
 
 ESS_KEY = ("belief_info", "ess")
@@ -93,18 +94,39 @@ def effective_sample_size(weights: torch.Tensor) -> torch.Tensor:
     return 1.0 / weights.square().sum(-1)
 
 
-def systematic_resample(weights: torch.Tensor, num: int, generator: torch.Generator | None) -> torch.Tensor:
+class FilterDraws:
+    """Every random number of one filter update comes from here: uniform offsets for the
+    systematic draws and standard normals for the prior draws and roughening."""
+
+    def __init__(self, generator: torch.Generator | None, dtype: torch.dtype, device: torch.device):
+        self.generator, self.dtype, self.device = generator, dtype, device
+
+    def uniform(self, *shape: int) -> torch.Tensor:
+        return torch.rand(shape, generator=self.generator, device=self.device, dtype=self.dtype)
+
+    def normal(self, *shape: int) -> torch.Tensor:
+        return torch.randn(shape, generator=self.generator, device=self.device, dtype=self.dtype)
+
+
+def systematic_resample(weights: torch.Tensor, num: int, draws: FilterDraws) -> torch.Tensor:
     """Indices [B, num] drawn from weights [B, N] by systematic resampling, one random offset per row."""
-    offset = torch.rand(weights.shape[0], generator=generator, device=weights.device, dtype=weights.dtype)
-    return systematic_draw(weights, num, offset)
+    return systematic_draw(weights, num, draws.uniform(weights.shape[0]))
 
 
-def draw_around(estimate: torch.Tensor, std: torch.Tensor, num: int, generator: torch.Generator | None) -> torch.Tensor:
+def draw_around(estimate: torch.Tensor, std: torch.Tensor, num: int, draws: FilterDraws) -> torch.Tensor:
     """num particles [B, num, 6] around estimate [B, 6], Gaussian with std [B, 5] in (c_x, c_y, d, phi, r)."""
-    noise = torch.randn(
-        (*estimate.shape[:-1], num, 5), generator=generator, device=estimate.device, dtype=estimate.dtype
-    )
-    return stalk_state(stalk_params(estimate)[..., None, :] + std[..., None, :] * noise)
+    noise = draws.normal(*estimate.shape[:-1], num, 5)
+    return columns_first(stalk_state(stalk_params(estimate)[..., None, :] + std[..., None, :] * noise))
+
+
+def columns_first(states: torch.Tensor) -> torch.Tensor:
+    """states [B, N, 6] laid out as [6, B, N] in memory, so each coordinate is contiguous.
+
+    The filter reads and writes coordinate by coordinate; strided columns cost it several
+    times more per element on CPU. A tensor already in this layout is returned as is.
+    """
+    by_coordinate = states.permute(2, 0, 1)
+    return states if by_coordinate.is_contiguous() else by_coordinate.contiguous().permute(1, 2, 0)
 
 
 def _gather_particles(states: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -178,7 +200,7 @@ class ParticleFilter:
         self, estimate: torch.Tensor, std: torch.Tensor, generator: torch.Generator | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(states [B, N, 6], uniform weights [B, N]) drawn around the prior estimate."""
-        states = draw_around(estimate, std, self.num_particles, generator)
+        states = draw_around(estimate, std, self.num_particles, FilterDraws(generator, estimate.dtype, estimate.device))
         return states, torch.full(states.shape[:-1], 1.0 / self.num_particles, dtype=states.dtype, device=states.device)
 
     def update(
@@ -195,7 +217,10 @@ class ParticleFilter:
 
         ess is that of the posterior weights before any resampling of this step. Steps 2-4
         of the module docstring run on the rows that need them, gathered by index.
+        States come back columns-first (see columns_first).
         """
+        draws = FilterDraws(generator, states.dtype, states.device)
+        states = columns_first(states)
         contact = contact.long()
         log_prior = weights.log()
         log_lik = self.log_likelihood(states, gripper, contact)
@@ -205,7 +230,7 @@ class ParticleFilter:
         rows = (contact >= 0).nonzero().squeeze(-1)
         if self.num_manifold > 0 and rows.numel() > 0:
             states, log_prior, log_lik = _on_rows(
-                rows, self._add_manifold, (states, log_prior, log_lik), weights, gripper, contact, generator
+                rows, self._add_manifold, (states, log_prior, log_lik), weights, gripper, contact, draws
             )
         log_post = log_prior + log_lik
         recovered = recovered | ~torch.isfinite(torch.logsumexp(log_post, -1))
@@ -213,59 +238,54 @@ class ParticleFilter:
 
         rows = recovered.nonzero().squeeze(-1)
         if rows.numel() > 0:
-            states, log_post = _on_rows(
-                rows, self._reseed, (states, log_post), estimate, std, gripper, contact, generator
-            )
+            states, log_post = _on_rows(rows, self._reseed, (states, log_post), estimate, std, gripper, contact, draws)
 
         weights = log_post.exp()
         ess = effective_sample_size(weights)
         rows = (ess < self.resample_below * self.num_particles).nonzero().squeeze(-1)
         if rows.numel() > 0:
-            states, weights = _on_rows(rows, self._resample_roughened, (states, weights), generator)
-        return states, weights, ess, recovered
+            states, weights = _on_rows(rows, self._resample_roughened, (states, weights), draws)
+        return columns_first(states), weights, ess, recovered
 
-    def _add_manifold(self, states, log_prior, log_lik, weights, gripper, contact, generator):
+    def _add_manifold(self, states, log_prior, log_lik, weights, gripper, contact, draws):
         """Replace the M lowest-posterior particles by belief samples moved onto segment z's contact manifold."""
         m, n = self.num_manifold, self.num_particles
         segment = gripper_segments(_pose(gripper), self.gripper)[torch.arange(contact.shape[0]), contact]
-        ancestors = systematic_resample(weights, m, generator)
-        on_manifold = self.touching(_gather_particles(states, ancestors), segment[:, None])
-        replace = torch.topk(log_prior + log_lik, m, dim=-1, largest=False).indices
+        ancestors = systematic_resample(weights, m, draws)
+        on_manifold = columns_first(self.touching(_gather_particles(states, ancestors), segment[:, None]))
+        replace = torch.topk(log_prior + log_lik, m, dim=-1, largest=False, sorted=False).indices
         kept_mass = (1.0 - weights.gather(1, replace).sum(-1, keepdim=True)).clamp_min(1e-30)
         f = m / n
         log_mix = log_prior - kept_mass.log() + (math.log1p(-f) if f < 1 else -math.inf)
-        log_mix = log_mix.scatter(1, replace, math.log(f / m))
-        states = states.scatter(1, replace[..., None].expand(-1, -1, 6), on_manifold)
+        log_mix = log_mix.scatter_(1, replace, math.log(f / m))
+        by_coordinate = states.permute(2, 0, 1).scatter(2, replace.expand(6, -1, -1), on_manifold.permute(2, 0, 1))
         log_lik = log_lik.scatter(1, replace, self.log_likelihood(on_manifold, gripper, contact))
-        return states, log_mix, log_lik
+        return by_coordinate.permute(1, 2, 0), log_mix, log_lik
 
-    def _reseed(self, _states, _log_post, estimate, std, gripper, contact, generator):
+    def _reseed(self, _states, _log_post, estimate, std, gripper, contact, draws):
         """A fresh set (replacing _states, _log_post) from the prior, on the contact manifold for contacts,
         weighted by eq. 1-2 (uniform if even that underflows)."""
-        fresh = draw_around(estimate, std, self.num_particles, generator)
+        fresh = draw_around(estimate, std, self.num_particles, draws)
         segment = gripper_segments(_pose(gripper), self.gripper)[torch.arange(contact.shape[0]), contact.clamp_min(0)]
         touching = (contact >= 0)[:, None, None]
-        fresh = torch.where(touching, self.touching(fresh, segment[:, None]), fresh)
+        fresh = columns_first(torch.where(touching, self.touching(fresh, segment[:, None]), fresh))
         log_post = _normalise_log(self.log_likelihood(fresh, gripper, contact))
         uniform = torch.full_like(log_post, -math.log(self.num_particles))
         return fresh, torch.where(torch.isfinite(log_post).all(-1, keepdim=True), log_post, uniform)
 
-    def _resample_roughened(self, states, weights, generator):
+    def _resample_roughened(self, states, weights, draws):
         """Systematic resampling plus Gaussian roughening scaled by the weighted std of each coordinate."""
         rows, n = weights.shape
-        w = weights[:, None, :]
-        mean = torch.bmm(w, states)
-        spread = (torch.bmm(w, states.square()) - mean.square()).clamp_min(0.0).sqrt()
-        flat = (
-            systematic_resample(weights, n, generator) + torch.arange(rows, device=weights.device)[:, None] * n
-        ).flatten()
-        moved = states.reshape(-1, 6).index_select(0, flat).view(rows, n, 6)
-        noise = torch.randn(moved.shape, generator=generator, device=moved.device, dtype=moved.dtype)
-        moved = torch.addcmul(moved, self.roughening * spread, noise)
-        moved[..., 2].clamp_(min=0.0)
-        moved[..., 5].clamp_(min=0.0)
-        moved[..., 3:5] *= (moved[..., 3].square() + moved[..., 4].square()).clamp_min(1e-18).rsqrt()[..., None]
-        return moved, torch.full_like(weights, 1.0 / n)
+        by_coordinate = columns_first(states).permute(2, 0, 1)  # [6, rows, n], contiguous
+        mean = (by_coordinate * weights).sum(-1, keepdim=True)
+        spread = ((by_coordinate - mean).square_() * weights).sum(-1, keepdim=True).sqrt_()
+        flat = systematic_resample(weights, n, draws) + torch.arange(0, rows * n, n, device=weights.device)[:, None]
+        moved = by_coordinate.reshape(6, rows * n).index_select(1, flat.view(-1)).view(6, rows, n)
+        moved = torch.addcmul(moved, self.roughening * spread, draws.normal(6, rows, n))
+        moved[2].clamp_(min=0.0)
+        moved[5].clamp_(min=0.0)
+        moved[3:5] *= (moved[3].square() + moved[4].square()).clamp_min_(1e-18).rsqrt_()
+        return moved.permute(1, 2, 0), torch.full_like(weights, 1.0 / n)
 
 
 def _on_rows(rows: torch.Tensor, fn, tensors: tuple[torch.Tensor, ...], *row_args):
@@ -276,13 +296,11 @@ def _on_rows(rows: torch.Tensor, fn, tensors: tuple[torch.Tensor, ...], *row_arg
     """
     if rows.numel() == tensors[0].shape[0]:
         return fn(*tensors, *row_args)
-    results = fn(*(t[rows] for t in tensors), *(a[rows] if isinstance(a, torch.Tensor) else a for a in row_args))
-    out = []
-    for full, part in zip(tensors, results):
-        full = full.clone()
-        full[rows] = part
-        out.append(full)
-    return tuple(out)
+    results = fn(
+        *(t.index_select(0, rows) for t in tensors),
+        *(a.index_select(0, rows) if isinstance(a, torch.Tensor) else a for a in row_args),
+    )
+    return tuple(full.index_copy(0, rows, part) for full, part in zip(tensors, results))
 
 
 def ensure_composite(spec: Composite, key: str) -> Composite:
@@ -326,21 +344,34 @@ class ParticleBelief(Transform):
         return self._generator
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        # rows outside "_reset" are restored from the input by EnvBase after this returns
+        """A fresh set around the prior on the rows in "_reset" (all rows without it); the other rows keep theirs."""
         estimate = tensordict_reset.get(ESTIMATE_KEY)
         std = tensordict_reset.get(PRIOR_STD_KEY).to(estimate.dtype)
-        batch = estimate.shape[:-1]
+        batch, n = estimate.shape[:-1], self.filter.num_particles
         flat_est, flat_std = estimate.reshape(-1, 6), std.reshape(-1, 5)
+        reset = tensordict.get("_reset", None) if tensordict is not None else None
+        previous = tensordict.get(self.states_key, None) if tensordict is not None else None
+        rows = None if reset is None or previous is None else reset.reshape(-1).nonzero().squeeze(-1)
+        if rows is not None:
+            flat_est, flat_std = flat_est.index_select(0, rows), flat_std.index_select(0, rows)
         states, weights = self.filter.initial(flat_est, flat_std, self._rng(estimate.device))
-        self._write(
-            tensordict_reset,
-            batch,
-            states,
-            weights,
-            torch.full_like(weights[:, 0], float(weights.shape[-1])),
-            torch.zeros_like(weights[:, 0], dtype=torch.bool),
-        )
+        ess = torch.full_like(weights[:, 0], float(n))
+        recovered = torch.zeros_like(weights[:, 0], dtype=torch.bool)
+        if rows is not None:
+            states = columns_first(previous.reshape(-1, n, 6).index_copy(0, rows, states))
+            weights = tensordict.get(self.weights_key).reshape(-1, n).index_copy(0, rows, weights)
+            ess = tensordict.get(ESS_KEY).reshape(-1).index_copy(0, rows, ess)
+            recovered = tensordict.get(RECOVERED_KEY).reshape(-1).index_copy(0, rows, recovered)
+        self._write(tensordict_reset, batch, states, weights, ess, recovered)
         return tensordict_reset
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Re-filters recorded steps [..., T] (see refilter) with a generator fresh from `seed`, as a new env stack would."""
+        running, self._generator = self._generator, None
+        try:
+            return refilter(self, tensordict)
+        finally:
+            self._generator = running
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         states = tensordict.get(self.states_key)

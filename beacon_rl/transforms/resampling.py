@@ -6,17 +6,19 @@ import torch
 
 
 def systematic_draw(weights: torch.Tensor, num: int, offset: torch.Tensor) -> torch.Tensor:
-    """Indices [..., num] of particles drawn from weights [..., N] (>= 0, positive sum).
+    """Indices [..., num], ascending, of particles drawn from weights [..., N] (>= 0, positive sum).
 
     One offset [...] in [0, 1) per row places the positions u_j = (offset + j) / num * sum(w),
     j < num; particle i is drawn once for every u_j in [cdf_(i-1), cdf_i), so a particle of
     weight w_i is drawn floor or ceil of num * w_i / sum(w) times and a zero-weight particle
-    (an empty interval) never.
+    (an empty interval) never. In O(N), with no search: the positions below cdf_i number
+    b_i = ceil(cdf_i num / sum(w) - offset), and the particle drawn at u_j is the number of
+    particles with b_i <= j (a histogram of the b_i, summed up).
     """
     cdf = weights.cumsum(-1)
-    j = torch.arange(num, device=weights.device, dtype=weights.dtype)
-    positions = (offset[..., None] + j) / num * cdf[..., -1:]
-    index = torch.searchsorted(cdf.contiguous(), positions.contiguous(), right=True)
-    # rounding can put the last position at sum(w): take the last particle of positive weight
-    last = (weights.shape[-1] - 1) - (weights > 0).flip(-1).int().argmax(-1, keepdim=True)
-    return torch.minimum(index, last)
+    total = cdf[..., -1:]
+    below = (cdf * (num / total) - offset[..., None]).ceil_().clamp_(0, num).long()
+    hist = torch.zeros((*weights.shape[:-1], num + 1), dtype=torch.long, device=weights.device)
+    index = hist.scatter_add_(-1, below, torch.ones_like(below))[..., :num].cumsum(-1)
+    # rounding can put the last position at sum(w): take the particle where the cdf reaches sum(w)
+    return torch.minimum(index, (cdf < total).sum(-1, keepdim=True))
