@@ -169,6 +169,55 @@ def test_adversarial_contact_recovers_with_finite_normalised_weights():
     assert torch.allclose(to_palm, new[0, :, 5], atol=1e-3)
 
 
+PRIOR_STD = torch.tensor([[2.5, 2.5, 0.5, math.radians(25.0), 0.25]])  # StalkAlignConfig's, k = 1
+
+
+def test_spread_floor_is_the_prior_shrunk_to_the_sensor_width():
+    floor = ParticleFilter(10, sigma_c=0.1).spread_floor(torch.cat((PRIOR_STD, torch.zeros(1, 5))))
+    # shrink = 0.1 / 2.5 = 0.04: (0.1, 0.1, 0.02, 2 * 0.04 * 25 deg, the same, 0.01); a zero prior has a zero floor
+    pair = 2 * 0.04 * math.radians(25.0)
+    torch.testing.assert_close(floor[0], torch.tensor([0.1, 0.1, 0.02, pair, pair, 0.01]))
+    assert floor[1].abs().max() == 0
+
+
+def _collapsed_cloud(n, copies_of, jitter, gen):
+    """n particles: copies of the given states plus Gaussian jitter (cm and encoding units)."""
+    states = copies_of.repeat(n // copies_of.shape[0], 1)
+    return (states + jitter * torch.randn(states.shape, generator=gen))[None]
+
+
+def test_a_collapsed_cloud_is_detected_and_recovered_though_its_ess_is_full():
+    # the reported failure: N = 200 holding 4 distinct particles with centre std 0.005 cm, 1 cm off the truth,
+    # entropy at the floor; the gripper is far away ("none" for every particle): uniform weights, ESS = N
+    pf, gen = ParticleFilter(200, gripper=GEO), torch.Generator().manual_seed(0)
+    truth = _truth()
+    four = torch.stack([truth + torch.tensor([1.0 + 0.006 * (i % 2), 0.006 * (i // 2), 0, 0, 0, 0]) for i in range(4)])
+    states = _collapsed_cloud(200, four, 1e-4, gen)
+    weights = torch.full((1, 200), 1 / 200)
+    far, none = _gripper(-30.0, 0.0, 0.0), torch.tensor([-1])
+    new, new_w, ess, recovered = pf.update(states, weights, far, none, truth[None], PRIOR_STD, gen)
+    assert ess.item() == pytest.approx(200, rel=1e-4)
+    assert recovered.item()
+    spread = (new_w[..., None] * (new - (new_w[..., None] * new).sum(1, keepdim=True)).square()).sum(1).sqrt()
+    assert spread[0, :2].min() > 1.0  # re-drawn from the prior (std 2.5 cm)
+
+
+def test_a_narrow_cloud_is_roughened_at_the_floor():
+    # copies of two states 0.6 floor apart in c_x (so not collapsed), all mass on 20 of them (ESS 20):
+    # resampling jitters every coordinate by 0.1 floor, even those in which the cloud has no spread at all
+    pf, gen = ParticleFilter(400, gripper=GEO), torch.Generator().manual_seed(1)
+    floor = pf.spread_floor(PRIOR_STD)[0]
+    truth = _truth()
+    pair = torch.stack((truth, truth + torch.tensor([0.6 * floor[0].item(), 0, 0, 0, 0, 0])))
+    states = pair.repeat(200, 1)[None]
+    weights = torch.zeros(1, 400).index_fill_(1, torch.arange(20), 1 / 20)
+    far, none = _gripper(-30.0, 0.0, 0.0), torch.tensor([-1])
+    new, _, ess, recovered = pf.update(states, weights, far, none, truth[None], PRIOR_STD, gen)
+    assert ess.item() == pytest.approx(20, rel=1e-4) and not recovered.item()
+    jitter = new.std(1)[0, [1, 2, 5]]  # c_y, d, r: every resampled particle sits at one of the two states
+    torch.testing.assert_close(jitter, 0.1 * floor[[1, 2, 5]], rtol=0.15, atol=0)
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [
@@ -180,6 +229,7 @@ def test_adversarial_contact_recovers_with_finite_normalised_weights():
         ({"manifold_fraction": 2.0}, "manifold_fraction"),
         ({"resample_below": -0.5}, "resample_below"),
         ({"roughening": -1.0}, "roughening"),
+        ({"collapse_below": 1.5}, "collapse_below"),
         ({"min_evidence": 1.0}, "min_evidence"),
     ],
 )

@@ -20,13 +20,21 @@ One filter update on the observation z (the contact label of the new gripper pos
    renormalised. When the belief predicted the contact the manifold keeps about a share f;
    when it did not, the manifold (likelihood ~ 1/2) takes nearly all the mass.
 3. Recovery: if the belief gave the observation an evidence sum_i w_i P(z | s_i) below
-   `min_evidence` (or a non-finite one), the set is re-drawn from the prior (the env's
-   initial estimate and std), placed on the contact manifold for a contact, and weighted
-   by eq. 1-2 (uniform if even that underflows); ("belief_info", "recovered") says so.
+   `min_evidence` (or a non-finite one), or the posterior cloud has collapsed, the set is
+   re-drawn from the prior (the env's initial estimate and std), placed on the contact
+   manifold for a contact, and weighted by eq. 1-2 (uniform if even that underflows);
+   ("belief_info", "recovered") says so. The scale below which a cloud counts as collapsed
+   is the floor: the prior std (5D) shrunk until its larger centre std equals sigma_c, the
+   width of the contact sensor, i.e. the belief the sensor could just resolve (the angle
+   pair takes 2 std_phi). A cloud whose weighted std is under `collapse_below` times the
+   floor in every coordinate is made of (near-)duplicates: ESS cannot see this, since
+   copies of one particle weigh as much as distinct ones, and no observation the sensor
+   gives separates them again.
 4. Systematic resampling when the effective sample size 1 / sum w^2 falls under
    `resample_below * N`, then roughening: Gaussian noise with std `roughening` times the
-   weighted std of each of the 6 coordinates, the (cos 2phi, sin 2phi) pair projected back
-   onto the unit circle, d and r clamped to >= 0.
+   weighted std of each of the 6 coordinates, or times the floor where that is larger (so
+   roughening cannot shrink with a cloud that lost its diversity), the (cos 2phi, sin 2phi)
+   pair projected back onto the unit circle, d and r clamped to >= 0.
 """
 
 from __future__ import annotations
@@ -129,6 +137,13 @@ def columns_first(states: torch.Tensor) -> torch.Tensor:
     return states if by_coordinate.is_contiguous() else by_coordinate.contiguous().permute(1, 2, 0)
 
 
+def weighted_std(states: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Weighted std [B, 6] of each coordinate of particles states [B, N, 6] with normalised weights [B, N]."""
+    by_coordinate = columns_first(states).permute(2, 0, 1)
+    mean = (by_coordinate * weights).sum(-1, keepdim=True)
+    return ((by_coordinate - mean).square_() * weights).sum(-1).sqrt_().T
+
+
 def _gather_particles(states: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return states.gather(1, index[..., None].expand(-1, -1, states.shape[-1]))
 
@@ -150,7 +165,9 @@ class ParticleFilter:
     epsilon: likelihood factor for a contact on another segment than the nearest (eq. 2).
     manifold_fraction: share f of the set re-drawn on the contact manifold on each contact.
     resample_below: resample when ESS < resample_below * N.
-    roughening: std of the post-resampling jitter, as a fraction of the weighted std.
+    roughening: std of the post-resampling jitter, as a fraction of the weighted std (or of the floor).
+    collapse_below: a posterior narrower than this fraction of the floor in every coordinate
+        is a collapse and triggers the recovery (0 turns the check off).
     min_evidence: below this marginal likelihood of an observation the set is re-drawn.
     gripper: the gripper's segments (must match the env's).
     compile: run eq. 1-2 and the manifold projection through torch.compile (fused loops,
@@ -164,6 +181,7 @@ class ParticleFilter:
     manifold_fraction: float = 0.1
     resample_below: float = 0.5
     roughening: float = 0.1
+    collapse_below: float = 0.1
     min_evidence: float = 1e-6
     gripper: GripperGeometry = GripperGeometry()
     compile: bool = False
@@ -181,12 +199,20 @@ class ParticleFilter:
             raise ValueError(f"resample_below must lie in [0, 1], got {self.resample_below!r}")
         if not self.roughening >= 0:
             raise ValueError(f"roughening must be >= 0, got {self.roughening!r}")
+        if not 0.0 <= self.collapse_below <= 1.0:
+            raise ValueError(f"collapse_below must lie in [0, 1], got {self.collapse_below!r}")
         if not 0.0 <= self.min_evidence < 1.0:
             raise ValueError(f"min_evidence must lie in [0, 1), got {self.min_evidence!r}")
 
     @property
     def num_manifold(self) -> int:
         return round(self.manifold_fraction * self.num_particles)
+
+    def spread_floor(self, std: torch.Tensor) -> torch.Tensor:
+        """The floor [B, 6] of the prior std [B, 5]: the prior shrunk until its larger centre std is sigma_c."""
+        shrink = (self.sigma_c / std[:, :2].amax(-1, keepdim=True)).clamp(max=1.0)
+        floor = std * shrink
+        return torch.cat((floor[:, :3], 2 * floor[:, 3:4], 2 * floor[:, 3:4], floor[:, 4:]), -1)
 
     def log_likelihood(self, states: torch.Tensor, gripper: torch.Tensor, contact: torch.Tensor) -> torch.Tensor:
         fn = _compiled(contact_log_likelihood) if self.compile else contact_log_likelihood
@@ -234,17 +260,22 @@ class ParticleFilter:
             )
         log_post = log_prior + log_lik
         recovered = recovered | ~torch.isfinite(torch.logsumexp(log_post, -1))
-        log_post = _normalise_log(log_post)
+        weights = _normalise_log(log_post).exp()
+        spread, floor = weighted_std(states, weights), self.spread_floor(std)
+        recovered = recovered | (spread < self.collapse_below * floor).all(-1)
 
         rows = recovered.nonzero().squeeze(-1)
         if rows.numel() > 0:
-            states, log_post = _on_rows(rows, self._reseed, (states, log_post), estimate, std, gripper, contact, draws)
+            states, weights, spread = _on_rows(
+                rows, self._reseed, (states, weights, spread), estimate, std, gripper, contact, draws
+            )
 
-        weights = log_post.exp()
         ess = effective_sample_size(weights)
         rows = (ess < self.resample_below * self.num_particles).nonzero().squeeze(-1)
         if rows.numel() > 0:
-            states, weights = _on_rows(rows, self._resample_roughened, (states, weights), draws)
+            states, weights = _on_rows(
+                rows, self._resample_roughened, (states, weights), torch.maximum(spread, floor), draws
+            )
         return columns_first(states), weights, ess, recovered
 
     def _add_manifold(self, states, log_prior, log_lik, weights, gripper, contact, draws):
@@ -262,26 +293,25 @@ class ParticleFilter:
         log_lik = log_lik.scatter(1, replace, self.log_likelihood(on_manifold, gripper, contact))
         return by_coordinate.permute(1, 2, 0), log_mix, log_lik
 
-    def _reseed(self, _states, _log_post, estimate, std, gripper, contact, draws):
-        """A fresh set (replacing _states, _log_post) from the prior, on the contact manifold for contacts,
-        weighted by eq. 1-2 (uniform if even that underflows)."""
+    def _reseed(self, _states, _weights, _spread, estimate, std, gripper, contact, draws):
+        """A fresh set (replacing _states, _weights and their _spread) from the prior, on the contact
+        manifold for contacts, weighted by eq. 1-2 (uniform if even that underflows)."""
         fresh = draw_around(estimate, std, self.num_particles, draws)
         segment = gripper_segments(_pose(gripper), self.gripper)[torch.arange(contact.shape[0]), contact.clamp_min(0)]
         touching = (contact >= 0)[:, None, None]
         fresh = columns_first(torch.where(touching, self.touching(fresh, segment[:, None]), fresh))
         log_post = _normalise_log(self.log_likelihood(fresh, gripper, contact))
         uniform = torch.full_like(log_post, -math.log(self.num_particles))
-        return fresh, torch.where(torch.isfinite(log_post).all(-1, keepdim=True), log_post, uniform)
+        weights = torch.where(torch.isfinite(log_post).all(-1, keepdim=True), log_post, uniform).exp()
+        return fresh, weights, weighted_std(fresh, weights)
 
-    def _resample_roughened(self, states, weights, draws):
-        """Systematic resampling plus Gaussian roughening scaled by the weighted std of each coordinate."""
+    def _resample_roughened(self, states, weights, scale, draws):
+        """Systematic resampling plus Gaussian roughening with std roughening * scale [rows, 6] per coordinate."""
         rows, n = weights.shape
         by_coordinate = columns_first(states).permute(2, 0, 1)  # [6, rows, n], contiguous
-        mean = (by_coordinate * weights).sum(-1, keepdim=True)
-        spread = ((by_coordinate - mean).square_() * weights).sum(-1, keepdim=True).sqrt_()
         flat = systematic_resample(weights, n, draws) + torch.arange(0, rows * n, n, device=weights.device)[:, None]
         moved = by_coordinate.reshape(6, rows * n).index_select(1, flat.view(-1)).view(6, rows, n)
-        moved = torch.addcmul(moved, self.roughening * spread, draws.normal(6, rows, n))
+        moved = torch.addcmul(moved, self.roughening * scale.T[..., None], draws.normal(6, rows, n))
         moved[2].clamp_(min=0.0)
         moved[5].clamp_(min=0.0)
         moved[3:5] *= (moved[3].square() + moved[4].square()).clamp_min_(1e-18).rsqrt_()
