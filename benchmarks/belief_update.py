@@ -6,10 +6,12 @@ env runs the likelihood, the manifold step (M = 100) and, with resample_below = 
 systematic resampling with roughening. The reference is the same algorithm written
 straightforwardly: Python loops over envs and particles, math/NumPy scalar code. It runs
 on a subset of the envs and its time is scaled to B (it is linear in B), as printed.
-The batched update is timed eager and with ParticleFilter(compile=True); the final
-speedup line is the compiled one against the reference.
+The default path (eager) is timed, and with --compile also ParticleFilter(compile=True);
+the last lines are the default path's median and its speedup over the reference in the
+same run. --profile adds the per-stage profile of one update, and a scaling table over
+B x N follows (--no-scaling skips it).
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/belief_update.py
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/belief_update.py [--profile] [--compile]
 """
 
 from __future__ import annotations
@@ -131,8 +133,10 @@ def _systematic(weights, num, rng):
     return out
 
 
-def reference_update(states, weights, segments, z, pf: ParticleFilter, rng):
-    """One env's update, particle by particle."""
+def reference_update(states, weights, segments, z, floor, pf: ParticleFilter, rng):
+    """One env's update, particle by particle; floor [6] is the roughening floor (ParticleFilter.spread_floor).
+
+    The recovery (step 3) is left out: the benchmark scene never takes it."""
     n, m = len(states), pf.num_manifold
     lik = np.array([_likelihood(s, segments, z, pf.sigma_c, pf.epsilon) for s in states])
     prior = weights.copy()
@@ -156,12 +160,66 @@ def reference_update(states, weights, segments, z, pf: ParticleFilter, rng):
         spread = np.sqrt(np.maximum((post[:, None] * states**2).sum(0) - mean**2, 0.0))
         new = []
         for i in _systematic(post, n, rng):
-            s = states[i] + pf.roughening * spread * rng.normal(size=6)
+            s = states[i] + pf.roughening * np.maximum(spread, floor) * rng.normal(size=6)
             s[2], s[5] = max(s[2], 0.0), max(s[5], 0.0)
             s[3:5] /= max(math.hypot(s[3], s[4]), 1e-9)
             new.append(s)
         states, post = np.array(new), np.full(n, 1.0 / n)
     return states, post, ess
+
+
+STAGES = ("log_likelihood", "touching", "_add_manifold", "_reseed", "_resample_roughened")
+
+
+def profile_stages(pf: ParticleFilter, update, repeats: int) -> None:
+    """Per-stage CPU time of one update (torch.profiler around the filter's stage methods) and the top ops."""
+    from torch.profiler import profile, record_function
+
+    originals = {name: getattr(type(pf), name) for name in STAGES if hasattr(type(pf), name)}
+
+    def timed(name, fn):
+        def stage(*args, **kwargs):
+            with record_function(f"stage {name}"):
+                return fn(*args, **kwargs)
+
+        return stage
+
+    for name, fn in originals.items():
+        setattr(type(pf), name, timed(name, fn))
+    try:
+        update()
+        with profile() as prof:
+            for _ in range(repeats):
+                with record_function("stage update"):
+                    update()
+    finally:
+        for name, fn in originals.items():
+            setattr(type(pf), name, fn)
+    events = prof.key_averages()
+    print(f"per-stage profile ({repeats} updates, CPU ms per update; nested stages are included in their parent):")
+    for event in sorted((e for e in events if e.key.startswith("stage ")), key=lambda e: -e.cpu_time_total):
+        print(f"  {event.key[6:]:22s} {event.cpu_time_total / 1e3 / repeats:8.3f} ms  ({event.count / repeats:g} calls)")
+    print("top ops by self time (ms per update):")
+    ops = sorted((e for e in events if not e.key.startswith("stage ")), key=lambda e: -e.self_cpu_time_total)
+    for event in ops[:12]:
+        print(f"  {event.key:22s} {event.self_cpu_time_total / 1e3 / repeats:8.3f} ms  ({event.count / repeats:g} calls)")
+
+
+def scaling_table(geometry) -> None:
+    """Microseconds per particle-update of the default path over B x N, few repeats for the big sizes."""
+    sizes_n = (100, 1000, 10000)
+    print("scaling (default path, us per particle-update = update time / (B N)):")
+    print("  B \\ N " + "".join(f"{n:>10d}" for n in sizes_n))
+    for b in (1, 64, 1024):
+        row = []
+        for n in sizes_n:
+            states, weights, gripper, contact, estimate, std, _ = make_scene(b, n)
+            pf = ParticleFilter(n, resample_below=1.0, gripper=geometry)
+            gen = torch.Generator().manual_seed(1)
+            reps = max(1, min(20, 2_000_000 // (b * n)))
+            t = median_seconds(lambda: pf.update(states, weights, gripper, contact, estimate, std, gen), reps)
+            row.append(t * 1e6 / (b * n))
+        print(f"  {b:6d} " + "".join(f"{v:10.4f}" for v in row))
 
 
 def main(argv=None) -> None:
@@ -170,6 +228,9 @@ def main(argv=None) -> None:
     parser.add_argument("--particles", type=int, default=1000)
     parser.add_argument("--reference-envs", type=int, default=2, help="envs the NumPy loop runs (scaled to --envs)")
     parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--profile", action="store_true", help="print the per-stage profile of one update")
+    parser.add_argument("--compile", action="store_true", help="also time ParticleFilter(compile=True)")
+    parser.add_argument("--no-scaling", action="store_true", help="skip the B x N scaling table")
     args = parser.parse_args(argv)
 
     print(
@@ -179,24 +240,25 @@ def main(argv=None) -> None:
     states, weights, gripper, contact, estimate, std, geometry = make_scene(args.envs, args.particles)
     pf = ParticleFilter(args.particles, resample_below=1.0, gripper=geometry)
     gen = torch.Generator().manual_seed(1)
-    t_eager = median_seconds(lambda: pf.update(states, weights, gripper, contact, estimate, std, gen), args.repeats)
-    compiled = ParticleFilter(args.particles, resample_below=1.0, gripper=geometry, compile=True)
-    t0 = time.perf_counter()
-    compiled.update(states, weights, gripper, contact, estimate, std, gen)
-    t_compile = time.perf_counter() - t0
-    t_torch = median_seconds(
-        lambda: compiled.update(states, weights, gripper, contact, estimate, std, gen), args.repeats
-    )
+
+    def update():
+        return pf.update(states, weights, gripper, contact, estimate, std, gen)
+
+    t_default = median_seconds(update, args.repeats)
+    if args.profile:
+        profile_stages(pf, update, args.repeats)
 
     sub = min(args.reference_envs, args.envs)
     pose = torch.stack((gripper[:, 0], gripper[:, 1], torch.atan2(gripper[:, 3], gripper[:, 2])), -1)
     segments = gripper_segments(pose.double(), geometry).numpy()
     s_np, w_np = states.double().numpy(), weights.double().numpy()
+    # a filter from before the roughening floor (commit 35841b7, for the "before" profile) has none
+    floor = pf.spread_floor(std.double()).numpy() if hasattr(pf, "spread_floor") else np.zeros((args.envs, 6))
     rng = np.random.default_rng(1)
 
     def reference():
         for b in range(sub):
-            reference_update(s_np[b], w_np[b], segments[b], int(contact[b]), pf, rng)
+            reference_update(s_np[b], w_np[b], segments[b], int(contact[b]), floor[b], pf, rng)
 
     t_ref = median_seconds(reference, 3) * args.envs / sub
 
@@ -213,19 +275,27 @@ def main(argv=None) -> None:
         f"scene: B={args.envs} envs x N={args.particles} particles, palm contact in every env, "
         f"M={pf.num_manifold} manifold particles, resampling every row"
     )
-    print(
-        f"batched torch, eager:  median {t_eager * 1e3:8.2f} ms ({args.repeats} runs), "
-        f"{t_ref / t_eager:.0f}x the reference"
-    )
-    print(
-        f"batched torch, compile=True (eq. 1-2 and projection fused; first call {t_compile:.1f} s):  "
-        f"median {t_torch * 1e3:8.2f} ms ({args.repeats} runs)"
-    )
+    if args.compile:
+        compiled = ParticleFilter(args.particles, resample_below=1.0, gripper=geometry, compile=True)
+        t0 = time.perf_counter()
+        compiled.update(states, weights, gripper, contact, estimate, std, gen)
+        t_first = time.perf_counter() - t0
+        t_compiled = median_seconds(
+            lambda: compiled.update(states, weights, gripper, contact, estimate, std, gen), args.repeats
+        )
+        print(
+            f"batched torch, compile=True (first call {t_first:.1f} s): median {t_compiled * 1e3:8.2f} ms "
+            f"({args.repeats} runs), {t_ref / t_compiled:.0f}x the reference"
+        )
     print(
         f"NumPy per-particle:    median {t_ref * 1e3:8.2f} ms (loop over {sub} of {args.envs} envs, 3 runs, "
         f"scaled x{args.envs / sub:g})"
     )
-    print(f"speedup: {t_ref / t_torch:.0f}x")  # compiled batched torch vs the NumPy loop
+    if not args.no_scaling:
+        scaling_table(geometry)
+    print(f"batched torch, default path (eager): median {t_default * 1e3:.2f} ms ({args.repeats} runs)")
+    print(f"update_ms: {t_default * 1e3:.2f}")
+    print(f"speedup: {t_ref / t_default:.0f}x")  # the default path vs the NumPy loop, same run
 
 
 if __name__ == "__main__":

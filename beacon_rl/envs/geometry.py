@@ -37,6 +37,11 @@ class GripperGeometry:
         )
 
 
+def dot2(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """u . v [...] of 2D vectors [..., 2] (written out: a sum over a last dim of 2 is several times slower on CPU)."""
+    return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1]
+
+
 def rotate(v: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
     """Rotate 2D vectors v [..., 2] by the angle with the given cos and sin [...]."""
     x, y = v[..., 0], v[..., 1]
@@ -56,15 +61,26 @@ def stalk_angle(state: torch.Tensor) -> torch.Tensor:
     return 0.5 * torch.atan2(state[..., 4], state[..., 3])
 
 
+def axis_direction(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(cos phi [...], sin phi [...]) from the unit pair (cos 2phi, sin 2phi), by the half-angle formulas.
+
+    phi in (-pi/2, pi/2] as in stalk_angle, so cos phi >= 0 and sin phi has the sign of
+    sin 2phi; square roots instead of atan2, cos and sin (several times cheaper on CPU).
+    """
+    cos2 = state[..., 3]
+    cos = ((1 + cos2) * 0.5).clamp_min(0.0).sqrt()
+    sin = torch.copysign(((1 - cos2) * 0.5).clamp_min(0.0).sqrt(), state[..., 4])
+    return cos, sin
+
+
 def capsule_axis(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Axis endpoints ([..., 2], [..., 2]) of capsules s = (c_x, c_y, d, cos 2phi, sin 2phi, r).
 
     d is the distance between the two semicircle centres; a negative d (a perturbed
     particle) is treated as 0, a circle.
     """
-    phi = stalk_angle(state)
     half = 0.5 * state[..., 2].clamp_min(0.0)
-    offset = torch.stack((torch.cos(phi), torch.sin(phi)), dim=-1) * half[..., None]
+    offset = torch.stack(axis_direction(state), dim=-1) * half[..., None]
     centre = state[..., :2]
     return centre - offset, centre + offset
 
@@ -78,23 +94,24 @@ def closest_points_segments(
     segments (points) are handled. After Ericson, Real-Time Collision Detection 5.1.9.
     """
     d1, d2, r = p1 - p0, q1 - q0, p0 - q0
-    a = (d1 * d1).sum(-1)
-    e = (d2 * d2).sum(-1)
-    f = (d2 * r).sum(-1)
-    c = (d1 * r).sum(-1)
-    b = (d1 * d2).sum(-1)
+    a = dot2(d1, d1)
+    e = dot2(d2, d2)
+    f = dot2(d2, r)
+    c = dot2(d1, r)
+    b = dot2(d1, d2)
     a_safe, e_safe = a.clamp_min(_EPS), e.clamp_min(_EPS)
     denom = a * e - b * b
-    s = torch.where(denom > _EPS, ((b * f - c * e) / denom.clamp_min(_EPS)).clamp(0, 1), torch.zeros_like(a))
+    s = torch.where(denom > _EPS, ((b * f - c * e) / denom.clamp_min(_EPS)).clamp(0, 1), 0.0)
     t = (b * s + f) / e_safe
     s = torch.where(t < 0, (-c / a_safe).clamp(0, 1), torch.where(t > 1, ((b - c) / a_safe).clamp(0, 1), s))
     t = t.clamp(0, 1)
     p_is_point, q_is_point = a <= _EPS, e <= _EPS
-    s = torch.where(p_is_point, torch.zeros_like(s), torch.where(q_is_point, (-c / a_safe).clamp(0, 1), s))
-    t = torch.where(q_is_point, torch.zeros_like(t), torch.where(p_is_point, (f / e_safe).clamp(0, 1), t))
+    s = torch.where(p_is_point, 0.0, torch.where(q_is_point, (-c / a_safe).clamp(0, 1), s))
+    t = torch.where(q_is_point, 0.0, torch.where(p_is_point, (f / e_safe).clamp(0, 1), t))
     cp = p0 + d1 * s[..., None]
     cq = q0 + d2 * t[..., None]
-    return (cp - cq).norm(dim=-1), cp, cq
+    gap = cp - cq
+    return dot2(gap, gap).sqrt(), cp, cq
 
 
 def capsule_gripper_distance(state: torch.Tensor, segments: torch.Tensor) -> torch.Tensor:
@@ -153,30 +170,39 @@ def capsule_touching_segment(state: torch.Tensor, segment: torch.Tensor) -> torc
     r = state[..., 5]
     u = q1 - q0
     seg_normal = torch.stack((-u[..., 1], u[..., 0]), dim=-1) / u.norm(dim=-1, keepdim=True).clamp_min(_EPS)
-    side = torch.where(((state[..., :2] - q0) * seg_normal).sum(-1) < 0, -1.0, 1.0).to(state.dtype)
+    side = torch.where(dot2(state[..., :2] - q0, seg_normal) < 0, -1.0, 1.0).to(state.dtype)
     seg_normal = seg_normal * side[..., None]
 
     a0, a1 = capsule_axis(state)
     dist, _, _ = closest_points_segments(a0, a1, q0, q1)
-    depth = torch.minimum(((a0 - q0) * seg_normal).sum(-1), ((a1 - q0) * seg_normal).sum(-1))
+    depth = torch.minimum(dot2(a0 - q0, seg_normal), dot2(a1 - q0, seg_normal))
     crossing = dist <= 1e-6
-    push = torch.where(crossing, r - depth, torch.zeros_like(r))[..., None] * seg_normal
+    push = torch.where(crossing, r - depth, 0.0)[..., None] * seg_normal
     centre = state[..., :2] + push
 
     a0, a1 = a0 + push, a1 + push
     dist, cp, cq = closest_points_segments(a0, a1, q0, q1)
     normal = (cp - cq) / dist.clamp_min(_EPS)[..., None]
-    step = torch.where(dist > _EPS, r - dist, torch.zeros_like(r))[..., None] * normal
+    step = torch.where(dist > _EPS, r - dist, 0.0)[..., None] * normal
     return torch.cat((centre + step, state[..., 2:]), dim=-1)
 
 
 def capsule_gripper_sq_distance_local(
     state: torch.Tensor, gripper: torch.Tensor, geometry: GripperGeometry
 ) -> torch.Tensor:
-    """capsule_gripper_distance(state, gripper_segments(pose))^2 [3, ...], fast, for the particle filter's hot path.
+    """capsule_gripper_distance(state, gripper_segments(pose))^2 [3, ...]: capsule_gripper_sq_distances stacked."""
+    return torch.stack(capsule_gripper_sq_distances(state, gripper, geometry))
 
-    Squared, and with the segment index first (a contiguous [...] slice per segment): the
-    caller takes one sqrt of the minimum instead of three.
+
+def capsule_gripper_sq_distances(
+    state: torch.Tensor, gripper: torch.Tensor, geometry: GripperGeometry
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Squared capsule-axis distances ([...], [...], [...]) to the (left, palm, right) segments, fast, for the
+    particle filter's hot path.
+
+    Squared, and one tensor per segment: the caller takes one sqrt of the minimum instead
+    of three. The state's coordinates are read one by one: a state laid out coordinate-first
+    in memory (the particle filter's) makes each read contiguous.
 
     gripper [..., 4] = (g_x, g_y, cos theta, sin theta) broadcasts against state [..., 6],
     whose (cos 2phi, sin 2phi) pair must be a unit vector (as every encoded state is).
@@ -189,9 +215,7 @@ def capsule_gripper_sq_distance_local(
     """
     w, length = geometry.palm_width / 2, geometry.finger_length
     ct, st = gripper[..., 2], gripper[..., 3]
-    cos2 = state[..., 3]
-    cphi = ((1 + cos2) * 0.5).clamp_min(0.0).sqrt()
-    sphi = torch.copysign(((1 - cos2) * 0.5).clamp_min(0.0).sqrt(), state[..., 4])
+    cphi, sphi = axis_direction(state)
     dx, dy = state[..., 0] - gripper[..., 0], state[..., 1] - gripper[..., 1]
     cx, cy = ct * dx + st * dy, ct * dy - st * dx  # capsule centre in the gripper frame
     ux, uy = ct * cphi + st * sphi, ct * sphi - st * cphi  # unit axis direction
@@ -231,4 +255,4 @@ def capsule_gripper_sq_distance_local(
     left = left * (1 - apart(e_pl * e_fl, (a0y - w) * (a1y - w)))
     palm = palm * (1 - apart(e_pl * e_pr, a0x * a1x))
     right = right * (1 - apart(e_pr * e_fr, (a0y + w) * (a1y + w)))
-    return torch.stack((left, palm, right))
+    return left, palm, right

@@ -51,7 +51,7 @@ from torchrl.envs.transforms import Transform
 
 from beacon_rl.envs.geometry import (
     GripperGeometry,
-    capsule_gripper_sq_distance_local,
+    capsule_gripper_sq_distances,
     capsule_touching_segment,
     gripper_segments,
     stalk_params,
@@ -79,14 +79,14 @@ def contact_log_likelihood(
     z = -1 is no contact, z = k in {0, 1, 2} contact on gripper segment k; k_hat = argmin_k
     of the axis distances, and a particle equidistant to two segments counts as a match.
     """
-    sq = capsule_gripper_sq_distance_local(states, gripper[:, None], geometry)  # [3, B, N]
-    sq_min = torch.minimum(torch.minimum(sq[0], sq[1]), sq[2])
+    left, palm, right = capsule_gripper_sq_distances(states, gripper[:, None], geometry)
+    sq_min = torch.minimum(torch.minimum(left, palm), right)
     x = (states[..., 5] - sq_min.sqrt()) / sigma_c
     log_alpha = F.logsigmoid(x)
-    z = contact.long()
-    touching = (z >= 0).to(states.dtype)[:, None]
-    sq_z = sq[z.clamp_min(0), torch.arange(z.shape[0], device=z.device)]
-    mismatch = torch.sign(sq_z - sq_min)  # 0 where segment z is the nearest, else 1
+    z = contact.long()[:, None]
+    touching = (z >= 0).to(states.dtype)
+    sq_z = left * (z == 0) + palm * (z == 1) + right * (z == 2)  # 0 on rows without contact
+    mismatch = torch.sign(sq_z - sq_min)  # 0 where segment z is the nearest, else 1 (on contact rows)
     log_mismatch = mismatch * math.log(epsilon) if epsilon > 0 else torch.log1p(-mismatch)
     # none: log(1 - alpha) = log(alpha) - x; contact: log(alpha) (+ log epsilon on a mismatch)
     return log_alpha - (1 - touching) * x + touching * log_mismatch
@@ -94,7 +94,7 @@ def contact_log_likelihood(
 
 @functools.cache
 def _compiled(fn):
-    return torch.compile(fn, dynamic=False)
+    return torch.compile(fn, dynamic=True)  # one graph for every B and N (the manifold's M included)
 
 
 def effective_sample_size(weights: torch.Tensor) -> torch.Tensor:
@@ -170,9 +170,8 @@ class ParticleFilter:
         is a collapse and triggers the recovery (0 turns the check off).
     min_evidence: below this marginal likelihood of an observation the set is re-drawn.
     gripper: the gripper's segments (must match the env's).
-    compile: run eq. 1-2 and the manifold projection through torch.compile (fused loops,
-        ~10x faster on CPU for B x N = 64 x 1000; the first call compiles, ~10-50 s, later
-        processes reuse the on-disk cache).
+    compile: run eq. 1-2 and the manifold projection through torch.compile (fused loops;
+        the first call of a process compiles, once for all shapes, which takes seconds).
     """
 
     num_particles: int = 1000
