@@ -17,6 +17,7 @@ B x N follows (--no-scaling skips it).
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import os
 import time
@@ -198,11 +199,15 @@ def profile_stages(pf: ParticleFilter, update, repeats: int) -> None:
     events = prof.key_averages()
     print(f"per-stage profile ({repeats} updates, CPU ms per update; nested stages are included in their parent):")
     for event in sorted((e for e in events if e.key.startswith("stage ")), key=lambda e: -e.cpu_time_total):
-        print(f"  {event.key[6:]:22s} {event.cpu_time_total / 1e3 / repeats:8.3f} ms  ({event.count / repeats:g} calls)")
+        print(
+            f"  {event.key[6:]:22s} {event.cpu_time_total / 1e3 / repeats:8.3f} ms  ({event.count / repeats:g} calls)"
+        )
     print("top ops by self time (ms per update):")
     ops = sorted((e for e in events if not e.key.startswith("stage ")), key=lambda e: -e.self_cpu_time_total)
     for event in ops[:12]:
-        print(f"  {event.key:22s} {event.self_cpu_time_total / 1e3 / repeats:8.3f} ms  ({event.count / repeats:g} calls)")
+        print(
+            f"  {event.key:22s} {event.self_cpu_time_total / 1e3 / repeats:8.3f} ms  ({event.count / repeats:g} calls)"
+        )
 
 
 def scaling_table(geometry) -> None:
@@ -213,11 +218,10 @@ def scaling_table(geometry) -> None:
     for b in (1, 64, 1024):
         row = []
         for n in sizes_n:
-            states, weights, gripper, contact, estimate, std, _ = make_scene(b, n)
+            *scene, _ = make_scene(b, n)
             pf = ParticleFilter(n, resample_below=1.0, gripper=geometry)
-            gen = torch.Generator().manual_seed(1)
-            reps = max(1, min(20, 2_000_000 // (b * n)))
-            t = median_seconds(lambda: pf.update(states, weights, gripper, contact, estimate, std, gen), reps)
+            update = functools.partial(pf.update, *scene, torch.Generator().manual_seed(1))
+            t = median_seconds(update, max(1, min(20, 2_000_000 // (b * n))))
             row.append(t * 1e6 / (b * n))
         print(f"  {b:6d} " + "".join(f"{v:10.4f}" for v in row))
 

@@ -73,14 +73,20 @@ def axis_direction(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return cos, sin
 
 
-def capsule_axis(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def capsule_axis(state: torch.Tensor, half_angle: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """Axis endpoints ([..., 2], [..., 2]) of capsules s = (c_x, c_y, d, cos 2phi, sin 2phi, r).
 
     d is the distance between the two semicircle centres; a negative d (a perturbed
-    particle) is treated as 0, a circle.
+    particle) is treated as 0, a circle. The direction comes from phi = stalk_angle (exact
+    for any pair, the env's contact geometry) or, with half_angle, from axis_direction
+    (faster; needs a unit pair, as the particle filter's states are).
     """
-    half = 0.5 * state[..., 2].clamp_min(0.0)
-    offset = torch.stack(axis_direction(state), dim=-1) * half[..., None]
+    if half_angle:
+        direction = torch.stack(axis_direction(state), dim=-1)
+    else:
+        phi = stalk_angle(state)
+        direction = torch.stack((torch.cos(phi), torch.sin(phi)), dim=-1)
+    offset = direction * (0.5 * state[..., 2].clamp_min(0.0))[..., None]
     centre = state[..., :2]
     return centre - offset, centre + offset
 
@@ -173,7 +179,7 @@ def capsule_touching_segment(state: torch.Tensor, segment: torch.Tensor) -> torc
     side = torch.where(dot2(state[..., :2] - q0, seg_normal) < 0, -1.0, 1.0).to(state.dtype)
     seg_normal = seg_normal * side[..., None]
 
-    a0, a1 = capsule_axis(state)
+    a0, a1 = capsule_axis(state, half_angle=True)
     dist, _, _ = closest_points_segments(a0, a1, q0, q1)
     depth = torch.minimum(dot2(a0 - q0, seg_normal), dot2(a1 - q0, seg_normal))
     crossing = dist <= 1e-6
