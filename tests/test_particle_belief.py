@@ -18,6 +18,7 @@ from beacon_rl.envs.geometry import (
 )
 from beacon_rl.transforms import ParticleBelief, ParticleFilter, contact_log_likelihood
 from beacon_rl.transforms.particle_belief import FilterDraws, effective_sample_size, systematic_resample
+from beacon_rl.transforms.resampling import systematic_draw
 
 GEO = GripperGeometry(palm_width=6.0, finger_length=5.0)
 AT_ORIGIN = torch.tensor([[0.0, 0.0, 1.0, 0.0]])  # gripper at (0, 0) facing +x: palm x = 0, fingers y = +-3
@@ -78,6 +79,19 @@ def test_systematic_resampling_counts():
         assert idx[0].tolist() == [0, 0, 1, 2]  # one offset per row: exactly N w_i copies when N w_i is whole
         assert idx[1].tolist() == [3, 3, 3, 3]
     assert torch.allclose(effective_sample_size(weights), torch.tensor([1 / 0.375, 1.0]))
+
+
+def test_systematic_draw_is_the_search_over_its_positions():
+    # the O(N) draw against its definition: particle i for every u_j = (offset + j) / num * sum(w) in [cdf_(i-1), cdf_i)
+    g = torch.Generator().manual_seed(3)
+    for n, num, dtype in [(1000, 1000, torch.float32), (1000, 100, torch.float32), (37, 250, torch.float64)]:
+        weights = torch.rand(64, n, generator=g, dtype=dtype) ** 4 * (torch.rand(64, n, generator=g) < 0.7)
+        weights[:, n // 2] += 1e-3
+        offset = torch.rand(64, generator=g, dtype=dtype)
+        cdf = weights.cumsum(-1)
+        positions = (offset[:, None] + torch.arange(num, dtype=dtype)) / num * cdf[:, -1:]
+        searched = torch.searchsorted(cdf, positions, right=True).clamp(max=n - 1)
+        assert torch.equal(systematic_draw(weights, num, offset), searched)
 
 
 def _truth():

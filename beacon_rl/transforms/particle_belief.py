@@ -346,7 +346,9 @@ class ParticleBelief(Transform):
     already scales that std, so one k governs estimate noise and particle spread); writes
     ("particles", "states"), ("particles", "weights"), ("belief_info", "ess") and
     ("belief_info", "recovered"); `out_key` names the particle group. `seed` seeds the transform's own generator, so one
-    seed reproduces the particle rollout; `gripper` must match the env's geometry.
+    seed reproduces the particle rollout; `gripper` must match the env's geometry. A reset
+    redraws only the rows in "_reset". `forward` re-filters recorded steps (a [T] or [B, T]
+    rollout) and gives back the beliefs a fresh env stack with this seed recorded.
     """
 
     def __init__(
