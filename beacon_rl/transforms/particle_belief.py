@@ -20,13 +20,21 @@ One filter update on the observation z (the contact label of the new gripper pos
    renormalised. When the belief predicted the contact the manifold keeps about a share f;
    when it did not, the manifold (likelihood ~ 1/2) takes nearly all the mass.
 3. Recovery: if the belief gave the observation an evidence sum_i w_i P(z | s_i) below
-   `min_evidence` (or a non-finite one), the set is re-drawn from the prior (the env's
-   initial estimate and std), placed on the contact manifold for a contact, and weighted
-   by eq. 1-2 (uniform if even that underflows); ("belief_info", "recovered") says so.
+   `min_evidence` (or a non-finite one), or the posterior cloud has collapsed, the set is
+   re-drawn from the prior (the env's initial estimate and std), placed on the contact
+   manifold for a contact, and weighted by eq. 1-2 (uniform if even that underflows);
+   ("belief_info", "recovered") says so. The scale below which a cloud counts as collapsed
+   is the floor: the prior std (5D) shrunk until its larger centre std equals sigma_c, the
+   width of the contact sensor, i.e. the belief the sensor could just resolve (the angle
+   pair takes 2 std_phi). A cloud whose weighted std is under `collapse_below` times the
+   floor in every coordinate is made of (near-)duplicates: ESS cannot see this, since
+   copies of one particle weigh as much as distinct ones, and no observation the sensor
+   gives separates them again.
 4. Systematic resampling when the effective sample size 1 / sum w^2 falls under
    `resample_below * N`, then roughening: Gaussian noise with std `roughening` times the
-   weighted std of each of the 6 coordinates, the (cos 2phi, sin 2phi) pair projected back
-   onto the unit circle, d and r clamped to >= 0.
+   weighted std of each of the 6 coordinates, or times the floor where that is larger (so
+   roughening cannot shrink with a cloud that lost its diversity), the (cos 2phi, sin 2phi)
+   pair projected back onto the unit circle, d and r clamped to >= 0.
 """
 
 from __future__ import annotations
@@ -43,12 +51,13 @@ from torchrl.envs.transforms import Transform
 
 from beacon_rl.envs.geometry import (
     GripperGeometry,
-    capsule_gripper_sq_distance_local,
+    capsule_gripper_sq_distances,
     capsule_touching_segment,
     gripper_segments,
     stalk_params,
     stalk_state,
 )
+from beacon_rl.transforms.refilter import refilter
 from beacon_rl.transforms.resampling import systematic_draw
 
 ESS_KEY = ("belief_info", "ess")
@@ -70,14 +79,14 @@ def contact_log_likelihood(
     z = -1 is no contact, z = k in {0, 1, 2} contact on gripper segment k; k_hat = argmin_k
     of the axis distances, and a particle equidistant to two segments counts as a match.
     """
-    sq = capsule_gripper_sq_distance_local(states, gripper[:, None], geometry)  # [3, B, N]
-    sq_min = torch.minimum(torch.minimum(sq[0], sq[1]), sq[2])
+    left, palm, right = capsule_gripper_sq_distances(states, gripper[:, None], geometry)
+    sq_min = torch.minimum(torch.minimum(left, palm), right)
     x = (states[..., 5] - sq_min.sqrt()) / sigma_c
     log_alpha = F.logsigmoid(x)
-    z = contact.long()
-    touching = (z >= 0).to(states.dtype)[:, None]
-    sq_z = sq[z.clamp_min(0), torch.arange(z.shape[0], device=z.device)]
-    mismatch = torch.sign(sq_z - sq_min)  # 0 where segment z is the nearest, else 1
+    z = contact.long()[:, None]
+    touching = (z >= 0).to(states.dtype)
+    sq_z = left * (z == 0) + palm * (z == 1) + right * (z == 2)  # 0 on rows without contact
+    mismatch = torch.sign(sq_z - sq_min)  # 0 where segment z is the nearest, else 1 (on contact rows)
     log_mismatch = mismatch * math.log(epsilon) if epsilon > 0 else torch.log1p(-mismatch)
     # none: log(1 - alpha) = log(alpha) - x; contact: log(alpha) (+ log epsilon on a mismatch)
     return log_alpha - (1 - touching) * x + touching * log_mismatch
@@ -85,7 +94,7 @@ def contact_log_likelihood(
 
 @functools.cache
 def _compiled(fn):
-    return torch.compile(fn, dynamic=False)
+    return torch.compile(fn, dynamic=True)  # one graph for every B and N (the manifold's M included)
 
 
 def effective_sample_size(weights: torch.Tensor) -> torch.Tensor:
@@ -93,18 +102,46 @@ def effective_sample_size(weights: torch.Tensor) -> torch.Tensor:
     return 1.0 / weights.square().sum(-1)
 
 
-def systematic_resample(weights: torch.Tensor, num: int, generator: torch.Generator | None) -> torch.Tensor:
+class FilterDraws:
+    """Every random number of one filter update comes from here: uniform offsets for the
+    systematic draws and standard normals for the prior draws and roughening."""
+
+    def __init__(self, generator: torch.Generator | None, dtype: torch.dtype, device: torch.device):
+        self.generator, self.dtype, self.device = generator, dtype, device
+
+    def uniform(self, *shape: int) -> torch.Tensor:
+        return torch.rand(shape, generator=self.generator, device=self.device, dtype=self.dtype)
+
+    def normal(self, *shape: int) -> torch.Tensor:
+        return torch.randn(shape, generator=self.generator, device=self.device, dtype=self.dtype)
+
+
+def systematic_resample(weights: torch.Tensor, num: int, draws: FilterDraws) -> torch.Tensor:
     """Indices [B, num] drawn from weights [B, N] by systematic resampling, one random offset per row."""
-    offset = torch.rand(weights.shape[0], generator=generator, device=weights.device, dtype=weights.dtype)
-    return systematic_draw(weights, num, offset)
+    return systematic_draw(weights, num, draws.uniform(weights.shape[0]))
 
 
-def draw_around(estimate: torch.Tensor, std: torch.Tensor, num: int, generator: torch.Generator | None) -> torch.Tensor:
+def draw_around(estimate: torch.Tensor, std: torch.Tensor, num: int, draws: FilterDraws) -> torch.Tensor:
     """num particles [B, num, 6] around estimate [B, 6], Gaussian with std [B, 5] in (c_x, c_y, d, phi, r)."""
-    noise = torch.randn(
-        (*estimate.shape[:-1], num, 5), generator=generator, device=estimate.device, dtype=estimate.dtype
-    )
-    return stalk_state(stalk_params(estimate)[..., None, :] + std[..., None, :] * noise)
+    noise = draws.normal(*estimate.shape[:-1], num, 5)
+    return columns_first(stalk_state(stalk_params(estimate)[..., None, :] + std[..., None, :] * noise))
+
+
+def columns_first(states: torch.Tensor) -> torch.Tensor:
+    """states [B, N, 6] laid out as [6, B, N] in memory, so each coordinate is contiguous.
+
+    The filter reads and writes coordinate by coordinate; strided columns cost it several
+    times more per element on CPU. A tensor already in this layout is returned as is.
+    """
+    by_coordinate = states.permute(2, 0, 1)
+    return states if by_coordinate.is_contiguous() else by_coordinate.contiguous().permute(1, 2, 0)
+
+
+def weighted_std(states: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Weighted std [B, 6] of each coordinate of particles states [B, N, 6] with normalised weights [B, N]."""
+    by_coordinate = columns_first(states).permute(2, 0, 1)
+    mean = (by_coordinate * weights).sum(-1, keepdim=True)
+    return ((by_coordinate - mean).square_() * weights).sum(-1).sqrt_().T
 
 
 def _gather_particles(states: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -128,11 +165,13 @@ class ParticleFilter:
     epsilon: likelihood factor for a contact on another segment than the nearest (eq. 2).
     manifold_fraction: share f of the set re-drawn on the contact manifold on each contact.
     resample_below: resample when ESS < resample_below * N.
-    roughening: std of the post-resampling jitter, as a fraction of the weighted std.
+    roughening: std of the post-resampling jitter, as a fraction of the weighted std (or of the floor).
+    collapse_below: a posterior narrower than this fraction of the floor in every coordinate
+        is a collapse and triggers the recovery (0 turns the check off).
     min_evidence: below this marginal likelihood of an observation the set is re-drawn.
     gripper: the gripper's segments (must match the env's).
-    compile: run eq. 1-2 and the manifold projection through torch.compile (fused loops; timings
-        in docs/benchmarks.md); the first call compiles, later processes reuse the on-disk cache.
+    compile: run eq. 1-2 and the manifold projection through torch.compile (fused loops;
+        the first call of a process compiles, once for all shapes; timings in docs/benchmarks.md).
     """
 
     num_particles: int = 1000
@@ -141,6 +180,7 @@ class ParticleFilter:
     manifold_fraction: float = 0.1
     resample_below: float = 0.5
     roughening: float = 0.1
+    collapse_below: float = 0.1
     min_evidence: float = 1e-6
     gripper: GripperGeometry = GripperGeometry()
     compile: bool = False
@@ -158,12 +198,20 @@ class ParticleFilter:
             raise ValueError(f"resample_below must lie in [0, 1], got {self.resample_below!r}")
         if not self.roughening >= 0:
             raise ValueError(f"roughening must be >= 0, got {self.roughening!r}")
+        if not 0.0 <= self.collapse_below <= 1.0:
+            raise ValueError(f"collapse_below must lie in [0, 1], got {self.collapse_below!r}")
         if not 0.0 <= self.min_evidence < 1.0:
             raise ValueError(f"min_evidence must lie in [0, 1), got {self.min_evidence!r}")
 
     @property
     def num_manifold(self) -> int:
         return round(self.manifold_fraction * self.num_particles)
+
+    def spread_floor(self, std: torch.Tensor) -> torch.Tensor:
+        """The floor [B, 6] of the prior std [B, 5]: the prior shrunk until its larger centre std is sigma_c."""
+        shrink = (self.sigma_c / std[:, :2].amax(-1, keepdim=True)).clamp(max=1.0)
+        floor = std * shrink
+        return torch.cat((floor[:, :3], 2 * floor[:, 3:4], 2 * floor[:, 3:4], floor[:, 4:]), -1)
 
     def log_likelihood(self, states: torch.Tensor, gripper: torch.Tensor, contact: torch.Tensor) -> torch.Tensor:
         fn = _compiled(contact_log_likelihood) if self.compile else contact_log_likelihood
@@ -177,7 +225,7 @@ class ParticleFilter:
         self, estimate: torch.Tensor, std: torch.Tensor, generator: torch.Generator | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(states [B, N, 6], uniform weights [B, N]) drawn around the prior estimate."""
-        states = draw_around(estimate, std, self.num_particles, generator)
+        states = draw_around(estimate, std, self.num_particles, FilterDraws(generator, estimate.dtype, estimate.device))
         return states, torch.full(states.shape[:-1], 1.0 / self.num_particles, dtype=states.dtype, device=states.device)
 
     def update(
@@ -194,7 +242,10 @@ class ParticleFilter:
 
         ess is that of the posterior weights before any resampling of this step. Steps 2-4
         of the module docstring run on the rows that need them, gathered by index.
+        States come back columns-first (see columns_first).
         """
+        draws = FilterDraws(generator, states.dtype, states.device)
+        states = columns_first(states)
         contact = contact.long()
         log_prior = weights.log()
         log_lik = self.log_likelihood(states, gripper, contact)
@@ -204,67 +255,66 @@ class ParticleFilter:
         rows = (contact >= 0).nonzero().squeeze(-1)
         if self.num_manifold > 0 and rows.numel() > 0:
             states, log_prior, log_lik = _on_rows(
-                rows, self._add_manifold, (states, log_prior, log_lik), weights, gripper, contact, generator
+                rows, self._add_manifold, (states, log_prior, log_lik), weights, gripper, contact, draws
             )
         log_post = log_prior + log_lik
         recovered = recovered | ~torch.isfinite(torch.logsumexp(log_post, -1))
-        log_post = _normalise_log(log_post)
+        weights = _normalise_log(log_post).exp()
+        spread, floor = weighted_std(states, weights), self.spread_floor(std)
+        recovered = recovered | (spread < self.collapse_below * floor).all(-1)
 
         rows = recovered.nonzero().squeeze(-1)
         if rows.numel() > 0:
-            states, log_post = _on_rows(
-                rows, self._reseed, (states, log_post), estimate, std, gripper, contact, generator
+            states, weights, spread = _on_rows(
+                rows, self._reseed, (states, weights, spread), estimate, std, gripper, contact, draws
             )
 
-        weights = log_post.exp()
         ess = effective_sample_size(weights)
         rows = (ess < self.resample_below * self.num_particles).nonzero().squeeze(-1)
         if rows.numel() > 0:
-            states, weights = _on_rows(rows, self._resample_roughened, (states, weights), generator)
-        return states, weights, ess, recovered
+            states, weights = _on_rows(
+                rows, self._resample_roughened, (states, weights), torch.maximum(spread, floor), draws
+            )
+        return columns_first(states), weights, ess, recovered
 
-    def _add_manifold(self, states, log_prior, log_lik, weights, gripper, contact, generator):
+    def _add_manifold(self, states, log_prior, log_lik, weights, gripper, contact, draws):
         """Replace the M lowest-posterior particles by belief samples moved onto segment z's contact manifold."""
         m, n = self.num_manifold, self.num_particles
         segment = gripper_segments(_pose(gripper), self.gripper)[torch.arange(contact.shape[0]), contact]
-        ancestors = systematic_resample(weights, m, generator)
-        on_manifold = self.touching(_gather_particles(states, ancestors), segment[:, None])
-        replace = torch.topk(log_prior + log_lik, m, dim=-1, largest=False).indices
+        ancestors = systematic_resample(weights, m, draws)
+        on_manifold = columns_first(self.touching(_gather_particles(states, ancestors), segment[:, None]))
+        replace = torch.topk(log_prior + log_lik, m, dim=-1, largest=False, sorted=False).indices
         kept_mass = (1.0 - weights.gather(1, replace).sum(-1, keepdim=True)).clamp_min(1e-30)
         f = m / n
         log_mix = log_prior - kept_mass.log() + (math.log1p(-f) if f < 1 else -math.inf)
-        log_mix = log_mix.scatter(1, replace, math.log(f / m))
-        states = states.scatter(1, replace[..., None].expand(-1, -1, 6), on_manifold)
+        log_mix = log_mix.scatter_(1, replace, math.log(f / m))
+        by_coordinate = states.permute(2, 0, 1).scatter(2, replace.expand(6, -1, -1), on_manifold.permute(2, 0, 1))
         log_lik = log_lik.scatter(1, replace, self.log_likelihood(on_manifold, gripper, contact))
-        return states, log_mix, log_lik
+        return by_coordinate.permute(1, 2, 0), log_mix, log_lik
 
-    def _reseed(self, _states, _log_post, estimate, std, gripper, contact, generator):
-        """A fresh set (replacing _states, _log_post) from the prior, on the contact manifold for contacts,
-        weighted by eq. 1-2 (uniform if even that underflows)."""
-        fresh = draw_around(estimate, std, self.num_particles, generator)
+    def _reseed(self, _states, _weights, _spread, estimate, std, gripper, contact, draws):
+        """A fresh set (replacing _states, _weights and their _spread) from the prior, on the contact
+        manifold for contacts, weighted by eq. 1-2 (uniform if even that underflows)."""
+        fresh = draw_around(estimate, std, self.num_particles, draws)
         segment = gripper_segments(_pose(gripper), self.gripper)[torch.arange(contact.shape[0]), contact.clamp_min(0)]
         touching = (contact >= 0)[:, None, None]
-        fresh = torch.where(touching, self.touching(fresh, segment[:, None]), fresh)
+        fresh = columns_first(torch.where(touching, self.touching(fresh, segment[:, None]), fresh))
         log_post = _normalise_log(self.log_likelihood(fresh, gripper, contact))
         uniform = torch.full_like(log_post, -math.log(self.num_particles))
-        return fresh, torch.where(torch.isfinite(log_post).all(-1, keepdim=True), log_post, uniform)
+        weights = torch.where(torch.isfinite(log_post).all(-1, keepdim=True), log_post, uniform).exp()
+        return fresh, weights, weighted_std(fresh, weights)
 
-    def _resample_roughened(self, states, weights, generator):
-        """Systematic resampling plus Gaussian roughening scaled by the weighted std of each coordinate."""
+    def _resample_roughened(self, states, weights, scale, draws):
+        """Systematic resampling plus Gaussian roughening with std roughening * scale [rows, 6] per coordinate."""
         rows, n = weights.shape
-        w = weights[:, None, :]
-        mean = torch.bmm(w, states)
-        spread = (torch.bmm(w, states.square()) - mean.square()).clamp_min(0.0).sqrt()
-        flat = (
-            systematic_resample(weights, n, generator) + torch.arange(rows, device=weights.device)[:, None] * n
-        ).flatten()
-        moved = states.reshape(-1, 6).index_select(0, flat).view(rows, n, 6)
-        noise = torch.randn(moved.shape, generator=generator, device=moved.device, dtype=moved.dtype)
-        moved = torch.addcmul(moved, self.roughening * spread, noise)
-        moved[..., 2].clamp_(min=0.0)
-        moved[..., 5].clamp_(min=0.0)
-        moved[..., 3:5] *= (moved[..., 3].square() + moved[..., 4].square()).clamp_min(1e-18).rsqrt()[..., None]
-        return moved, torch.full_like(weights, 1.0 / n)
+        by_coordinate = columns_first(states).permute(2, 0, 1)  # [6, rows, n], contiguous
+        flat = systematic_resample(weights, n, draws) + torch.arange(0, rows * n, n, device=weights.device)[:, None]
+        moved = by_coordinate.reshape(6, rows * n).index_select(1, flat.view(-1)).view(6, rows, n)
+        moved = torch.addcmul(moved, self.roughening * scale.T[..., None], draws.normal(6, rows, n))
+        moved[2].clamp_(min=0.0)
+        moved[5].clamp_(min=0.0)
+        moved[3:5] *= (moved[3].square() + moved[4].square()).clamp_min_(1e-18).rsqrt_()
+        return moved.permute(1, 2, 0), torch.full_like(weights, 1.0 / n)
 
 
 def _on_rows(rows: torch.Tensor, fn, tensors: tuple[torch.Tensor, ...], *row_args):
@@ -275,13 +325,11 @@ def _on_rows(rows: torch.Tensor, fn, tensors: tuple[torch.Tensor, ...], *row_arg
     """
     if rows.numel() == tensors[0].shape[0]:
         return fn(*tensors, *row_args)
-    results = fn(*(t[rows] for t in tensors), *(a[rows] if isinstance(a, torch.Tensor) else a for a in row_args))
-    out = []
-    for full, part in zip(tensors, results):
-        full = full.clone()
-        full[rows] = part
-        out.append(full)
-    return tuple(out)
+    results = fn(
+        *(t.index_select(0, rows) for t in tensors),
+        *(a.index_select(0, rows) if isinstance(a, torch.Tensor) else a for a in row_args),
+    )
+    return tuple(full.index_copy(0, rows, part) for full, part in zip(tensors, results))
 
 
 def ensure_composite(spec: Composite, key: str) -> Composite:
@@ -298,7 +346,9 @@ class ParticleBelief(Transform):
     already scales that std, so one k governs estimate noise and particle spread); writes
     ("particles", "states"), ("particles", "weights"), ("belief_info", "ess") and
     ("belief_info", "recovered"); `out_key` names the particle group. `seed` seeds the transform's own generator, so one
-    seed reproduces the particle rollout; `gripper` must match the env's geometry.
+    seed reproduces the particle rollout; `gripper` must match the env's geometry. A reset
+    redraws only the rows in "_reset". `forward` re-filters recorded steps (a [T] or [B, T]
+    rollout) and gives back the beliefs a fresh env stack with this seed recorded.
     """
 
     def __init__(
@@ -325,21 +375,34 @@ class ParticleBelief(Transform):
         return self._generator
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        # rows outside "_reset" are restored from the input by EnvBase after this returns
+        """A fresh set around the prior on the rows in "_reset" (all rows without it); the other rows keep theirs."""
         estimate = tensordict_reset.get(ESTIMATE_KEY)
         std = tensordict_reset.get(PRIOR_STD_KEY).to(estimate.dtype)
-        batch = estimate.shape[:-1]
+        batch, n = estimate.shape[:-1], self.filter.num_particles
         flat_est, flat_std = estimate.reshape(-1, 6), std.reshape(-1, 5)
+        reset = tensordict.get("_reset", None) if tensordict is not None else None
+        previous = tensordict.get(self.states_key, None) if tensordict is not None else None
+        rows = None if reset is None or previous is None else reset.reshape(-1).nonzero().squeeze(-1)
+        if rows is not None:
+            flat_est, flat_std = flat_est.index_select(0, rows), flat_std.index_select(0, rows)
         states, weights = self.filter.initial(flat_est, flat_std, self._rng(estimate.device))
-        self._write(
-            tensordict_reset,
-            batch,
-            states,
-            weights,
-            torch.full_like(weights[:, 0], float(weights.shape[-1])),
-            torch.zeros_like(weights[:, 0], dtype=torch.bool),
-        )
+        ess = torch.full_like(weights[:, 0], float(n))
+        recovered = torch.zeros_like(weights[:, 0], dtype=torch.bool)
+        if rows is not None:
+            states = columns_first(previous.reshape(-1, n, 6).index_copy(0, rows, states))
+            weights = tensordict.get(self.weights_key).reshape(-1, n).index_copy(0, rows, weights)
+            ess = tensordict.get(ESS_KEY).reshape(-1).index_copy(0, rows, ess)
+            recovered = tensordict.get(RECOVERED_KEY).reshape(-1).index_copy(0, rows, recovered)
+        self._write(tensordict_reset, batch, states, weights, ess, recovered)
         return tensordict_reset
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Re-filters recorded steps [..., T] (see refilter) with a generator fresh from `seed`, as a new env stack would."""
+        running, self._generator = self._generator, None
+        try:
+            return refilter(self, tensordict)
+        finally:
+            self._generator = running
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         states = tensordict.get(self.states_key)

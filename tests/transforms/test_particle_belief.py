@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.envs import Compose, TransformedEnv
 
@@ -16,7 +17,8 @@ from beacon_rl.envs.geometry import (
     stalk_state,
 )
 from beacon_rl.transforms import ParticleBelief, ParticleFilter, contact_log_likelihood
-from beacon_rl.transforms.particle_belief import effective_sample_size, systematic_resample
+from beacon_rl.transforms.particle_belief import FilterDraws, effective_sample_size, systematic_resample
+from beacon_rl.transforms.resampling import systematic_draw
 
 GEO = GripperGeometry(palm_width=6.0, finger_length=5.0)
 AT_ORIGIN = torch.tensor([[0.0, 0.0, 1.0, 0.0]])  # gripper at (0, 0) facing +x: palm x = 0, fingers y = +-3
@@ -73,10 +75,23 @@ def test_likelihood_is_batched_per_env_and_handles_epsilon_zero():
 def test_systematic_resampling_counts():
     weights = torch.tensor([[0.5, 0.25, 0.25, 0.0], [0.0, 0.0, 0.0, 1.0]])
     for seed in range(5):
-        idx = systematic_resample(weights, 4, torch.Generator().manual_seed(seed))
+        idx = systematic_resample(weights, 4, FilterDraws(torch.Generator().manual_seed(seed), weights.dtype, None))
         assert idx[0].tolist() == [0, 0, 1, 2]  # one offset per row: exactly N w_i copies when N w_i is whole
         assert idx[1].tolist() == [3, 3, 3, 3]
     assert torch.allclose(effective_sample_size(weights), torch.tensor([1 / 0.375, 1.0]))
+
+
+def test_systematic_draw_is_the_search_over_its_positions():
+    # the O(N) draw against its definition: particle i for every u_j = (offset + j) / num * sum(w) in [cdf_(i-1), cdf_i)
+    g = torch.Generator().manual_seed(3)
+    for n, num, dtype in [(1000, 1000, torch.float32), (1000, 100, torch.float32), (37, 250, torch.float64)]:
+        weights = torch.rand(64, n, generator=g, dtype=dtype) ** 4 * (torch.rand(64, n, generator=g) < 0.7)
+        weights[:, n // 2] += 1e-3
+        offset = torch.rand(64, generator=g, dtype=dtype)
+        cdf = weights.cumsum(-1)
+        positions = (offset[:, None] + torch.arange(num, dtype=dtype)) / num * cdf[:, -1:]
+        searched = torch.searchsorted(cdf, positions, right=True).clamp(max=n - 1)
+        assert torch.equal(systematic_draw(weights, num, offset), searched)
 
 
 def _truth():
@@ -168,6 +183,55 @@ def test_adversarial_contact_recovers_with_finite_normalised_weights():
     assert torch.allclose(to_palm, new[0, :, 5], atol=1e-3)
 
 
+PRIOR_STD = torch.tensor([[2.5, 2.5, 0.5, math.radians(25.0), 0.25]])  # StalkAlignConfig's, k = 1
+
+
+def test_spread_floor_is_the_prior_shrunk_to_the_sensor_width():
+    floor = ParticleFilter(10, sigma_c=0.1).spread_floor(torch.cat((PRIOR_STD, torch.zeros(1, 5))))
+    # shrink = 0.1 / 2.5 = 0.04: (0.1, 0.1, 0.02, 2 * 0.04 * 25 deg, the same, 0.01); a zero prior has a zero floor
+    pair = 2 * 0.04 * math.radians(25.0)
+    torch.testing.assert_close(floor[0], torch.tensor([0.1, 0.1, 0.02, pair, pair, 0.01]))
+    assert floor[1].abs().max() == 0
+
+
+def _collapsed_cloud(n, copies_of, jitter, gen):
+    """n particles: copies of the given states plus Gaussian jitter (cm and encoding units)."""
+    states = copies_of.repeat(n // copies_of.shape[0], 1)
+    return (states + jitter * torch.randn(states.shape, generator=gen))[None]
+
+
+def test_a_collapsed_cloud_is_detected_and_recovered_though_its_ess_is_full():
+    # the reported failure: N = 200 holding 4 distinct particles with centre std 0.005 cm, 1 cm off the truth,
+    # entropy at the floor; the gripper is far away ("none" for every particle): uniform weights, ESS = N
+    pf, gen = ParticleFilter(200, gripper=GEO), torch.Generator().manual_seed(0)
+    truth = _truth()
+    four = torch.stack([truth + torch.tensor([1.0 + 0.006 * (i % 2), 0.006 * (i // 2), 0, 0, 0, 0]) for i in range(4)])
+    states = _collapsed_cloud(200, four, 1e-4, gen)
+    weights = torch.full((1, 200), 1 / 200)
+    far, none = _gripper(-30.0, 0.0, 0.0), torch.tensor([-1])
+    new, new_w, ess, recovered = pf.update(states, weights, far, none, truth[None], PRIOR_STD, gen)
+    assert ess.item() == pytest.approx(200, rel=1e-4)
+    assert recovered.item()
+    spread = (new_w[..., None] * (new - (new_w[..., None] * new).sum(1, keepdim=True)).square()).sum(1).sqrt()
+    assert spread[0, :2].min() > 1.0  # re-drawn from the prior (std 2.5 cm)
+
+
+def test_a_narrow_cloud_is_roughened_at_the_floor():
+    # copies of two states 0.6 floor apart in c_x (so not collapsed), all mass on 20 of them (ESS 20):
+    # resampling jitters every coordinate by 0.1 floor, even those in which the cloud has no spread at all
+    pf, gen = ParticleFilter(400, gripper=GEO), torch.Generator().manual_seed(1)
+    floor = pf.spread_floor(PRIOR_STD)[0]
+    truth = _truth()
+    pair = torch.stack((truth, truth + torch.tensor([0.6 * floor[0].item(), 0, 0, 0, 0, 0])))
+    states = pair.repeat(200, 1)[None]
+    weights = torch.zeros(1, 400).index_fill_(1, torch.arange(20), 1 / 20)
+    far, none = _gripper(-30.0, 0.0, 0.0), torch.tensor([-1])
+    new, _, ess, recovered = pf.update(states, weights, far, none, truth[None], PRIOR_STD, gen)
+    assert ess.item() == pytest.approx(20, rel=1e-4) and not recovered.item()
+    jitter = new.std(1)[0, [1, 2, 5]]  # c_y, d, r: every resampled particle sits at one of the two states
+    torch.testing.assert_close(jitter, 0.1 * floor[[1, 2, 5]], rtol=0.15, atol=0)
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [
@@ -179,6 +243,7 @@ def test_adversarial_contact_recovers_with_finite_normalised_weights():
         ({"manifold_fraction": 2.0}, "manifold_fraction"),
         ({"resample_below": -0.5}, "resample_below"),
         ({"roughening": -1.0}, "roughening"),
+        ({"collapse_below": 1.5}, "collapse_below"),
         ({"min_evidence": 1.0}, "min_evidence"),
     ],
 )
@@ -187,8 +252,8 @@ def test_bad_parameters_raise(kwargs, message):
         ParticleBelief(**kwargs)
 
 
-def _env(batch, n=64, seed=0, k=1.0):
-    base = StalkAlignEnv(StalkAlignConfig(k=k), batch_size=[batch], seed=seed)
+def _env(batch, n=64, seed=0, k=1.0, max_steps=400):
+    base = StalkAlignEnv(StalkAlignConfig(k=k, max_steps=max_steps), batch_size=[batch], seed=seed)
     return TransformedEnv(base, Compose(ParticleBelief(n, gripper=base.config.gripper, seed=seed)))
 
 
@@ -200,6 +265,39 @@ def test_partial_reset_changes_only_the_reset_env():
     after = env.reset(td).get(("particles", "states"))
     assert torch.equal(after[[0, 2, 3]], before[[0, 2, 3]])
     assert not torch.equal(after[1], before[1])
+
+
+def test_reset_hook_masks_the_rows_itself():
+    # called directly (no EnvBase to restore the other rows), only the "_reset" row is redrawn
+    belief = ParticleBelief(16, gripper=GEO, seed=0)
+    estimate = _capsule(0.0, 0.0, 2.0, 0.0, 1.0).expand(3, 6)
+    prior = TensorDict({"prior": {"estimate": estimate, "std": torch.full((3, 5), 0.5)}}, batch_size=[3])
+    first = belief._reset(None, prior.clone())
+    first.set(("belief_info", "ess"), torch.tensor([[3.0], [4.0], [5.0]]))
+    first.set("_reset", torch.tensor([[False], [True], [False]]))
+    second = belief._reset(first, prior.clone())
+    states, old = second.get(("particles", "states")), first.get(("particles", "states"))
+    assert torch.equal(states[[0, 2]], old[[0, 2]])
+    assert not torch.equal(states[1], old[1])
+    assert second.get(("belief_info", "ess")).flatten().tolist() == [3.0, 16.0, 5.0]
+
+
+BELIEF_KEYS = [("particles", "states"), ("particles", "weights"), ("belief_info", "ess"), ("belief_info", "recovered")]
+
+
+@pytest.mark.parametrize("batch", [2, None])
+def test_forward_refilters_a_recorded_rollout_to_the_same_beliefs(batch):
+    # [B, T] with 5-step episodes auto-reset inside 12 steps, or one env's episode [T]
+    env = _env(batch or 1, n=48, seed=5, max_steps=5)
+    actions = _probe_actions(1, batch or 1)[0]
+    recorded = env.rollout(12, lambda td: td.set("action", actions), break_when_any_done=False)
+    recorded = recorded if batch else recorded[0]
+    assert recorded.get(("next", "done")).any() and recorded.get(("next", "contact")).ge(0).any()
+    offline = recorded.exclude(*BELIEF_KEYS, *[("next", *k) for k in BELIEF_KEYS])
+    out = ParticleBelief(48, gripper=env.base_env.config.gripper, seed=5)(offline)
+    for key in BELIEF_KEYS:
+        torch.testing.assert_close(out.get(key), recorded.get(key))
+        torch.testing.assert_close(out.get(("next", *key)), recorded.get(("next", *key)))
 
 
 def _probe_actions(steps, batch):
