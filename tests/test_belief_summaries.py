@@ -80,7 +80,7 @@ def _env(kind, batch):
     beliefs, keys = BELIEFS[kind]
     cast = DTypeCastTransform(torch.int64, torch.float32, in_keys=["contact"])
     stack = Compose(*beliefs(), cast, CatTensors(keys, "observation", del_keys=False, sort=False))
-    return TransformedEnv(StalkAlignEnv(batch_size=[batch], seed=0), stack)
+    return TransformedEnv(StalkAlignEnv(num_envs=batch, seed=0), stack)
 
 
 @pytest.mark.parametrize("batch", [1, 4])

@@ -81,7 +81,7 @@ def test_failed_valid_attempts_never_remove_the_true_bin():
 
 def test_transform_updates_latch_from_o_H_and_handle_from_o_D():
     belief = CategoricalBelief(n_bins=4, epsilon=0.2)
-    env = TransformedEnv(LatchedDoorEnv(2, seed=0), belief)
+    env = TransformedEnv(LatchedDoorEnv(num_envs=2, seed=0), belief)
     td = env.reset()
     torch.testing.assert_close(td["belief"], torch.full((2, 8), 0.25))
     # feed the step hook directly: env 0 had a failed handle attempt at latch +65, env 1 a successful pull at -80
@@ -110,7 +110,7 @@ def test_transform_updates_latch_from_o_H_and_handle_from_o_D():
 
 def test_belief_sums_to_one_in_a_rollout_and_resets_partially():
     config = LatchedDoorConfig(epsilon=0.3)
-    env = TransformedEnv(LatchedDoorEnv(4, config, seed=1), CategoricalBelief(6, config.epsilon))
+    env = TransformedEnv(LatchedDoorEnv(config, num_envs=4, seed=1), CategoricalBelief(6, config.epsilon))
     check_env_specs(env, seed=0)
     td = env.reset()
     env.base_env.latch_angle = torch.tensor([95.0, -95.0, 95.0, -95.0])  # set the latches: handle turns inform

@@ -205,4 +205,4 @@ def test_every_registered_demonstrator_builds_for_its_domain():
     ]
     for domain, name in DEMONSTRATORS:
         policy = make_demonstrator(domain, name, env_config(domain), seed=0)
-        assert policy.out_keys == ["action"], (domain, name)
+        assert "action" in policy.out_keys, (domain, name)

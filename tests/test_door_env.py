@@ -38,14 +38,14 @@ def turn(env, td, targets, part_angle_key, **extra):
 
 
 def door_with(thresholds, epsilon=0.0, seed=0):
-    env = LatchedDoorEnv(len(thresholds), LatchedDoorConfig(epsilon=epsilon), seed=seed)
+    env = LatchedDoorEnv(LatchedDoorConfig(epsilon=epsilon), num_envs=len(thresholds), seed=seed)
     td = env.reset()
     env.thresholds = torch.tensor(thresholds, dtype=torch.float32)
     return env, td
 
 
 def test_thresholds_have_both_signs_and_magnitudes_in_range():
-    env = LatchedDoorEnv(2000, seed=0)
+    env = LatchedDoorEnv(num_envs=2000, seed=0)
     theta = env.reset()["truth", "thresholds"]
     assert theta.shape == (2000, 2)
     assert ((theta.abs() >= 60) & (theta.abs() <= 90)).all()
@@ -138,7 +138,7 @@ def test_no_false_positives_with_noise():
 
 def test_truncation_and_default_horizon():
     assert CONFIG.max_steps == 500
-    env = LatchedDoorEnv(2, LatchedDoorConfig(max_steps=7), seed=0)
+    env = LatchedDoorEnv(LatchedDoorConfig(max_steps=7), num_envs=2, seed=0)
     td = env.reset()
     for t in range(7):
         td = act(env, td)
@@ -147,7 +147,7 @@ def test_truncation_and_default_horizon():
 
 
 def test_partial_reset_touches_only_masked_envs():
-    env = LatchedDoorEnv(4, seed=0)
+    env = LatchedDoorEnv(num_envs=4, seed=0)
     td = env.reset()
     td = grasp(env, td, CONFIG.latch_pos)
     td = turn(env, td, torch.full((4,), 40.0), "latch_angle")
@@ -163,7 +163,7 @@ def test_partial_reset_touches_only_masked_envs():
 
 def test_seeding_reproduces_episodes_with_slips():
     def episode(seed):
-        env = LatchedDoorEnv(16, LatchedDoorConfig(epsilon=0.5))
+        env = LatchedDoorEnv(LatchedDoorConfig(epsilon=0.5), num_envs=16)
         env.set_seed(seed)
         td = env.reset()
         td = grasp(env, td, CONFIG.handle_pos)
@@ -178,11 +178,11 @@ def test_seeding_reproduces_episodes_with_slips():
 
 @pytest.mark.parametrize("batch", [1, 8])
 def test_check_env_specs(batch):
-    check_env_specs(LatchedDoorEnv(batch, seed=0), seed=0)
+    check_env_specs(LatchedDoorEnv(num_envs=batch, seed=0), seed=0)
 
 
 def test_render_is_rgb_and_shows_the_state():
-    env = LatchedDoorEnv(1, seed=0)
+    env = LatchedDoorEnv(num_envs=1, seed=0)
     td = env.reset()
     first = env.render()
     assert first.shape == (256, 256, 3) and first.dtype == np.uint8
@@ -203,7 +203,7 @@ def test_gymnasium_registration_and_checker():
 
 
 def test_bad_inputs_are_clear_errors():
-    env = LatchedDoorEnv(2, seed=0)
+    env = LatchedDoorEnv(num_envs=2, seed=0)
     td = env.reset()
     with pytest.raises(ValueError, match="shape"):
         env.step(td.clone().set("action", torch.zeros(2, 3)))
@@ -213,7 +213,7 @@ def test_bad_inputs_are_clear_errors():
         with pytest.raises(ValueError, match="epsilon"):
             LatchedDoorConfig(epsilon=eps)
     with pytest.raises(ValueError, match="num_envs"):
-        LatchedDoorEnv(0)
+        LatchedDoorEnv(num_envs=0)
     with pytest.raises(ValueError, match="threshold"):
         LatchedDoorConfig(threshold_min=80.0, threshold_max=70.0)
 

@@ -1,5 +1,6 @@
 """The belief-reading door demonstrator: how far it turns, when it switches direction, and that it opens doors."""
 
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -12,7 +13,10 @@ CONFIG = LatchedDoorConfig()
 H = 6  # bins per direction with the default 12: inner edges 60, 65, ..., 85, outer edges 65, ..., 90
 
 
-def _obs(held, latch_belief, handle_belief=None, latch=0.0, handle=0.0, ee=None, closed=None, is_init=False):
+def _obs(
+    held, latch_belief, handle_belief=None, latch=0.0, handle=0.0, ee=None, closed=None, is_init=False, after=None
+):
+    """An observation; `after`: the expert's output at the previous step, whose state it carries on."""
     b = len(held)
     uniform = torch.full((b, 2 * H), 1 / (2 * H))
     held_t = torch.tensor(held)
@@ -27,6 +31,7 @@ def _obs(held, latch_belief, handle_belief=None, latch=0.0, handle=0.0, ee=None,
             "handle_angle": torch.full((b, 1), handle),
             "belief": torch.cat((latch_belief, uniform if handle_belief is None else handle_belief), -1),
             "is_init": torch.full((b, 1), is_init),
+            **({} if after is None else {"expert": after["next", "expert"]}),
         },
         [b],
     )
@@ -52,25 +57,25 @@ def test_turns_the_latch_the_more_likely_way_until_the_mass_is_covered():
     td = expert(_obs([LATCH, LATCH, LATCH], torch.cat((_side(0.2), _side(0.8), _side(0.8))), latch=0.0, is_init=True))
     # most likely CW / CCW: full rotation steps of 7.5 deg; the grip stays closed on the latch
     assert td["action"][:, 2].tolist() == [-7.5, 7.5, 7.5] and td["action"][:, 3].tolist() == [1.0, 1.0, 1.0]
-    td = expert(_obs([LATCH], _side(0.8), latch=87.0))
+    td = expert(_obs([LATCH], _side(0.8), latch=87.0, is_init=True))
     assert td["action"][0, 2].item() == 3.0  # the last 3 degrees to 90
 
 
 def test_a_failed_attempt_switches_direction_and_a_tie_keeps_it():
     expert = BeliefDoorExpert(CONFIG, seed=0)
-    expert(_obs([LATCH], _side(0.8), is_init=True))  # commits to CCW
+    td = expert(_obs([LATCH], _side(0.8), is_init=True))  # commits to CCW
     # a tie (e.g. one failure on each side) keeps the committed direction
-    assert expert(_obs([LATCH], _side(0.5), latch=30.0))["action"][0, 2].item() == 7.5
+    td = expert(_obs([LATCH], _side(0.5), latch=30.0, after=td))
+    assert td["action"][0, 2].item() == 7.5
     # latch at +90, a failed handle turn: P(CCW) = 0.05 / 0.55; the expert releases the handle and heads back
-    td = expert(_obs([HANDLE], _side(0.05 / 0.55), latch=90.0))
+    td = expert(_obs([HANDLE], _side(0.05 / 0.55), latch=90.0, after=td))
     assert td["action"][0, 3].item() == -1.0 and td["action"][0, 1].item() == 2.0  # open, move up towards the latch
-    assert expert(_obs([LATCH], _side(0.05 / 0.55), latch=90.0))["action"][0, 2].item() == -7.5
+    assert expert(_obs([LATCH], _side(0.05 / 0.55), latch=90.0, after=td))["action"][0, 2].item() == -7.5
 
 
 def test_handle_turn_pull_and_approach():
     expert = BeliefDoorExpert(CONFIG, seed=0)
     latch_ccw = _side(1.0)
-    expert(_obs([HANDLE], latch_ccw, _side(1.0), latch=90.0, is_init=True))
     td = expert(
         _obs(
             [HANDLE, HANDLE, NONE],
@@ -80,13 +85,14 @@ def test_handle_turn_pull_and_approach():
             handle=89.5,
             ee=[CONFIG.handle_pos, CONFIG.handle_pos, (-12.0, 0.0)],
             closed=[1.0, 1.0, 0.0],
+            is_init=True,
         )
     )
     # a handle turn is an attempt only from 1 degree on: the last 0.5 degree is turned as 1
     assert td["action"][0, 2].item() == 1.0 and td["action"][0, 4].item() == 0.0
     # env 2 is free and far from the handle: open gripper, full-speed step towards it
     assert td["action"][2].tolist() == [2.0, -2.0, 0.0, -1.0, 0.0]
-    td = expert(_obs([HANDLE], latch_ccw, _side(1.0), latch=90.0, handle=90.0))
+    td = expert(_obs([HANDLE], latch_ccw, _side(1.0), latch=90.0, handle=90.0, is_init=True))
     assert td["action"][0].tolist() == [0.0, 0.0, 0.0, 1.0, 1.0]  # covered: hold and pull
 
 
@@ -97,6 +103,24 @@ def test_is_init_redraws_the_tie_break():
         firsts.append(expert(_obs([LATCH] * 16, _side(0.5, 16), is_init=True))["action"][:, 2].sign())
     draws = torch.stack(firsts)
     assert set(draws.unique().tolist()) == {-1.0, 1.0} and not (draws == draws[0]).all()
+
+
+def test_the_state_lives_in_the_tensordict_and_only_reset_rows_redraw_it():
+    expert = BeliefDoorExpert(CONFIG, seed=3)
+    env = make_recording_env("door", 6, CONFIG, seed=0).append_transform(expert.make_tensordict_primer())
+    td = env.reset()
+    assert (td["expert", "latch_dir"] == 0).all()  # the primer's placeholder; the policy draws at is_init
+    td, td_next = env.step_and_maybe_reset(expert(td))
+    directions = td_next["expert", "latch_dir"].clone()
+    assert set(directions.tolist()) <= {-1.0, 1.0} and torch.equal(td["next", "expert", "latch_dir"], directions)
+    reset = torch.tensor([True, False, True, False, False, False])
+    after = env.reset(td_next.set("_reset", reset[:, None]))
+    assert after["is_init"][:, 0].tolist() == reset.tolist()
+    assert (after["expert", "latch_dir"][reset] == 0).all() and torch.equal(
+        after["expert", "latch_dir"][~reset], directions[~reset]
+    )
+    with pytest.raises(ValueError, match="make_tensordict_primer"):
+        expert(after.exclude("expert"))  # mid-episode rows need their state
 
 
 def test_opens_at_least_95_percent_of_a_seeded_batch():

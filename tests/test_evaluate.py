@@ -190,11 +190,14 @@ def test_billiard_reverses_on_contact_and_never_deploys():
         is_init=torch.tensor([[True], [True]]),
         batch_size=[2],
     )
-    a0 = policy(td.clone())["action"]
+    out = policy(td.clone())
+    a0 = out["action"]
     # towards the estimate (+x world): env 0 faces +x (local +x), env 1 faces +y (local -y)
     assert torch.allclose(a0, torch.tensor([[1.0, 0, 0, 0], [0, -1.0, 0, 0]]), atol=1e-6)
+    assert torch.allclose(out["next", "expert", "heading"], torch.tensor([[1.0, 0], [1.0, 0]]))  # the state for t + 1
     td["is_init"][:] = False
     td["contact"] = torch.tensor([[1.0], [-1.0]])
+    td["expert"] = out["next", "expert"]
     a1 = policy(td.clone())["action"]
     assert torch.allclose(a1, torch.tensor([[-1.0, 0, 0, 0], [0, -1.0, 0, 0]]), atol=1e-6)  # env 0 reversed only
 
@@ -209,9 +212,11 @@ def test_billiard_deflects_within_its_angle():
         is_init=torch.ones(b, 1, dtype=torch.bool),
         batch_size=[b],
     )
-    before = policy(td.clone())["action"][:, :2]
+    out = policy(td.clone())
+    before = out["action"][:, :2]
     td["is_init"][:] = False
     td["contact"][:] = 0.0
+    td["expert"] = out["next", "expert"]
     after = policy(td.clone())["action"][:, :2]
     cos = (after * -before).sum(-1)  # angle to the exact reversal
     assert (cos >= torch.cos(torch.deg2rad(torch.tensor(30.0))) - 1e-6).all()

@@ -188,7 +188,7 @@ def test_bad_parameters_raise(kwargs, message):
 
 
 def _env(batch, n=64, seed=0, k=1.0):
-    base = StalkAlignEnv(StalkAlignConfig(k=k), batch_size=[batch], seed=seed)
+    base = StalkAlignEnv(StalkAlignConfig(k=k), num_envs=batch, seed=seed)
     return TransformedEnv(base, Compose(ParticleBelief(n, gripper=base.config.gripper, seed=seed)))
 
 

@@ -271,8 +271,7 @@ def test_render_highlights_touching_segment_and_draws_particles():
         (lambda: StalkAlignConfig(k=1.5), "k must lie in"),
         (lambda: StalkAlignConfig(k=-0.1), "k must lie in"),
         (lambda: StalkAlignConfig(k=(0.8, 0.2)), "lo > hi"),
-        (lambda: StalkAlignEnv(num_envs=0), "B >= 1"),
-        (lambda: StalkAlignEnv(batch_size=[2, 3]), "1D batch_size"),
+        (lambda: StalkAlignEnv(num_envs=0), "num_envs must be >= 1"),
         (lambda: StalkAlignConfig(radius_range=(2.0, 1.0)), "radius_range"),
     ],
 )

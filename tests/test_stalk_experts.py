@@ -3,6 +3,7 @@ import math
 import pytest
 import torch
 from torchrl.envs import Compose, InitTracker, TransformedEnv
+from torchrl.modules import get_primers_from_module
 
 from beacon_rl.envs.stalk_align import StalkAlignConfig, StalkAlignEnv, encode_stalk
 from beacon_rl.experts.stalk_belief import BeliefStalkExpert, belief_moments
@@ -14,14 +15,19 @@ from beacon_rl.transforms.particle_belief import ParticleBelief
 N_PARTICLES = 300
 
 
-def belief_env(k, num_envs, seed=0):
+def belief_env(k, num_envs, seed=0, expert=None):
+    """The stalk env with InitTracker and the particle filter, plus the primer of `expert`'s state if it keeps one."""
     env = StalkAlignEnv(StalkAlignConfig(k=k), num_envs=num_envs, seed=seed)
-    return TransformedEnv(env, Compose(InitTracker(), ParticleBelief(N_PARTICLES, seed=seed)))
+    primer = get_primers_from_module(expert, warn=False) if expert is not None else None
+    return TransformedEnv(env, Compose(InitTracker(), ParticleBelief(N_PARTICLES, seed=seed), *filter(None, [primer])))
 
 
 def first_episodes(env, expert, max_steps=400):
     """Per-env (success, steps, contacts) of each env's first episode, and every action taken."""
     B = env.batch_size[0]
+    primer = get_primers_from_module(expert, warn=False)
+    if primer is not None:
+        env.append_transform(primer)
     td = env.reset()
     finished = torch.zeros(B, dtype=torch.bool)
     success, steps, contacts = torch.zeros(B, dtype=torch.bool), torch.zeros(B), torch.zeros(B)
@@ -158,9 +164,9 @@ def test_belief_expert_is_deterministic_for_a_seed():
     config = StalkAlignConfig(k=1.0)
 
     def actions(expert_seed):
-        env = belief_env(1.0, 6, seed=7)
-        td = env.reset()
         expert = BeliefStalkExpert(config, seed=expert_seed)
+        env = belief_env(1.0, 6, seed=7, expert=expert)
+        td = env.reset()
         out = []
         for _ in range(60):
             td = expert(td)
@@ -175,17 +181,15 @@ def test_belief_expert_is_deterministic_for_a_seed():
 
 def test_belief_expert_reinitialises_the_rows_that_start():
     config = StalkAlignConfig(k=1.0)
-    env = belief_env(1.0, 4, seed=8)
     expert = BeliefStalkExpert(config, seed=0)
+    env = belief_env(1.0, 4, seed=8, expert=expert)
     td = env.reset()
     for _ in range(30):
         td = expert(td)
         td = env.step_and_maybe_reset(td)[1]
-    before = {key: value.clone() for key, value in expert._state.items()}
-    assert (before["steps"] == 30).all()
+    assert (td["expert", "steps"] == 30).all()  # the state at t, carried by the env
     td["is_init"] = torch.tensor([[True], [False], [False], [False]])
-    expert(td)
-    after = expert._state
+    after = expert(td)["next", "expert"]
     assert after["steps"].tolist() == [1, 31, 31, 31]
     assert not after["committed"][0]
 

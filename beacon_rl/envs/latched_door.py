@@ -52,6 +52,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from beacon_rl.seeding import seed_generator
+
 NONE, LATCH, HANDLE = 0, 1, 2
 
 
@@ -106,14 +108,15 @@ class LatchedDoorEnv(EnvBase):
     batch_locked = True
 
     def __init__(
-        self, num_envs: int = 1, config: LatchedDoorConfig | None = None, device=None, seed: int | None = None
+        self, config: LatchedDoorConfig | None = None, *, num_envs: int = 1, seed: int | None = None, device=None
     ):
+        """B = `num_envs` doors; `seed` as seeding.seed_generator (None: drawn from torch's global RNG)."""
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.config = config or LatchedDoorConfig()
         self._generator = torch.Generator(device=self.device)
-        self._generator.seed() if seed is None else self._generator.manual_seed(seed)
+        seed_generator(self._generator, seed)
         self._make_specs()
         self._init_state()
         self._latch_xy = torch.tensor(self.config.latch_pos, device=self.device)
@@ -180,10 +183,7 @@ class LatchedDoorEnv(EnvBase):
         self._flags = zeros(4, dtype=torch.bool)  # attempt_H, o_H, attempt_D, o_D of the last step
 
     def _set_seed(self, seed: int | None) -> None:
-        if seed is None:
-            self._generator.seed()
-        else:
-            self._generator.manual_seed(int(seed))
+        seed_generator(self._generator, seed)
 
     def _rand(self, *shape: int) -> torch.Tensor:
         return torch.rand(*shape, generator=self._generator, device=self.device)

@@ -25,7 +25,7 @@ class LatchedDoorGymEnv(TorchRLGymAdapter):
     action_names = "(dx, dy, dpsi, grip, pull)"
 
     def __init__(self, render_mode: str | None = None, **config_kwargs):
-        super().__init__(LatchedDoorEnv(1, LatchedDoorConfig(**config_kwargs)), render_mode)
+        super().__init__(LatchedDoorEnv(LatchedDoorConfig(**config_kwargs)), render_mode)
         c = self.env.config
         w, limit = c.workspace, c.part_limit
         angle = spaces.Box(-limit, limit, shape=(1,), dtype=np.float32)

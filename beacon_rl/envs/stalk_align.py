@@ -31,6 +31,7 @@ from beacon_rl.envs.geometry import (
     rotate,
     stalk_angle,
 )
+from beacon_rl.seeding import seed_generator
 
 NO_CONTACT = -1
 
@@ -175,31 +176,20 @@ class StalkAlignEnv(EnvBase):
     batch_locked = True
 
     def __init__(
-        self,
-        config: StalkAlignConfig | None = None,
-        batch_size=None,
-        num_envs: int | None = None,
-        device="cpu",
-        seed: int | None = None,
+        self, config: StalkAlignConfig | None = None, *, num_envs: int = 1, seed: int | None = None, device=None
     ):
+        """B = `num_envs` stalks; `seed` as seeding.seed_generator (None: drawn from torch's global RNG)."""
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         config = StalkAlignConfig() if config is None else config
-        if batch_size is None:
-            batch_size = [1 if num_envs is None else num_envs]
-        batch_size = torch.Size([batch_size] if isinstance(batch_size, int) else batch_size)
-        if len(batch_size) != 1:
-            raise ValueError(f"StalkAlignEnv needs a 1D batch_size [B], got {list(batch_size)}")
-        if num_envs is not None and num_envs != batch_size[0]:
-            raise ValueError(f"StalkAlignEnv: num_envs={num_envs} disagrees with batch_size={list(batch_size)}")
-        if batch_size[0] < 1:
-            raise ValueError(f"StalkAlignEnv needs batch size B >= 1, got {batch_size[0]}")
-        super().__init__(batch_size=batch_size, device=device)
+        super().__init__(batch_size=torch.Size([num_envs]), device=device)
         self.config = config
         self._k_range = config.k_range
         self._contact_probe = PymunkContact(config.contact_tolerance)
         self._rng = torch.Generator(device=self.device)
         self._set_seed(seed)
         self._make_specs()
-        B, dev = batch_size[0], self.device
+        B, dev = num_envs, self.device
         self._truth = torch.zeros(B, 6, device=dev)
         self._estimate = torch.zeros(B, 6, device=dev)
         self._std = torch.zeros(B, 5, device=dev)
@@ -248,8 +238,7 @@ class StalkAlignEnv(EnvBase):
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=B, device=dev)
 
     def _set_seed(self, seed: int | None) -> None:
-        """Seed the env's own generator; None draws a seed from torch's global RNG (so torch.manual_seed reproduces)."""
-        self._rng.manual_seed(int(torch.randint(0, 2**62, ())) if seed is None else int(seed))
+        seed_generator(self._rng, seed)
 
     # ----------------------------------------------------------------- reset
     def _uniform(self, lo: float, hi: float, *shape: int) -> torch.Tensor:

@@ -22,7 +22,7 @@ class StalkAlignGymEnv(TorchRLGymAdapter):
     action_names = "(dx_local, dy_local, dtheta, e)"
 
     def __init__(self, config: StalkAlignConfig | None = None, render_mode: str | None = None):
-        super().__init__(StalkAlignEnv(config=config, batch_size=[1]), render_mode)
+        super().__init__(StalkAlignEnv(config), render_mode)
         c = self.env.config
         f32 = lambda n: spaces.Box(-np.inf, np.inf, (n,), np.float32)  # noqa: E731
         self.observation_space = spaces.Dict(

@@ -44,7 +44,7 @@ def probe_stalk(args: argparse.Namespace) -> int:
     torch.manual_seed(args.seed)
     steps, frame_steps = 240, (0, 30, 90, 240)
     config = StalkAlignConfig(max_steps=steps + 1)
-    base = StalkAlignEnv(config, batch_size=[args.envs], seed=args.seed)
+    base = StalkAlignEnv(config, num_envs=args.envs, seed=args.seed)
     env = TransformedEnv(base, Compose(ParticleBelief(1000, gripper=config.gripper, seed=args.seed), GaussianSummary()))
     probe = ProbeScript(args.envs, config)
     td = env.reset()
@@ -111,7 +111,7 @@ def probe_door(args: argparse.Namespace) -> int:
     """The door probe with the histogram belief listening: the beliefs as they sharpen, a PNG of both."""
     config = LatchedDoorConfig()
     belief = CategoricalBelief(n_bins=12, epsilon=config.epsilon)
-    base = LatchedDoorEnv(args.envs, config, seed=args.seed)
+    base = LatchedDoorEnv(config, num_envs=args.envs, seed=args.seed)
     env = TransformedEnv(base, belief)
     probe = DoorProbe(config, belief.n_bins)
     B, n, h = args.envs, belief.n_bins, belief.n_bins // 2

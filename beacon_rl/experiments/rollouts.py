@@ -35,7 +35,9 @@ def first_episodes(
     A step holds the `keys` at t (all of them when None; "action" is always kept) and
     ("next", k) for k in `next_keys` (reward, done and the metrics at t + 1 by default),
     so large t + 1 observations (particle clouds) are not stored twice. `progress` (a
-    tqdm bar, optional) is advanced by one per finished episode.
+    tqdm bar, optional) is advanced by one per finished episode. The collectors append the
+    env transforms the policy declares (its state's primer, experts/policy_state.py) when
+    the env lacks them.
     """
     if chunk < 1:
         raise ValueError(f"chunk (steps per env per collector batch) must be >= 1, got {chunk}")
@@ -43,7 +45,9 @@ def first_episodes(
         if len(env.batch_size) != 1:
             raise ValueError(f"first_episodes needs an env with batch_size [B], got {list(env.batch_size)}")
         num_envs = env.batch_size[0]
-        collector = Collector(env, policy, frames_per_batch=num_envs * chunk, total_frames=-1)
+        collector = Collector(
+            env, policy, frames_per_batch=num_envs * chunk, total_frames=-1, auto_register_policy_transforms=True
+        )
     else:
         if envs_per_worker is None or envs_per_worker < 1:
             raise ValueError(f"env factories need envs_per_worker >= 1, got {envs_per_worker}")
@@ -51,7 +55,12 @@ def first_episodes(
         torch.multiprocessing.set_sharing_strategy("file_system")
         num_envs = len(env) * envs_per_worker
         collector = MultiSyncCollector(
-            list(env), policy, frames_per_batch=num_envs * chunk, total_frames=-1, cat_results="stack"
+            list(env),
+            policy,
+            frames_per_batch=num_envs * chunk,
+            total_frames=-1,
+            cat_results="stack",
+            auto_register_policy_transforms=True,
         )
     pieces, ends, elapsed = [], torch.full((num_envs,), -1, dtype=torch.long), 0
     try:

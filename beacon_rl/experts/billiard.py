@@ -7,6 +7,7 @@ step in contact (the env stops a move at first contact) it reverses and is defle
 another such angle; when the gripper leaves the disc of `search_radius` cm around the
 estimate's centre while heading outwards it turns back towards the centre, deflected.
 This is the "reverse or deflect on contact" search the belief-reading policy is compared with.
+The per-env heading is carried in the TensorDict under ("expert", "heading") (policy_state.py).
 """
 
 from __future__ import annotations
@@ -16,6 +17,9 @@ import math
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Unbounded
+
+from beacon_rl.experts.policy_state import STATE, PolicyState
 
 ESTIMATE = ("prior", "estimate")
 
@@ -29,11 +33,13 @@ def _turn(v: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     return torch.stack((c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]), -1)
 
 
-class BilliardSearch(TensorDictModuleBase):
-    """Batched billiard search policy over a [B] stalk env; reads gripper, contact, the estimate and is_init."""
+class BilliardSearch(PolicyState, TensorDictModuleBase):
+    """Batched billiard search policy over a [B] stalk env; reads gripper, contact, the estimate, is_init and
+    its state, the world-frame unit heading [2] of each env."""
 
-    in_keys = ["gripper", "contact", ESTIMATE, "is_init"]
-    out_keys = ["action"]
+    state_spec = {"heading": Unbounded(shape=(2,))}
+    in_keys = ["gripper", "contact", ESTIMATE, "is_init", (STATE, "heading")]
+    out_keys = ["action", ("next", STATE, "heading")]
 
     def __init__(self, speed: float = 1.0, deflect_deg: float = 45.0, search_radius: float = 15.0, seed: int = 0):
         super().__init__()
@@ -47,7 +53,6 @@ class BilliardSearch(TensorDictModuleBase):
             raise ValueError(f"billiard search_radius must be > 0 cm, got {search_radius}")
         self.speed, self.deflect, self.search_radius = speed, math.radians(deflect_deg), search_radius
         self.generator = torch.Generator().manual_seed(seed)
-        self.heading: torch.Tensor | None = None  # [B, 2] world-frame unit vectors
 
     def _deflection(self, n: int, like: torch.Tensor) -> torch.Tensor:
         u = torch.rand(n, generator=self.generator).to(like)
@@ -60,17 +65,14 @@ class BilliardSearch(TensorDictModuleBase):
         is_init = tensordict.get("is_init").reshape(-1)
         in_contact = tensordict.get("contact").reshape(-1) >= 0
         b = xy.shape[0]
-        if self.heading is None or self.heading.shape[0] != b:
-            if not bool(is_init.all()):
-                raise ValueError(f"BilliardSearch met a batch of {b} envs mid-episode; it must start at a reset")
-            self.heading = torch.zeros(b, 2, dtype=xy.dtype, device=xy.device)
+        previous = self.read_state(tensordict, is_init)["heading"].to(xy)
         to_centre = _unit(centre - xy)
-        outside = ((xy - centre).norm(dim=-1) > self.search_radius) & ((self.heading * (xy - centre)).sum(-1) > 0)
-        heading = torch.where(in_contact[:, None], -self.heading, self.heading)
+        outside = ((xy - centre).norm(dim=-1) > self.search_radius) & ((previous * (xy - centre)).sum(-1) > 0)
+        heading = torch.where(in_contact[:, None], -previous, previous)
         heading = torch.where((is_init | outside)[:, None], to_centre, heading)
         turned = is_init | outside | in_contact
         heading = torch.where(turned[:, None], _turn(heading, self._deflection(b, xy)), heading)
-        self.heading = heading
+        self.write_state(tensordict, {"heading": heading})
         # world heading -> the gripper frame of the action (no rotation, never deploys)
         local = torch.stack((cos * heading[:, 0] + sin * heading[:, 1], -sin * heading[:, 0] + cos * heading[:, 1]), -1)
         zeros = torch.zeros(b, 2, dtype=xy.dtype, device=xy.device)

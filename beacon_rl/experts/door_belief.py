@@ -11,7 +11,8 @@ the latch direction's mass (eps-weighted, slips happen), a failed pull the handl
 direction's. One failure makes the other direction more likely, so the expert switches;
 a slip shows up as a second failure on the other side, which restores the tie, and the
 expert then retries where it is. Everything is a batched torch expression over [B]; the
-only per-env state is the two committed directions, reset on "is_init".
+only per-env state is the two committed directions, carried in the TensorDict under
+("expert", "latch_dir" | "handle_dir") (policy_state.py) and redrawn where "is_init" is set.
 """
 
 from __future__ import annotations
@@ -19,27 +20,32 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Unbounded
 
 from beacon_rl.envs.latched_door import HANDLE, LATCH, NONE, LatchedDoorConfig
+from beacon_rl.experts.policy_state import PolicyState
 
 _TIE = 1e-4  # probabilities this close count as equal (the uniform belief, up to rounding)
 _MASS = 1e-3  # a bin with less probability than this is ignored when choosing how far to turn
 
 
-class BeliefDoorExpert(TensorDictModuleBase):
+class BeliefDoorExpert(PolicyState, TensorDictModuleBase):
     """Batched belief-following door demonstrator writing "action" [B, 5] = (dx, dy, dpsi, grip, pull).
 
     Reads "proprio", "grasp", "latch_angle", "handle_angle", "belief" (CategoricalBelief with
-    `n_bins` bins over the config's threshold range) and "is_init" (InitTracker).
+    `n_bins` bins over the config's threshold range), "is_init" (InitTracker) and its state
+    (+1 CCW / -1 CW per part; see `make_tensordict_primer`).
     """
+
+    state_spec = {"latch_dir": Unbounded(shape=()), "handle_dir": Unbounded(shape=())}
 
     def __init__(self, config: LatchedDoorConfig | None = None, n_bins: int = 12, seed: int = 0):
         super().__init__()
         if isinstance(n_bins, bool) or not isinstance(n_bins, int) or n_bins < 2 or n_bins % 2:
             raise ValueError(f"n_bins must be an even integer >= 2, got {n_bins!r}")
         self.config = config or LatchedDoorConfig()
-        self.in_keys = ["proprio", "grasp", "latch_angle", "handle_angle", "belief", "is_init"]
-        self.out_keys = ["action"]
+        self.in_keys = ["proprio", "grasp", "latch_angle", "handle_angle", "belief", "is_init", *self.state_keys]
+        self.out_keys = ["action", *self.next_state_keys]
         self.half = n_bins // 2
         c = self.config
         # outer edge (largest magnitude) of each bin of one direction, nearest bin first
@@ -47,8 +53,6 @@ class BeliefDoorExpert(TensorDictModuleBase):
         self.register_buffer("latch_xy", torch.tensor(c.latch_pos))
         self.register_buffer("handle_xy", torch.tensor(c.handle_pos))
         self._generator = torch.Generator().manual_seed(seed)
-        self._latch_dir: torch.Tensor | None = None  # [B] +1 CCW / -1 CW
-        self._handle_dir: torch.Tensor | None = None
 
     # ---------------------------------------------------------------- belief reading
     def _commit(self, current: torch.Tensor, p_ccw: torch.Tensor) -> torch.Tensor:
@@ -63,31 +67,31 @@ class BeliefDoorExpert(TensorDictModuleBase):
         edges = torch.where(side > _MASS, self.outer_edges, torch.zeros_like(side))
         return edges.amax(-1).where(edges.amax(-1) > 0, torch.full_like(direction, self.config.threshold_max))
 
-    def _state(self, is_init: torch.Tensor) -> None:
-        b = is_init.shape[0]
-        if self._latch_dir is None or self._latch_dir.shape[0] != b:
-            self._latch_dir = torch.ones(b, device=is_init.device)
-            self._handle_dir = torch.ones(b, device=is_init.device)
-            is_init = torch.ones_like(is_init)
-        coins = torch.rand(2, b, generator=self._generator).to(is_init.device)
-        self._latch_dir = torch.where(is_init, torch.where(coins[0] < 0.5, 1.0, -1.0), self._latch_dir)
-        self._handle_dir = torch.where(is_init, torch.where(coins[1] < 0.5, 1.0, -1.0), self._handle_dir)
+    def _directions(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """The committed (latch, handle) directions [B] at t: a seeded coin each where an episode starts."""
+        is_init = tensordict.get("is_init").reshape(-1)
+        state = self.read_state(tensordict, is_init)
+        coins = torch.rand(2, is_init.shape[0], generator=self._generator).to(is_init.device)
+        latch_dir = torch.where(is_init, torch.where(coins[0] < 0.5, 1.0, -1.0), state["latch_dir"])
+        handle_dir = torch.where(is_init, torch.where(coins[1] < 0.5, 1.0, -1.0), state["handle_dir"])
+        return latch_dir, handle_dir
 
     # ---------------------------------------------------------------- the policy
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         c, h = self.config, self.half
-        self._state(tensordict.get("is_init").reshape(-1))
+        latch_dir, handle_dir = self._directions(tensordict)
         proprio, held = tensordict.get("proprio"), tensordict.get("grasp")[:, 0]
         ee, closed = proprio[:, :2], proprio[:, 3] > 0.5
         latch, handle = tensordict.get("latch_angle")[:, 0], tensordict.get("handle_angle")[:, 0]
         belief = tensordict.get("belief")
         latch_belief, handle_belief = belief[:, : 2 * h], belief[:, 2 * h :]
-        self._latch_dir = self._commit(self._latch_dir, latch_belief[:, h:].sum(-1))
-        self._handle_dir = self._commit(self._handle_dir, handle_belief[:, h:].sum(-1))
-        latch_target = self._latch_dir * self.cover(latch_belief, self._latch_dir)
-        handle_cover = self.cover(handle_belief, self._handle_dir)
+        latch_dir = self._commit(latch_dir, latch_belief[:, h:].sum(-1))
+        handle_dir = self._commit(handle_dir, handle_belief[:, h:].sum(-1))
+        self.write_state(tensordict, {"latch_dir": latch_dir, "handle_dir": handle_dir})
+        latch_target = latch_dir * self.cover(latch_belief, latch_dir)
+        handle_cover = self.cover(handle_belief, handle_dir)
 
-        latch_set = latch * self._latch_dir >= latch_target * self._latch_dir - 1e-3
+        latch_set = latch * latch_dir >= latch_target * latch_dir - 1e-3
         goal = torch.where(latch_set, HANDLE, LATCH)
         goal_xy = torch.where((goal == LATCH)[:, None], self.latch_xy, self.handle_xy)
         holding_goal = held == goal
@@ -98,9 +102,9 @@ class BeliefDoorExpert(TensorDictModuleBase):
         move = (goal_xy - ee).clamp(-c.max_move, c.max_move) * (~holding_goal & ~grasp_now)[:, None]
 
         # the latch turns by any amount; a handle turn must be an attempt (|dpsi| >= rotation_attempt)
-        handle_to_go = handle_cover - handle * self._handle_dir
+        handle_to_go = handle_cover - handle * handle_dir
         handle_set = handle_to_go <= 1e-3
-        handle_turn = self._handle_dir * handle_to_go.clamp(c.rotation_attempt, c.max_rotation) * ~handle_set
+        handle_turn = handle_dir * handle_to_go.clamp(c.rotation_attempt, c.max_rotation) * ~handle_set
         latch_turn = (latch_target - latch).clamp(-c.max_rotation, c.max_rotation)
         dpsi = torch.where(goal == LATCH, latch_turn, handle_turn) * holding_goal
         pull = (holding_goal & (goal == HANDLE) & handle_set).float()

@@ -10,6 +10,7 @@ probes' directions follow the belief, so each cycle approaches from a new angle.
 belief's std along the axis, across it (depth) and of phi are all under thresholds, or when
 the step budget is spent, it commits: the straight insertion on the belief mean. The first
 slide's side is drawn per episode from the seed (both orders are valid demonstrations).
+The phase machine's per-env state is carried in the TensorDict under ("expert", ...) (policy_state.py).
 """
 
 from __future__ import annotations
@@ -19,9 +20,11 @@ import math
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Unbounded
 
 from beacon_rl.envs.geometry import capsule_gripper_distance, gripper_segments, rotate, stalk_angle
 from beacon_rl.envs.stalk_align import StalkAlignConfig
+from beacon_rl.experts.policy_state import PolicyState
 from beacon_rl.experts.stalk_control import (
     PRE_APPROACH_CLEARANCE,
     contact_label,
@@ -88,11 +91,12 @@ def mean_clearance(m: dict[str, torch.Tensor], pose: torch.Tensor, config: Stalk
     return capsule_gripper_distance(mean_state, gripper_segments(pose, config.gripper)).amin(-1) - m["radius"]
 
 
-class BeliefStalkExpert(TensorDictModuleBase):
+class BeliefStalkExpert(PolicyState, TensorDictModuleBase):
     """Batched probing-then-inserting policy; writes "action" [B, 4].
 
-    Per-env state ([B] tensors: phase, committed flag, slide direction and legs, own step
-    count) is re-initialised on the rows where "is_init" is set. Thresholds: commit when
+    Per-env state (`state_spec`: phase, committed flag, slide side, direction, legs and travel,
+    retreat steps, own step count, probe kind and count, the aimed particle) is read from and
+    written to the TensorDict, and re-initialised on the rows where "is_init" is set. Thresholds: commit when
     std_along < `max_std_along` cm, std_across < `max_std_depth` cm and std_phi <
     `max_std_phi_deg`, chosen well inside the success thresholds (1.5 cm, 15 deg) so that a
     2-3 sigma error still succeeds; `commit_after` steps force a commit on the mean.
@@ -123,43 +127,31 @@ class BeliefStalkExpert(TensorDictModuleBase):
         self.max_std_phi = math.radians(max_std_phi_deg)
         self.commit_after, self.slide_limit, self.backoff = commit_after, slide_limit, backoff
         self.tip_offset, self.tilt = tip_offset, math.radians(tilt_deg)
-        self.in_keys = ["gripper", "contact", "is_init", STATES_KEY, WEIGHTS_KEY]
-        self.out_keys = ["action"]
+        self.in_keys = ["gripper", "contact", "is_init", STATES_KEY, WEIGHTS_KEY, *self.state_keys]
+        self.out_keys = ["action", *self.next_state_keys]
         self._rng = torch.Generator().manual_seed(seed)
-        self._state: dict[str, torch.Tensor] | None = None
 
     # ------------------------------------------------------------- state
-    def _fresh_state(self, B: int, device) -> dict[str, torch.Tensor]:
-        zeros = lambda dtype: torch.zeros(B, dtype=dtype, device=device)  # noqa: E731
-        return {
-            "phase": zeros(torch.long),
-            "committed": zeros(torch.bool),
-            "side": zeros(torch.float32),
-            "dir": zeros(torch.float32),
-            "legs": zeros(torch.long),
-            "travel": zeros(torch.float32),
-            "retreat": zeros(torch.long),
-            "steps": zeros(torch.long),
-            "kind": zeros(torch.long),
-            "count": zeros(torch.long),
-            "aim": torch.zeros(B, 6, device=device),
-        }
+    state_spec = {
+        **{
+            name: Unbounded(shape=(), dtype=torch.long)
+            for name in ("phase", "legs", "retreat", "steps", "kind", "count")
+        },
+        "committed": Unbounded(shape=(), dtype=torch.bool),
+        **{name: Unbounded(shape=()) for name in ("side", "dir", "travel")},
+        "aim": Unbounded(shape=(6,)),
+    }
 
-    def _restart(self, starts: torch.Tensor) -> dict[str, torch.Tensor]:
+    def _restart(self, tensordict: TensorDictBase, starts: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The state at t, re-initialised on the rows that start: zeros, a drawn slide side and first angle probe."""
         B, device = starts.shape[0], starts.device
-        if self._state is None or self._state["phase"].shape[0] != B:
-            if not starts.all():
-                raise ValueError(f"BeliefStalkExpert got a batch of {B} envs mid-episode; start it on a reset batch")
-            self._state = self._fresh_state(B, device)
+        state = self.read_state(tensordict, starts)
         # drawn for every row, so the stream does not depend on which rows start
         side = torch.where(torch.rand(B, generator=self._rng) < 0.5, -1.0, 1.0).to(device)
         first = torch.randint(len(ANGLE_PROBES), (B,), generator=self._rng).to(device)
-        fresh = self._fresh_state(B, device)
+        fresh = {name: torch.zeros_like(value) for name, value in state.items()}
         fresh["side"], fresh["dir"], fresh["count"] = side, side, first
-        self._state = {
-            k: torch.where(starts.view(-1, *[1] * (v.dim() - 1)), fresh[k], v) for k, v in self._state.items()
-        }
-        return self._state
+        return {k: torch.where(starts.view(-1, *[1] * (v.dim() - 1)), fresh[k], v) for k, v in state.items()}
 
     # ----------------------------------------------------------- forward
     def _probe_kind(self, m: dict[str, torch.Tensor], count: torch.Tensor) -> torch.Tensor:
@@ -190,7 +182,7 @@ class BeliefStalkExpert(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         c = self.config
         starts = episode_starts(tensordict)
-        s = self._restart(starts)
+        s = self._restart(tensordict, starts)
         pose = gripper_pose(tensordict.get("gripper").reshape(-1, 4))
         contact = contact_label(tensordict)
         states = tensordict.get(STATES_KEY).reshape(pose.shape[0], -1, 6).to(pose.dtype)
@@ -266,7 +258,7 @@ class BeliefStalkExpert(TensorDictModuleBase):
         action[:, 3] = torch.where(s["steps"] >= c.max_steps - 1, 1.0, action[:, 3])  # the last step deploys anyway
 
         travel = travel + (nxt == SLIDE).float() * c.max_translation
-        self._state = {
+        next_state = {
             "phase": nxt,
             "committed": committed,
             "side": s["side"],
@@ -279,5 +271,6 @@ class BeliefStalkExpert(TensorDictModuleBase):
             "count": count,
             "aim": aim,
         }
+        self.write_state(tensordict, next_state)
         tensordict.set("action", action.reshape(*tensordict.batch_size, 4))
         return tensordict

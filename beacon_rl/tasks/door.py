@@ -56,5 +56,5 @@ def belief_transforms(epsilon: float, n_bins: int = 12, window: int = 4) -> list
 
 def make_recording_env(num_envs: int, config: LatchedDoorConfig, seed: int, n_bins: int = 12, window: int = 4):
     """The batched recording stack (see the module docstring)."""
-    base = LatchedDoorEnv(num_envs, config, seed=seed)
+    base = LatchedDoorEnv(config, num_envs=num_envs, seed=seed)
     return TransformedEnv(base, Compose(InitTracker(), *belief_transforms(config.epsilon, n_bins, window)))
