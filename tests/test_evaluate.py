@@ -280,7 +280,11 @@ def _door_env(size, env_seed, filter_seed):
 
 
 def test_worker_processes_give_the_episodes_of_their_seeded_envs():
-    """--workers: W processes of B / W envs each; every env's first episode, seeded as batch i * W + w."""
+    """--workers: W processes of B / W envs each; every env's first episode, seeded as batch i * W + w.
+
+    The policy holds a torch.Generator, which crashed spawned workers under torch's default sharing
+    strategy when the policy was sent as an object; the strategy stays the default throughout."""
+    assert torch.multiprocessing.get_sharing_strategy() == "file_descriptor"
     from beacon_rl.envs.latched_door import LatchedDoorConfig
     from beacon_rl.experts.door_belief import BeliefDoorExpert
 
@@ -291,6 +295,7 @@ def test_worker_processes_give_the_episodes_of_their_seeded_envs():
         _door_env, make_policy, 3, 4, seed=1, next_keys=("done", "metrics"), progress=False, workers=2
     )
     assert len(episodes) == 3 and all(bool(ep["next", "done"][-1]) for ep in episodes)
+    assert torch.multiprocessing.get_sharing_strategy() == "file_descriptor"
     thresholds = [ep["truth", "thresholds"][0] for ep in episodes]
     alone = [
         ep["truth", "thresholds"][0]

@@ -8,6 +8,8 @@ stops as soon as the last of them ends: at most `chunk - 1` steps per env are ru
 
 from __future__ import annotations
 
+import functools
+import pickle
 from collections.abc import Callable, Sequence
 
 import torch
@@ -51,12 +53,12 @@ def first_episodes(
     else:
         if envs_per_worker is None or envs_per_worker < 1:
             raise ValueError(f"env factories need envs_per_worker >= 1, got {envs_per_worker}")
-        # passing shared tensors by file descriptor crashes the workers here ("unable to resize file")
-        torch.multiprocessing.set_sharing_strategy("file_system")
         num_envs = len(env) * envs_per_worker
+        # each worker unpickles its own copy of the policy: sent as an object, a torch.Generator in it travels
+        # as a temporary shared-memory tensor, freed before a spawned worker maps it ("unable to resize file")
         collector = MultiSyncCollector(
             list(env),
-            policy,
+            policy_factory=functools.partial(pickle.loads, pickle.dumps(policy)),
             frames_per_batch=num_envs * chunk,
             total_frames=-1,
             cat_results="stack",
