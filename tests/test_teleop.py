@@ -14,11 +14,16 @@ from tensordict import TensorDict  # noqa: E402
 
 from beacon_rl.cli import COMMANDS, build_parser, main  # noqa: E402
 from beacon_rl.data.dataset_store import load_dataset, write_dataset  # noqa: E402
-from beacon_rl.experts.teleop import WINDOW_SIZE, Command, belief_heatmap, key_event  # noqa: E402
+from beacon_rl.experts.teleop import WINDOW_SIZE, Command, belief_heatmap  # noqa: E402
 from beacon_rl.experts.teleop import make_teleop_session as make_session  # noqa: E402
 from beacon_rl.tasks import record_keys  # noqa: E402
 
 PARTICLES = 32
+
+
+def key_event(name: str, mod: int = 0) -> pygame.event.Event:
+    """A KEYDOWN event for the pygame key `name` (to script a session)."""
+    return pygame.event.Event(pygame.KEYDOWN, key=pygame.key.key_code(name), mod=mod)
 
 
 def _stalk(out, **kwargs):

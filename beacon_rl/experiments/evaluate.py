@@ -237,13 +237,12 @@ def evaluate_policy(
     return Evaluation(METRICS[row.domain](run), run, shown)
 
 
-def save_videos(row: RowSpec, episodes: list, out, config, size: int = 256, fps: int = 10) -> list[Path]:
-    """One GIF per episode (stalk: particles drawn; door: with its belief panel) under out/."""
-    from beacon_rl.experiments.episode_videos import door_frames, save_gif, stalk_frames
+def save_videos(row: RowSpec, episodes: list, out, config) -> list[Path]:
+    """One GIF per episode (stalk: particles drawn; door: with its belief panel; a status bar, the outcome held)."""
+    from beacon_rl.experiments.episode_videos import save_episode_gif
 
-    draw = stalk_frames if row.domain == "stalk" else door_frames
     return [
-        save_gif(draw(ep, config, size=size), Path(out) / f"{row.name}_episode{i}.gif", fps)
+        save_episode_gif(ep, row.domain, config, Path(out) / f"{row.name}_episode{i}.gif")
         for i, ep in enumerate(episodes)
     ]
 

@@ -428,11 +428,6 @@ class TeleopSession:
         return self.saved
 
 
-def key_event(name: str, mod: int = 0) -> pygame.event.Event:
-    """A KEYDOWN event for the pygame key `name` (to script a session)."""
-    return pygame.event.Event(pygame.KEYDOWN, key=pygame.key.key_code(name), mod=mod)
-
-
 def pygame_events():
     """The window's event queue as an endless iterable (blocks until the next event)."""
     while True:
