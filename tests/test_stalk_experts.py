@@ -2,6 +2,7 @@ import math
 
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.modules import get_primers_from_module
 
@@ -10,6 +11,7 @@ from beacon_rl.experts.stalk_belief import BeliefStalkExpert, belief_moments
 from beacon_rl.experts.stalk_belief_markov import MISS_DEPTH, MarkovianBeliefStalkExpert, end_extents, first_touch
 from beacon_rl.experts.stalk_control import insertion_action, move_towards
 from beacon_rl.experts.stalk_privileged import PrivilegedStalkExpert
+from beacon_rl.experts.stalk_probe import ProbeScript
 from beacon_rl.transforms.particle_belief import ParticleBelief
 
 N_PARTICLES = 300
@@ -268,3 +270,21 @@ def test_markovian_belief_expert_needs_the_particle_belief():
     td = TransformedEnv(StalkAlignEnv(StalkAlignConfig(), num_envs=2), InitTracker()).reset()
     with pytest.raises(ValueError, match="ParticleBelief"):
         MarkovianBeliefStalkExpert(StalkAlignConfig())(td)
+
+
+def test_probe_script_carries_its_phase_in_the_tensordict_and_restarts_on_is_init():
+    config = StalkAlignConfig()
+    probe, step = ProbeScript(config), config.max_translation
+    start = TensorDict(contact=torch.full((2, 1), -1), is_init=torch.ones(2, 1, dtype=torch.bool), batch_size=[2])
+    out = probe(start)
+    assert out["action"][:, 0].tolist() == [step, step]  # both approach
+    # env 0 touches: it backs off by its one approach step; env 1 starts a new episode and approaches again
+    td = TensorDict(
+        contact=torch.tensor([[1], [-1]]),
+        is_init=torch.tensor([[False], [True]]),
+        expert=out["next", "expert"],
+        batch_size=[2],
+    )
+    out = probe(td)
+    assert out["action"][:, 0].tolist() == [-step, step]
+    assert out["next", "expert", "approached"].tolist() == [1, 0] and out["next", "expert", "count"].tolist() == [0, 1]

@@ -16,7 +16,7 @@ import os
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.envs.utils import step_mdp
 
 from beacon_rl.envs.latched_door import LatchedDoorConfig, LatchedDoorEnv
@@ -45,15 +45,15 @@ def probe_stalk(args: argparse.Namespace) -> int:
     steps, frame_steps = 240, (0, 30, 90, 240)
     config = StalkAlignConfig(max_steps=steps + 1)
     base = StalkAlignEnv(config, num_envs=args.envs, seed=args.seed)
-    env = TransformedEnv(base, Compose(ParticleBelief(1000, gripper=config.gripper, seed=args.seed), GaussianSummary()))
-    probe = ProbeScript(args.envs, config)
+    probe = ProbeScript(config)
+    belief = [ParticleBelief(1000, gripper=config.gripper, seed=args.seed), GaussianSummary()]
+    env = TransformedEnv(base, Compose(InitTracker(), *belief, probe.make_tensordict_primer()))
     td = env.reset()
     print(f"stalk demo: B={args.envs} envs, N=1000 particles, k={config.k}, {steps} steps of a scripted probe")
     start = _report(0, td)
     frames = [base.render(0, td)]
     for t in range(1, steps + 1):
-        td.set("action", probe(td.get("contact")))
-        td = step_mdp(env.step(td))
+        td = step_mdp(env.step(probe(td)))
         if t % 20 == 0:
             end = _report(t, td)
         if t in frame_steps:
