@@ -2,26 +2,34 @@ import math
 
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs import Compose, InitTracker, TransformedEnv
+from torchrl.modules import get_primers_from_module
 
 from beacon_rl.envs.stalk_align import StalkAlignConfig, StalkAlignEnv, encode_stalk
 from beacon_rl.experts.stalk_belief import BeliefStalkExpert, belief_moments
 from beacon_rl.experts.stalk_belief_markov import MISS_DEPTH, MarkovianBeliefStalkExpert, end_extents, first_touch
 from beacon_rl.experts.stalk_control import insertion_action, move_towards
 from beacon_rl.experts.stalk_privileged import PrivilegedStalkExpert
+from beacon_rl.experts.stalk_probe import ProbeScript
 from beacon_rl.transforms.particle_belief import ParticleBelief
 
 N_PARTICLES = 300
 
 
-def belief_env(k, num_envs, seed=0):
+def belief_env(k, num_envs, seed=0, expert=None):
+    """The stalk env with InitTracker and the particle filter, plus the primer of `expert`'s state if it keeps one."""
     env = StalkAlignEnv(StalkAlignConfig(k=k), num_envs=num_envs, seed=seed)
-    return TransformedEnv(env, Compose(InitTracker(), ParticleBelief(N_PARTICLES, seed=seed)))
+    primer = get_primers_from_module(expert, warn=False) if expert is not None else None
+    return TransformedEnv(env, Compose(InitTracker(), ParticleBelief(N_PARTICLES, seed=seed), *filter(None, [primer])))
 
 
 def first_episodes(env, expert, max_steps=400):
     """Per-env (success, steps, contacts) of each env's first episode, and every action taken."""
     B = env.batch_size[0]
+    primer = get_primers_from_module(expert, warn=False)
+    if primer is not None:
+        env.append_transform(primer)
     td = env.reset()
     finished = torch.zeros(B, dtype=torch.bool)
     success, steps, contacts = torch.zeros(B, dtype=torch.bool), torch.zeros(B), torch.zeros(B)
@@ -158,9 +166,9 @@ def test_belief_expert_is_deterministic_for_a_seed():
     config = StalkAlignConfig(k=1.0)
 
     def actions(expert_seed):
-        env = belief_env(1.0, 6, seed=7)
-        td = env.reset()
         expert = BeliefStalkExpert(config, seed=expert_seed)
+        env = belief_env(1.0, 6, seed=7, expert=expert)
+        td = env.reset()
         out = []
         for _ in range(60):
             td = expert(td)
@@ -175,17 +183,15 @@ def test_belief_expert_is_deterministic_for_a_seed():
 
 def test_belief_expert_reinitialises_the_rows_that_start():
     config = StalkAlignConfig(k=1.0)
-    env = belief_env(1.0, 4, seed=8)
     expert = BeliefStalkExpert(config, seed=0)
+    env = belief_env(1.0, 4, seed=8, expert=expert)
     td = env.reset()
     for _ in range(30):
         td = expert(td)
         td = env.step_and_maybe_reset(td)[1]
-    before = {key: value.clone() for key, value in expert._state.items()}
-    assert (before["steps"] == 30).all()
+    assert (td["expert", "steps"] == 30).all()  # the state at t, carried by the env
     td["is_init"] = torch.tensor([[True], [False], [False], [False]])
-    expert(td)
-    after = expert._state
+    after = expert(td)["next", "expert"]
     assert after["steps"].tolist() == [1, 31, 31, 31]
     assert not after["committed"][0]
 
@@ -265,3 +271,21 @@ def test_markovian_belief_expert_needs_the_particle_belief():
     td = TransformedEnv(StalkAlignEnv(StalkAlignConfig(), num_envs=2), InitTracker()).reset()
     with pytest.raises(ValueError, match="ParticleBelief"):
         MarkovianBeliefStalkExpert(StalkAlignConfig())(td)
+
+
+def test_probe_script_carries_its_phase_in_the_tensordict_and_restarts_on_is_init():
+    config = StalkAlignConfig()
+    probe, step = ProbeScript(config), config.max_translation
+    start = TensorDict(contact=torch.full((2, 1), -1), is_init=torch.ones(2, 1, dtype=torch.bool), batch_size=[2])
+    out = probe(start)
+    assert out["action"][:, 0].tolist() == [step, step]  # both approach
+    # env 0 touches: it backs off by its one approach step; env 1 starts a new episode and approaches again
+    td = TensorDict(
+        contact=torch.tensor([[1], [-1]]),
+        is_init=torch.tensor([[False], [True]]),
+        expert=out["next", "expert"],
+        batch_size=[2],
+    )
+    out = probe(td)
+    assert out["action"][:, 0].tolist() == [-step, step]
+    assert out["next", "expert", "approached"].tolist() == [1, 0] and out["next", "expert", "count"].tolist() == [0, 1]

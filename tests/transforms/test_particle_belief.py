@@ -253,7 +253,7 @@ def test_bad_parameters_raise(kwargs, message):
 
 
 def _env(batch, n=64, seed=0, k=1.0, max_steps=400):
-    base = StalkAlignEnv(StalkAlignConfig(k=k, max_steps=max_steps), batch_size=[batch], seed=seed)
+    base = StalkAlignEnv(StalkAlignConfig(k=k, max_steps=max_steps), num_envs=batch, seed=seed)
     return TransformedEnv(base, Compose(ParticleBelief(n, gripper=base.config.gripper, seed=seed)))
 
 
