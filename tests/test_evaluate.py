@@ -219,7 +219,7 @@ def test_billiard_deflects_within_its_angle():
     assert (policy(td.clone())["action"][:, 3] == 0).all()
 
 
-def test_beacon_eval_writes_the_listed_metrics(tmp_path):
+def test_beacon_eval_writes_the_listed_metrics(tmp_path, capsys):
     from beacon_rl.cli import main
     from beacon_rl.experiments.reproduce import PRESETS, collect_demos
     from beacon_rl.experiments.training import train_row
@@ -262,10 +262,10 @@ def test_beacon_eval_writes_the_listed_metrics(tmp_path):
     )
     assert metrics["episodes"] == 3 and len(metrics["success_ci95"]) == 2 and metrics["steps_mean"] <= 12
     assert (out / "videos" / "PTHB_episode0.gif").stat().st_size > 0
-    with pytest.raises(ValueError, match="k .* stalk setting"):
-        main(["eval", "--checkpoint", str(best), "--k", "0.5", "--out", str(out)])
-    with pytest.raises(FileNotFoundError, match="no checkpoint"):
-        main(["eval", "--checkpoint", str(tmp_path / "missing.pt"), "--out", str(out)])
+    assert main(["eval", "--checkpoint", str(best), "--k", "0.5", "--out", str(out)]) == 2
+    assert "k (the initial-estimate noise scale) is a stalk setting" in capsys.readouterr().err
+    assert main(["eval", "--checkpoint", str(tmp_path / "missing.pt"), "--out", str(out)]) == 2
+    assert "beacon eval: error: no checkpoint at" in capsys.readouterr().err
 
 
 def _door_env(size, env_seed, filter_seed):

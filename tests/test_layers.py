@@ -6,7 +6,19 @@ from pathlib import Path
 import beacon_rl
 
 # lowest first; a module may import its own layer and those before it
-LAYERS = ("seeding", "envs", "transforms", "modules", "data", "trainers", "tasks", "experts", "experiments", "cli")
+LAYERS = (
+    "seeding",
+    "files",
+    "envs",
+    "transforms",
+    "modules",
+    "data",
+    "trainers",
+    "tasks",
+    "experts",
+    "experiments",
+    "cli",
+)
 PACKAGE = Path(beacon_rl.__file__).parent
 
 

@@ -5,6 +5,7 @@ import json
 
 import pytest
 
+from beacon_rl.cli import build_parser
 from beacon_rl.cli.reproduce import preset_from_args
 from beacon_rl.data.dataset_store import read_manifest
 from beacon_rl.experiments.evaluate import DOOR_METRICS, STALK_METRICS
@@ -43,8 +44,8 @@ def test_reproduce_options_are_checked(tmp_path):
     import argparse
 
     options = dict(quick=True, episodes=None, steps=None, envs=None, stalk_demonstrator=None)
-    with pytest.raises(ValueError, match="--demos must be >= 1"):
-        preset_from_args(argparse.Namespace(demos=0, **options))
+    with pytest.raises(SystemExit):  # counts are checked when parsed
+        build_parser().parse_args(["reproduce", "--domain", "stalk", "--out", str(tmp_path), "--demos", "0"])
     name, preset = preset_from_args(argparse.Namespace(demos=3, **options))
     assert name == "quick+overrides" and preset.demos == 3 and preset.training == PRESETS["quick"].training
     assert preset.stalk_demonstrator == "belief"

@@ -22,6 +22,8 @@ PARTICLES = 32
 
 
 def _stalk(out, **kwargs):
+    """A stalk session that keeps every ended episode: these tests drive the recording, not the outcome."""
+    kwargs.setdefault("keep_failed", True)
     return make_session("stalk", out, seed=kwargs.pop("seed", 0), particles=PARTICLES, **kwargs)
 
 
@@ -201,8 +203,8 @@ def test_cli_lists_keys_and_runs_from_the_event_queue(tmp_path, capsys):
     pygame.display.init()
     for name in ("up", "space", "up", "escape"):  # the real loop reads pygame's event queue
         pygame.event.post(key_event(name))
-    code = main(["teleop", "--domain", "stalk", "--out", str(tmp_path / "cli"), "--particles", str(PARTICLES)])
-    assert code == 0 and "saved 1 episodes" in capsys.readouterr().out
+    argv = ["teleop", "--domain", "stalk", "--out", str(tmp_path / "cli"), "--particles", str(PARTICLES)]
+    assert main(argv + ["--keep-failed"]) == 0 and "saved 1 episodes (1 failed)" in capsys.readouterr().out
     steps, manifest = load_dataset(tmp_path / "cli")
     assert manifest["steps"] == 2 and manifest["source"] == "human"
 
@@ -213,9 +215,32 @@ def test_truncated_episode_is_not_saved_and_counts_as_discarded(tmp_path):
     from beacon_rl.tasks import make_recording_env
 
     env = make_recording_env("stalk", 1, StalkAlignConfig(max_steps=3), seed=0, particles=PARTICLES)
-    session = TeleopSession(env, "stalk", tmp_path / "demos", {"seed": 0, "k": "1.0", "particles": PARTICLES})
+    info = {"seed": 0, "k": "1.0", "particles": PARTICLES}
+    session = TeleopSession(env, "stalk", tmp_path / "demos", info, keep_failed=True)
     session.run([key_event("down")] * 3)
     assert not (tmp_path / "demos").exists() and session.discarded == 1 and "truncated" in session.message
     session.run([key_event("space")])
     _, manifest = load_dataset(tmp_path / "demos")
     assert manifest["episodes"] == 1 and manifest["steps"] == 1 and manifest["discarded"] == 1
+
+
+def test_a_failed_deploy_is_shown_and_not_stored_unless_keep_failed(tmp_path):
+    from beacon_rl.experts import make_demonstrator
+    from beacon_rl.tasks import env_config
+
+    out = tmp_path / "demos"
+    session = _stalk(out, keep_failed=False)
+    session.run([key_event("space")])  # deploy at once: the sensor misses the stalk
+    assert session.message.startswith("FAILED (not inserted") and "not saved" in session.message
+    assert not out.exists() and (session.saved, session.discarded) == (0, 1)
+    expert = make_demonstrator("stalk", "privileged", env_config("stalk", 1.0))  # steers to the hidden truth
+    while session.saved == 0:
+        session.step(expert(session.td.clone())["action"][0])
+    assert session.message.startswith("SUCCESS (inserted")
+    _, manifest = load_dataset(out)
+    assert (manifest["episodes"], manifest["successful"], manifest["failed"], manifest["discarded"]) == (1, 1, 0, 1)
+    keeping = _stalk(out, seed=1)  # --keep-failed: the failure is stored and counted
+    keeping.run([key_event("space")])
+    steps, manifest = load_dataset(out)
+    assert (manifest["episodes"], manifest["successful"], manifest["failed"], manifest["discarded"]) == (2, 1, 1, 1)
+    assert not bool(steps["next", "metrics", "success"][-1]) and keeping.message.startswith("FAILED")

@@ -164,8 +164,7 @@ def test_beacon_train_cli_writes_checkpoints_logs_and_resumes(tmp_path, monkeypa
     ]
     assert cli.main(argv + ["--stop-at", "2"]) == 0
     assert (out / "latest.pt").exists() and (out / "best.pt").exists() and (out / "config.json").exists()
-    with pytest.raises(ValueError, match="--resume"):
-        cli.main(argv)
+    assert cli.main(argv) == 2  # a run is there: --resume or another --out
     assert cli.main(argv + ["--resume"]) == 0
     assert read_checkpoint(out / "latest.pt")["step"] == 4
     loss_csv = out / "synthetic_seed0" / "scalars" / "loss.csv"

@@ -1,9 +1,22 @@
-"""The `beacon` command: one subcommand per module, each exposing HELP, add_arguments and run."""
+"""The `beacon` command: one subcommand per module, each exposing HELP, add_arguments and run.
+
+One error contract for every command:
+- a user error (a bad argument, a bad file, a mismatch: argparse's errors and beacon_rl.files.UserError,
+  DatasetError included) prints `beacon <command>: error: <cause>` on one line to stderr and exits 2;
+  `--debug` (or BEACON_DEBUG=1) shows its traceback instead;
+- Ctrl-C prints one line and exits 130; datasets and checkpoints are swapped in whole, so the last
+  good one stays on disk;
+- any other exception is a bug and keeps its traceback.
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import sys
+
+from beacon_rl.files import UserError
 
 # subcommand -> module with `HELP: str`, `add_arguments(parser)` and `run(args) -> int | None`
 COMMANDS = {
@@ -14,22 +27,46 @@ COMMANDS = {
     "eval": "beacon_rl.cli.eval",
     "reproduce": "beacon_rl.cli.reproduce",
 }
+USER_ERROR, INTERRUPTED = 2, 130
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line (`beacon <command>: error: ...`), no usage block."""
+
+    def error(self, message: str):
+        self.exit(USER_ERROR, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="beacon", description="BEACON: belief-conditioned imitation learning")
+    parser = OneLineParser(prog="beacon", description="BEACON: belief-conditioned imitation learning")
+    debug_help = "show the traceback of an error (also BEACON_DEBUG=1)"
+    parser.add_argument("--debug", action="store_true", help=debug_help)
     sub = parser.add_subparsers(dest="command", required=True)
     for name, module_name in COMMANDS.items():
         module = importlib.import_module(module_name)
         cmd = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(cmd)
+        cmd.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=debug_help)
         cmd.set_defaults(_run=module.run)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return int(args._run(args) or 0)
+    debug = args.debug or os.environ.get("BEACON_DEBUG", "") not in ("", "0")
+    try:
+        return int(args._run(args) or 0)
+    except UserError as err:
+        if debug:
+            raise
+        cause = " ".join(str(err).split())  # one line, whatever the message holds
+        print(f"beacon {args.command}: error: {cause}", file=sys.stderr)
+        return USER_ERROR
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print(f"beacon {args.command}: interrupted (what was written before is intact)", file=sys.stderr)
+        return INTERRUPTED
 
 
 if __name__ == "__main__":

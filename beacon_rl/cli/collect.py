@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from beacon_rl.cli.arg_types import k_spec, non_negative_int, positive_int
 from beacon_rl.experiments.collect import collect
+from beacon_rl.files import UserError
 from beacon_rl.tasks import DOMAINS
 
 HELP = "record scripted demonstrations (one domain, one demonstrator) into a dataset folder"
@@ -15,17 +17,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--demonstrator", required=True, help="belief | belief_markov | privileged (stalk), belief (door)"
     )
-    parser.add_argument("--episodes", type=int, required=True, help="N episodes to store")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--k", default=None, help='stalk estimate noise scale: "1.0" or a range "0:1" (default 1.0)')
-    parser.add_argument("--out", required=True, help="dataset folder to write")
-    parser.add_argument("--envs", type=int, default=50, help="batch size B of the env")
+    parser.add_argument("--episodes", type=positive_int, required=True, help="N episodes to store")
+    parser.add_argument("--seed", type=non_negative_int, default=0)
+    parser.add_argument(
+        "--k", type=k_spec, default=None, help='stalk estimate noise scale: "1.0" or a range "0:1" (default 1.0)'
+    )
+    parser.add_argument(
+        "--out",
+        required=True,
+        help="dataset folder to write: new, empty, or (with --overwrite) a dataset; any other folder is refused",
+    )
+    parser.add_argument("--envs", type=positive_int, default=50, help="batch size B of the env")
     parser.add_argument("--keep-failed", action="store_true", help="also store failed episodes")
-    parser.add_argument("--particles", type=int, default=1000, help="particles N of the stalk filter")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
+    parser.add_argument(
+        "--particles", type=positive_int, default=None, help="particles N of the stalk filter (default 1000)"
+    )
+    parser.add_argument("--overwrite", action="store_true", help="replace the dataset in --out (only a dataset)")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.domain == "door" and args.particles is not None:
+        raise UserError("--particles sets the stalk's particle filter; the door's belief has none")
     manifest = collect(
         args.domain,
         args.demonstrator,
@@ -35,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
         k=args.k,
         envs=args.envs,
         keep_failed=args.keep_failed,
-        particles=args.particles,
+        particles=1000 if args.particles is None else args.particles,
         overwrite=args.overwrite,
     )
     s = manifest["expert"]

@@ -4,18 +4,29 @@ from __future__ import annotations
 
 import argparse
 import importlib
+from pathlib import Path
+
+from beacon_rl.cli.arg_types import non_negative_int, positive_int
+from beacon_rl.files import check_output_folder, holds_json
 
 HELP = "evaluate the shipped pretrained BEACON policy (default), or --probe: the belief filter on a scripted probe"
 
 _PROBES = {"stalk": "probe_stalk", "door": "probe_door"}  # functions of experiments/filter_probe.py
 
 
+def _is_demo_folder(folder: Path) -> bool:
+    """What the showcase and the probes write: metrics.json, GIFs and PNGs, nothing else."""
+    return all(p.is_file() and (p.name == "metrics.json" or p.suffix in (".gif", ".png")) for p in folder.iterdir())
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--domain", choices=sorted(_PROBES), default="stalk")
-    parser.add_argument("--envs", type=int, default=16, help="episodes, run as one batched env of this size")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="runs/demo", help="folder for metrics, GIFs and PNGs")
-    parser.add_argument("--videos", type=int, default=2, help="episodes saved as GIFs with the belief drawn")
+    parser.add_argument("--envs", type=positive_int, default=16, help="episodes, run as one batched env of this size")
+    parser.add_argument("--seed", type=non_negative_int, default=0)
+    parser.add_argument("--out", default="runs/demo", help="folder for metrics, GIFs and PNGs (new or a demo's)")
+    parser.add_argument(
+        "--videos", type=non_negative_int, default=2, help="episodes saved as GIFs with the belief drawn"
+    )
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument(
         "--probe",
@@ -30,13 +41,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.envs < 1:
-        raise ValueError(f"--envs must be >= 1, got {args.envs}")
     if args.train:
+        check_output_folder(args.out, holds_json("preset.json", "domain", "preset"), "reproduction")
         from beacon_rl.experiments.reproduce import PRESETS, reproduce
 
         reproduce(args.domain, args.out, PRESETS["quick"], seed=args.seed, preset_name="quick")
         return 0
+    check_output_folder(args.out, _is_demo_folder, "demo output")
     if args.probe:
         return getattr(importlib.import_module("beacon_rl.experiments.filter_probe"), _PROBES[args.domain])(args)
     return importlib.import_module("beacon_rl.experiments.showcase").showcase_pretrained(args)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-from pathlib import Path
 
+from beacon_rl.cli.arg_types import k_spec, non_negative_int, positive_int
 from beacon_rl.experiments.evaluate import checkpoint_particles, evaluate_policy, format_table, save_videos
+from beacon_rl.files import UserError, check_output_folder, holds_json, write_json
 from beacon_rl.tasks import env_config, get_row, parse_k
 from beacon_rl.trainers.loggers import LOGGERS, log_run, make_logger
 
@@ -18,24 +18,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from beacon_rl.modules.diffusion_policy import SAMPLERS
 
     parser.add_argument("--checkpoint", required=True, help="best.pt / latest.pt written by `beacon train`")
-    parser.add_argument("--episodes", type=int, default=100, help="N evaluation episodes (each counted once)")
-    parser.add_argument("--seed", type=int, default=0, help="seeds the N initial states (same for every row)")
-    parser.add_argument("--k", default=None, help="stalk initial-estimate noise scale (default 1.0); none for the door")
-    parser.add_argument("--out", required=True, help="run folder: metrics.json, config.json, videos")
-    parser.add_argument("--envs", type=int, default=50, help="batch size B of the env")
+    parser.add_argument("--episodes", type=positive_int, default=100, help="N evaluation episodes (each counted once)")
+    parser.add_argument(
+        "--seed", type=non_negative_int, default=0, help="seeds the N initial states (same for every row)"
+    )
+    parser.add_argument(
+        "--k", type=k_spec, default=None, help="stalk initial-estimate noise scale (default 1.0); none for the door"
+    )
+    parser.add_argument(
+        "--out", required=True, help="run folder: metrics.json, config.json, videos (new, empty or a run of ours)"
+    )
+    parser.add_argument("--envs", type=positive_int, default=50, help="batch size B of the env")
     parser.add_argument(
         "--workers",
-        type=int,
+        type=positive_int,
         default=1,
         help="W processes (MultiSyncCollector), each running B / W envs; 1: one batched env here",
     )
     parser.add_argument("--sampler", choices=SAMPLERS, default=None, help="override the stored sampler")
-    parser.add_argument("--inference-steps", type=int, default=None, help="override the stored DDIM step count")
-    parser.add_argument("--particles", type=int, default=None, help="filter particles N (default: the demos')")
     parser.add_argument(
-        "--max-steps", type=int, default=None, help="cap episodes at this many steps (default: the env's)"
+        "--inference-steps",
+        type=positive_int,
+        default=None,
+        help="override the stored DDIM step count (DDIM sampling only: with a DDPM policy add --sampler ddim)",
     )
-    parser.add_argument("--videos", type=int, default=0, help="V extra episodes saved as GIFs with the belief")
+    parser.add_argument(
+        "--particles", type=positive_int, default=None, help="stalk filter particles N (default: the demos'); not door"
+    )
+    parser.add_argument(
+        "--max-steps", type=positive_int, default=None, help="cap episodes at this many steps (default: the env's)"
+    )
+    parser.add_argument(
+        "--videos", type=non_negative_int, default=0, help="V extra episodes saved as GIFs with the belief"
+    )
     parser.add_argument("--logger", choices=LOGGERS, default="csv")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -43,15 +58,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 
+    """Evaluate; the checkpoint, the options that apply to it and --out are checked before any episode."""
+    if args.envs % args.workers:
+        raise UserError(f"--workers {args.workers} must divide --envs {args.envs} (each worker runs B / W envs)")
+    out = check_output_folder(args.out, holds_json("config.json", "row"), "run")
     state = read_checkpoint(args.checkpoint)
     row = get_row(state["row"])
     k = parse_k(args.k, row.domain)
+    sampler = args.sampler or state["policy_config"]["sampler"]
+    if args.inference_steps is not None and sampler != "ddim":
+        raise UserError(
+            f"--inference-steps sets DDIM's step count; {args.checkpoint} samples with {sampler} (add --sampler ddim)"
+        )
+    if args.particles is not None and row.domain != "stalk":
+        raise UserError(f"--particles sets the stalk's particle filter; row {row.name!r} is a {row.domain} row")
     policy = load_policy(args.checkpoint, sampler=args.sampler, num_inference_steps=args.inference_steps)
     particles = args.particles if args.particles is not None else checkpoint_particles(state)
     config = env_config(row.domain, k)
     if args.max_steps is not None:
-        if args.max_steps < 1:
-            raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
         config = dataclasses.replace(config, max_steps=args.max_steps)
     result = evaluate_policy(
         row,
@@ -66,7 +90,6 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
     )
     metrics = result.metrics
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     run_config = {
         "checkpoint": str(args.checkpoint),
@@ -77,12 +100,12 @@ def run(args: argparse.Namespace) -> int:
         "max_steps": config.max_steps,
         "envs": args.envs,
         "workers": args.workers,
-        "particles": particles,
+        "particles": particles if row.domain == "stalk" else None,
         "sampler": policy.config.sampler,
         "inference_steps": policy.config.num_inference_steps,
     }
-    (out / "config.json").write_text(json.dumps(run_config, indent=2))
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    write_json(out / "config.json", run_config)
+    write_json(out / "metrics.json", metrics)
     videos = save_videos(row, result.showcase, out / "videos", config)
     log_run(make_logger(args.logger, out, f"eval_{row.name}"), run_config, metrics, {p.stem: p for p in videos})
     print(format_table({row.name: metrics}))

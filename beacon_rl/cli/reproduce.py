@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
+from beacon_rl.cli.arg_types import non_negative_int, positive_int
 from beacon_rl.experiments.reproduce import PRESETS, STALK_BELIEF_DEMONSTRATORS, Preset, reproduce
+from beacon_rl.files import check_output_folder, holds_json
 from beacon_rl.tasks import DOMAIN_ROWS
 from beacon_rl.trainers.loggers import LOGGERS
 
@@ -15,18 +17,18 @@ HELP = "run a domain's whole experiment: collect demos, train and evaluate every
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--domain", choices=sorted(DOMAIN_ROWS), required=True)
     parser.add_argument("--quick", action="store_true", help="the quick preset (< 15 min on 2 cores); see README")
-    parser.add_argument("--out", required=True, help="reproduction folder")
-    parser.add_argument("--demos", type=int, default=None, help="demonstrations per set (full: 50)")
-    parser.add_argument("--episodes", type=int, default=None, help="evaluation episodes per row (full: 100)")
-    parser.add_argument("--steps", type=int, default=None, help="training steps per row (full: 3000)")
-    parser.add_argument("--envs", type=int, default=None, help="batch size B of the eval env")
+    parser.add_argument("--out", required=True, help="reproduction folder: new, empty, or a reproduction to continue")
+    parser.add_argument("--demos", type=positive_int, default=None, help="demonstrations per set (full: 50)")
+    parser.add_argument("--episodes", type=positive_int, default=None, help="evaluation episodes per row (full: 100)")
+    parser.add_argument("--steps", type=positive_int, default=None, help="training steps per row (full: 3000)")
+    parser.add_argument("--envs", type=positive_int, default=None, help="batch size B of the eval env")
     parser.add_argument(
         "--stalk-demonstrator",
         choices=STALK_BELIEF_DEMONSTRATORS,
         default=None,
         help="who records the stalk belief demos (default: belief, the phase machine)",
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--logger", choices=LOGGERS, default="csv")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -34,9 +36,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def preset_from_args(args: argparse.Namespace) -> tuple[str, Preset]:
     name = "quick" if args.quick else "full"
     overrides = {f: getattr(args, f) for f in ("demos", "episodes", "steps", "envs") if getattr(args, f) is not None}
-    for field, value in overrides.items():
-        if value < 1:
-            raise ValueError(f"--{field} must be >= 1, got {value}")
     if args.stalk_demonstrator is not None:
         overrides["stalk_demonstrator"] = args.stalk_demonstrator
     return (name if not overrides else f"{name}+overrides"), dataclasses.replace(PRESETS[name], **overrides)
@@ -44,6 +43,7 @@ def preset_from_args(args: argparse.Namespace) -> tuple[str, Preset]:
 
 def run(args: argparse.Namespace) -> int:
     name, preset = preset_from_args(args)
+    check_output_folder(args.out, holds_json("preset.json", "domain", "preset"), "reproduction")
     reproduce(
         args.domain,
         args.out,

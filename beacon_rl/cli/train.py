@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
+from beacon_rl.cli.arg_types import non_negative_int, positive_int
 from beacon_rl.cli.config_args import add_config_arguments, overrides
 from beacon_rl.data import row_dataset
 from beacon_rl.experiments.training import build_configs
+from beacon_rl.files import UserError, check_output_folder, holds_json, to_json, write_json
 from beacon_rl.modules.diffusion_policy import SAMPLERS, DiffusionPolicyConfig
 from beacon_rl.tasks import get_row
 from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer, TrainerConfig
@@ -22,16 +22,28 @@ POLICY_FLAGS = ("obs_horizon", "pred_horizon", "action_horizon", "down_dims", "s
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="dataset folder written by `beacon collect`")
     parser.add_argument("--row", required=True, help="table row name (e.g. beacon, init_estimate, PTHB)")
-    parser.add_argument("--out", required=True, help="run folder for checkpoints, config and logs")
-    parser.add_argument("--resume", action="store_true", help="continue from OUT/latest.pt (same data and config)")
+    parser.add_argument(
+        "--out", required=True, help="run folder for checkpoints, config and logs: new, empty or a run of ours"
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from OUT/latest.pt (same data and config; --steps may grow, never below its step)",
+    )
     parser.add_argument(
         "--stop-at",
-        type=int,
+        type=positive_int,
         default=None,
         help="stop after this step but keep the lr schedule of --steps (time-sliced jobs; resume later)",
     )
     parser.add_argument("--logger", choices=LOGGERS, default="csv")
-    add_config_arguments(parser, TrainerConfig, TRAINER_FLAGS, helps={"warmup_steps": "at most steps / 10"})
+    add_config_arguments(
+        parser,
+        TrainerConfig,
+        TRAINER_FLAGS,
+        helps={"warmup_steps": "at most steps / 10"},
+        types={"seed": non_negative_int, "warmup_steps": non_negative_int},
+    )
     add_config_arguments(
         parser,
         DiffusionPolicyConfig,
@@ -43,32 +55,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Train; every check (row, --out, --resume, data, configs) runs before the first step, and a
+    refused --resume leaves latest.pt and config.json as they were."""
     row = get_row(args.row)
+    out = check_output_folder(args.out, holds_json("config.json", "row"), "run")
+    latest = out / "latest.pt"
+    if latest.exists() and not args.resume:
+        raise UserError(f"{latest} exists: pass --resume to continue that run or choose another --out")
     given = overrides(args, TRAINER_FLAGS + POLICY_FLAGS)
     horizons = {k: given[k] for k in ("obs_horizon", "pred_horizon") if k in given}
     dataset = row_dataset.load_row_dataset(args.data, row, **horizons)
     policy_config, trainer_config = build_configs(row, dataset, given)
-    out = Path(args.out)
-    latest = out / "latest.pt"
-    if latest.exists() and not args.resume:
-        raise ValueError(f"{latest} exists: pass --resume to continue that run or choose another --out")
-    logger = make_logger(args.logger, out, exp_name=f"{args.row}_seed{trainer_config.seed}")
-    trainer = DiffusionTrainer(dataset, policy_config, trainer_config, out, logger)
+    trainer = DiffusionTrainer(dataset, policy_config, trainer_config, out)
     if args.resume:
         trainer.resume(latest)
+    trainer.end_step(args.stop_at)  # a --stop-at before the resumed step fails here, before any write
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(
-        json.dumps(
-            {
-                "row": dataset.row,
-                "policy": policy_config.to_dict(),
-                "trainer": trainer_config.to_dict(),
-                "parameters": trainer.policy.num_parameters(),
-            },
-            indent=2,
-        )
-    )
+    trainer.logger = make_logger(args.logger, out, exp_name=f"{args.row}_seed{trainer_config.seed}")
+    config = {
+        "row": dataset.row,
+        "policy": policy_config.to_dict(),
+        "trainer": trainer_config.to_dict(),
+        "parameters": trainer.policy.num_parameters(),
+    }
+    write_json(out / "config.json", config)
     summary = trainer.fit(stop_at=args.stop_at, progress=not args.no_progress)
-    (out / "train_summary.json").write_text(json.dumps(summary, indent=2))
-    print(json.dumps(summary))
+    write_json(out / "train_summary.json", summary)
+    print(to_json(summary, indent=None))
     return 0

@@ -1,10 +1,16 @@
 """On-disk demonstration datasets: a TorchRL replay buffer on memmap storage plus a manifest.
 
 A dataset folder holds `manifest.json` and the dumped `TensorDictReplayBuffer` (its
-`storage/*.memmap` files). Every step is one row of the buffer; `"episode"` numbers the
-episodes 0..E-1 in order and `"step"` counts steps within each. The manifest records what
-is needed to trust the folder on load: format version, domain, demonstrator, seed, k,
+`storage/*.memmap` files and JSON metadata). Every step is one row of the buffer; `"episode"`
+numbers the episodes 0..E-1 in order and `"step"` counts steps within each. The manifest records
+what is needed to trust the folder on load: format version, domain, demonstrator, seed, k,
 counts, the key shapes and a checksum of the stored bytes.
+
+Datasets are shared, so loading one never runs code: `load_dataset` reads the raw memmap files
+the manifest lists (no unpickling, no TensorDict.load_memmap, which unpickles non-tensor leaves)
+and refuses any file a dataset does not hold. The legacy `prefetch.pkl` that TorchRL's `dumps`
+writes is never opened, and no longer written. A folder is only ever replaced when it holds a
+dataset and nothing else.
 """
 
 from __future__ import annotations
@@ -12,19 +18,32 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
+import tempfile
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+
+from beacon_rl.files import UserError, check_output_folder, to_json
 
 FORMAT = "beacon_rl.demos"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+LEGACY_PICKLE = "prefetch.pkl"  # written by TorchRL's ReplayBuffer.dumps before; never read
+_TOP_FILES = {MANIFEST, "buffer_metadata.json", LEGACY_PICKLE, "writer/metadata.json", "storage/storage_metadata.json"}
+_MANIFEST_FIELDS = {"format": str, "format_version": int, "episodes": int, "steps": int, "keys": dict, "checksum": str}
+_SUMMED = ("discarded", "successful", "failed")  # episode counts that add up over appends
+_KEY_PART = re.compile(r"[A-Za-z0-9_]+")
+DTYPES = {
+    name: getattr(torch, name)
+    for name in ("float16", "bfloat16", "float32", "float64", "uint8", "int8", "int16", "int32", "int64", "bool")
+}
 
 
-class DatasetError(ValueError):
+class DatasetError(UserError):
     """A dataset folder that is missing, truncated, corrupted or of another format."""
 
 
@@ -52,14 +71,62 @@ def _storage_checksum(folder: Path) -> str:
     return digest.hexdigest()
 
 
+def _is_dataset_file(rel: str) -> bool:
+    """A file a dataset folder holds: the manifest, TorchRL's JSON metadata, memmap storage."""
+    if rel in _TOP_FILES:
+        return True
+    if not rel.startswith("storage/"):
+        return False
+    name = rel.rsplit("/", 1)[-1]
+    return name == "meta.json" or name.endswith(".memmap")
+
+
+def foreign_files(folder: Path) -> list[str]:
+    """The entries of `folder` a dataset does not hold (extra pickles included), links and all."""
+    found = []
+    for path in sorted(folder.rglob("*")):
+        rel = path.relative_to(folder).as_posix()
+        if path.is_symlink():
+            found.append(rel)
+        elif path.is_dir():
+            if rel not in ("storage", "writer") and not rel.startswith("storage/"):
+                found.append(rel)
+        elif not _is_dataset_file(rel):
+            found.append(rel)
+    return found
+
+
+def is_dataset_folder(folder: str | os.PathLike) -> bool:
+    """Whether `folder` holds a dataset of ours and nothing else (so it may be replaced)."""
+    try:
+        read_manifest(folder)
+    except DatasetError:
+        return False
+    return not foreign_files(Path(folder))
+
+
+def _key_files(folder: Path, manifest: dict) -> dict[str, tuple[Path, torch.dtype, list[int]]]:
+    """name -> (memmap path, dtype, per-step shape) of every key the manifest lists, names and dtypes checked."""
+    files = {}
+    for name, meta in manifest["keys"].items():
+        parts = name.split("/")
+        shape = meta.get("shape") if isinstance(meta, dict) else None
+        dtype = DTYPES.get(meta.get("dtype")) if isinstance(meta, dict) else None
+        if not all(_KEY_PART.fullmatch(p) for p in parts) or dtype is None:
+            raise DatasetError(f"{folder / MANIFEST}: key {name!r} has an invalid name or dtype ({meta!r})")
+        if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
+            raise DatasetError(f"{folder / MANIFEST}: key {name!r} has an invalid shape {shape!r}")
+        files[name] = (folder / "storage" / f"{name}.memmap", dtype, shape)
+    return files
+
+
 def _check_sizes(folder: Path, manifest: dict) -> None:
     """Each key's memmap file must hold exactly `steps` rows of its recorded shape."""
-    for name, meta in manifest["keys"].items():
-        path = folder / "storage" / f"{name}.memmap"
-        if not path.exists():
+    for path, dtype, shape in _key_files(folder, manifest).values():
+        if not path.is_file():
             raise DatasetError(f"{folder} is truncated: {path.relative_to(folder)} is missing")
-        itemsize = torch.empty((), dtype=getattr(torch, meta["dtype"])).element_size()
-        expected = manifest["steps"] * itemsize * int(torch.tensor(meta["shape"]).prod())
+        itemsize = torch.empty((), dtype=dtype).element_size()
+        expected = manifest["steps"] * itemsize * int(torch.tensor(shape, dtype=torch.int64).prod())
         if path.stat().st_size != expected:
             raise DatasetError(
                 f"{folder} is truncated or corrupted: {path.relative_to(folder)} has "
@@ -81,101 +148,128 @@ def concat_episodes(episodes: list[TensorDictBase], first_episode: int = 0) -> T
     return torch.cat(parts, 0)
 
 
+def check_dataset_output(folder: str | os.PathLike, replace: bool = False, option: str = "--out") -> Path:
+    """Refuse, before any work, a dataset destination that is a file, unwritable, holds files that are
+    not a dataset of ours, or holds a dataset and `replace` is False."""
+    folder = check_output_folder(folder, is_dataset_folder, "dataset", option)
+    if (folder / MANIFEST).exists() and not replace:
+        raise DatasetError(f"{folder} already holds a dataset; pass --overwrite to replace it")
+    return folder
+
+
 def write_dataset(folder: str | os.PathLike, episodes: list[TensorDictBase], info: dict, append: bool = False) -> dict:
     """Write (or append) episodes to a dataset folder and return its manifest.
 
     `info` holds the descriptive fields (domain, demonstrator, seed, k, source, ...). With
-    `append`, the existing steps are kept and the new episodes numbered after them, so a
-    teleop session that crashes loses no episode written before.
+    `append`, the existing steps are kept and the new episodes numbered after them (the counts
+    of _SUMMED add up), so a teleop session that crashes loses no episode written before. The folder is written beside
+    its destination under a fresh name, then swapped in: an interrupted write (Ctrl-C included)
+    leaves the previous dataset as it was. Only a new or empty folder, or one holding a dataset
+    of ours and nothing else, is ever replaced.
     """
-    folder = Path(folder)
+    folder = check_output_folder(folder, is_dataset_folder, "dataset")
     old, old_manifest = None, None
     if append and (folder / MANIFEST).exists():
         old, old_manifest = load_dataset(folder)
     first = 0 if old is None else old_manifest["episodes"]
     steps = concat_episodes(episodes, first)
     if old is not None:
-        old = old.exclude("index").to_tensordict()
+        old = old.to_tensordict()
         if set(old.keys(True, True)) != set(steps.keys(True, True)):
             raise DatasetError(f"{folder}: the new episodes have other keys than the stored ones")
         steps = torch.cat([old, steps], 0)
-    # write beside the folder, then swap it in: an interrupted write leaves the old dataset intact
-    partial = folder.with_name(folder.name + ".partial")
-    shutil.rmtree(partial, ignore_errors=True)
-    partial.mkdir(parents=True)
-    buffer = TensorDictReplayBuffer(storage=LazyMemmapStorage(steps.shape[0]), batch_size=1)
-    buffer.extend(steps)
-    buffer.dumps(partial)
-    manifest = {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        **(old_manifest or {}),
-        **info,
-        "episodes": int(steps["episode"].max()) + 1,
-        "steps": int(steps.shape[0]),
-        "keys": _key_shapes(steps),
-        "checksum": _storage_checksum(partial),
-    }
-    if old_manifest is not None:
-        manifest["discarded"] = old_manifest.get("discarded", 0) + info.get("discarded", 0)
-    (partial / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
-    if folder.exists():
-        retired = folder.with_name(folder.name + ".old")
-        shutil.rmtree(retired, ignore_errors=True)
-        folder.rename(retired)
-        partial.rename(folder)
-        shutil.rmtree(retired)
-    else:
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        partial.rename(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    partial = Path(tempfile.mkdtemp(prefix=f"{folder.name}.partial-", dir=folder.parent))
+    retired = None
+    try:
+        buffer = TensorDictReplayBuffer(storage=LazyMemmapStorage(steps.shape[0]), batch_size=1)
+        buffer.extend(steps)
+        buffer.dumps(partial)
+        (partial / LEGACY_PICKLE).unlink(missing_ok=True)  # nothing a dataset needs lives in a pickle
+        manifest = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            **(old_manifest or {}),
+            **info,
+            "episodes": int(steps["episode"].max()) + 1,
+            "steps": int(steps.shape[0]),
+            "keys": _key_shapes(steps),
+            "checksum": _storage_checksum(partial),
+        }
+        for count in _SUMMED if old_manifest is not None else ():
+            if count in old_manifest or count in info:
+                manifest[count] = old_manifest.get(count, 0) + info.get(count, 0)
+        (partial / MANIFEST).write_text(to_json(manifest, sort_keys=True))
+        if folder.exists():
+            retired = Path(tempfile.mkdtemp(prefix=f"{folder.name}.old-", dir=folder.parent))
+            os.replace(folder, retired)  # onto the fresh empty folder
+        os.replace(partial, folder)
+    except BaseException:
+        if retired is not None and not folder.exists():
+            os.replace(retired, folder)  # put the previous dataset back
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    finally:
+        if retired is not None and retired.exists():
+            shutil.rmtree(retired)
     return manifest
 
 
 def read_manifest(folder: str | os.PathLike) -> dict:
-    """The manifest of a dataset folder, checked for existence and format."""
+    """The manifest of a dataset folder, checked for existence, format and the fields loading needs."""
     folder = Path(folder)
     if not folder.is_dir():
         raise DatasetError(f"dataset folder {folder} does not exist")
     path = folder / MANIFEST
-    if not path.exists():
+    if not path.is_file():
         raise DatasetError(f"{folder} has no {MANIFEST}: not a beacon_rl dataset (write one with `beacon collect`)")
     try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
+        manifest = json.loads(path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise DatasetError(f"{path} is not valid JSON ({err})") from err
+    if not isinstance(manifest, dict):
+        raise DatasetError(f"{path} holds a JSON {type(manifest).__name__}, not a manifest object")
     if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
         raise DatasetError(
             f"{path} has format {manifest.get('format')!r} version {manifest.get('format_version')!r}; "
             f"this beacon_rl reads {FORMAT!r} version {FORMAT_VERSION}"
         )
+    wrong = [
+        f"{field} ({kind.__name__})"
+        for field, kind in _MANIFEST_FIELDS.items()
+        if not isinstance(manifest.get(field), kind) or isinstance(manifest.get(field), bool)
+    ]
+    if wrong:
+        raise DatasetError(f"{path} lacks or mistypes the field(s) {', '.join(wrong)}")
     return manifest
 
 
 def load_dataset(folder: str | os.PathLike, verify: bool = True) -> tuple[TensorDictBase, dict]:
     """All steps of a dataset as a memory-mapped [steps] TensorDict, and its manifest.
 
-    Raises DatasetError naming the problem when the folder is missing, of another format,
-    truncated (fewer steps or keys than the manifest says) or corrupted (checksum).
+    Reads only the manifest and the raw memmap files it lists; nothing is unpickled. Raises
+    DatasetError naming the problem when the folder is missing, of another format, holds files a
+    dataset does not (pickles included), is truncated (fewer steps or keys than the manifest
+    says) or corrupted (checksum).
     """
     folder = Path(folder)
     manifest = read_manifest(folder)
+    foreign = foreign_files(folder)
+    if foreign:
+        raise DatasetError(
+            f"{folder} holds file(s) a beacon_rl dataset does not: {', '.join(foreign)}; "
+            "refusing to load it (a dataset is manifest.json, JSON metadata and storage/*.memmap)"
+        )
     if not (folder / "storage").is_dir():
         raise DatasetError(f"{folder} has a manifest but no storage/ folder: the buffer is missing")
     _check_sizes(folder, manifest)
     if verify and _storage_checksum(folder) != manifest["checksum"]:
         raise DatasetError(f"{folder}: stored data does not match the manifest checksum (corrupted or modified)")
-    buffer = TensorDictReplayBuffer(storage=LazyMemmapStorage(manifest["steps"]), batch_size=1)
-    try:
-        buffer.loads(folder)
-        steps = buffer[:]
-    except Exception as err:  # torchrl raises several types for broken files
-        raise DatasetError(f"{folder}: the replay buffer cannot be read ({type(err).__name__}: {err})") from err
-    if steps.shape[0] != manifest["steps"]:
-        raise DatasetError(f"{folder} is truncated: {steps.shape[0]} steps stored, manifest says {manifest['steps']}")
-    stored = _key_shapes(steps)
-    if stored != manifest["keys"]:
-        missing = sorted(set(manifest["keys"]) - set(stored))
-        raise DatasetError(f"{folder}: stored keys/shapes differ from the manifest (missing: {missing})")
+    if "episode" not in manifest["keys"] or "step" not in manifest["keys"]:
+        raise DatasetError(f"{folder}: the manifest lists no 'episode' / 'step' keys")
+    steps = TensorDict(batch_size=[manifest["steps"]])
+    for name, (path, dtype, shape) in _key_files(folder, manifest).items():
+        steps.set(tuple(name.split("/")), MemoryMappedTensor.from_filename(path, dtype, [manifest["steps"], *shape]))
     return steps, manifest
 
 
@@ -193,8 +287,11 @@ __all__ = [
     "DatasetError",
     "FORMAT",
     "FORMAT_VERSION",
+    "MANIFEST",
+    "check_dataset_output",
     "concat_episodes",
     "episode_bounds",
+    "is_dataset_folder",
     "load_dataset",
     "read_manifest",
     "write_dataset",

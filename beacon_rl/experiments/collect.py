@@ -11,15 +11,14 @@ ones before the N-th success are counted as discarded (in the manifest). With
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from beacon_rl.data.dataset_store import MANIFEST, write_dataset
+from beacon_rl.data.dataset_store import check_dataset_output, write_dataset
 from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
 from beacon_rl.experts import make_demonstrator
+from beacon_rl.files import UserError
 from beacon_rl.tasks import (
     DOMAINS,
     env_config,
@@ -50,14 +49,15 @@ def collect(
     overwrite: bool = False,
     progress: bool = True,
 ) -> dict:
-    """Record the episodes, write the dataset and return its manifest (with the run statistics)."""
+    """Record the episodes, write the dataset and return its manifest (with the run statistics).
+
+    Every setting and `out` are checked before the first episode runs (UserError): `out` must be
+    new, empty or (with `overwrite`) a dataset; `particles` is the stalk filter's (the door has none)."""
     if domain not in DOMAINS:
-        raise ValueError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAINS)}")
+        raise UserError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAINS)}")
     if episodes < 1 or envs < 1 or particles < 1:
-        raise ValueError(f"--episodes, --envs and --particles must be >= 1, got {episodes}, {envs}, {particles}")
-    out = Path(out)
-    if (out / MANIFEST).exists() and not overwrite:
-        raise ValueError(f"{out} already holds a dataset; pass --overwrite to replace it")
+        raise UserError(f"--episodes, --envs and --particles must be >= 1, got {episodes}, {envs}, {particles}")
+    out = check_dataset_output(out, replace=overwrite)
     k_value = parse_k(k, domain)
     config = env_config(domain, k_value)
     make_demonstrator(domain, demonstrator, config)  # an unknown name fails before any episode runs

@@ -19,7 +19,6 @@ row); "quick" finishes in under 15 minutes on 2 cores; "tiny" is the test's smok
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +37,7 @@ from beacon_rl.experiments.evaluate import (
 )
 from beacon_rl.experiments.training import train_row
 from beacon_rl.experts.billiard import BilliardSearch
+from beacon_rl.files import write_json
 from beacon_rl.tasks import DEMO_SETS, DOMAIN_ROWS, ROWS, env_config, make_recording_env, parse_k
 from beacon_rl.trainers.loggers import finish, log_run, make_logger
 
@@ -234,8 +234,8 @@ def reproduce(
     out.mkdir(parents=True, exist_ok=True)
     group = f"reproduce_{domain}_{out.resolve().name}"
     started = time.perf_counter()
-    (out / "preset.json").write_text(
-        json.dumps({"domain": domain, "seed": seed, "preset": preset_name, **dataclasses.asdict(preset)}, indent=2)
+    write_json(
+        out / "preset.json", {"domain": domain, "seed": seed, "preset": preset_name, **dataclasses.asdict(preset)}
     )
     demos = collect_demos(domain, out, preset, seed, progress)
     config = _config(domain, preset, "1.0" if domain == "stalk" else None)
@@ -264,7 +264,7 @@ def reproduce(
             progress=progress,
         )
         row_dir.mkdir(parents=True, exist_ok=True)
-        (row_dir / "metrics.json").write_text(json.dumps(ev.metrics, indent=2))
+        write_json(row_dir / "metrics.json", ev.metrics)
         videos = save_videos(row, ev.showcase, out / "videos", config)
         log_run(
             run_logger,
@@ -322,7 +322,7 @@ def reproduce(
             figures["door_belief"] = plots.door_belief(
                 episode.get("belief"), centres, episode.get(("truth", "thresholds"))[0], out / "door_belief.png"
             )
-    (out / "results.json").write_text(json.dumps(results, indent=2))
+    write_json(out / "results.json", results)
     (out / "results.md").write_text(results_markdown(domain, results, preset_name))
     summary_logger = make_logger(logger, out / "logs", "figures", group=group)
     log_run(summary_logger, {"domain": domain, "preset": preset_name, "seed": seed}, {}, figures)

@@ -7,10 +7,10 @@ The checkpoints under beacon_rl/pretrained/ were made by `beacon reproduce` and 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from beacon_rl.experiments.evaluate import evaluate_policy, format_table, save_videos
+from beacon_rl.files import write_json
 from beacon_rl.tasks import env_config, get_row
 
 PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
@@ -40,7 +40,7 @@ def showcase_pretrained(args: argparse.Namespace) -> int:
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps(ev.metrics, indent=2))
+    write_json(out / "metrics.json", ev.metrics)
     print(format_table({row.name: ev.metrics}))
     for path in save_videos(row, ev.showcase, out, config):
         print(f"wrote {path}")

@@ -7,6 +7,8 @@ demonstrator does not load the other domain's code.
 
 from __future__ import annotations
 
+from beacon_rl.files import UserError
+
 
 def _stalk_belief(config, seed: int):
     from beacon_rl.experts.stalk_belief import BeliefStalkExpert
@@ -48,7 +50,7 @@ def make_demonstrator(domain: str, name: str, config, seed: int = 0):
     """The (domain, name) demonstrator for an env built from `config`, seeded where it draws anything."""
     if (domain, name) not in DEMONSTRATORS:
         known = ", ".join(f"{d}/{n}" for d, n in sorted(DEMONSTRATORS))
-        raise ValueError(f"no demonstrator {name!r} for domain {domain!r}; known: {known}")
+        raise UserError(f"no demonstrator {name!r} for domain {domain!r}; known: {known}")
     return DEMONSTRATORS[domain, name](config, seed)
 
 

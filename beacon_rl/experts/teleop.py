@@ -4,9 +4,12 @@ The operator sees the gripper, the belief (particle capsules, alpha by weight, a
 heatmap of the stalk centre; for the door the latch and handle histograms) and drives the
 recording stack of `beacon collect` (tasks.make_recording_env) with the keys of
 teleop_keys.py. Each step records the same keys as `beacon collect`. An episode the
-operator ends (stalk: deploy; door: the door opens) is appended to the dataset at once
-with write_dataset(append=True), so a crash or Ctrl-C loses only the running episode; a
-discarded or truncated (max_steps) episode is not written and counts in "discarded".
+operator ends (stalk: deploy; door: the door opens) shows its outcome in the status bar and,
+as in `beacon collect`, is kept only if it succeeded (a deploy that misses the stalk is not a
+demonstration) unless `keep_failed`. A kept episode is appended to the dataset at once with
+write_dataset(append=True), so a crash or Ctrl-C loses only the running episode. The manifest
+counts each kind: "successful" and "failed" stored episodes, and "discarded" ones (failed
+without keep_failed, discarded by the operator, or truncated at max_steps), never written.
 
 `TeleopSession` holds the logic without a window: handle_key -> action or Command, step,
 draw onto any pygame Surface, and run over any iterable of pygame events (the event queue
@@ -28,12 +31,13 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
-from beacon_rl.data.dataset_store import MANIFEST, read_manifest, write_dataset
+from beacon_rl.data.dataset_store import MANIFEST, check_dataset_output, read_manifest, write_dataset
 from beacon_rl.envs.door_render import render_door
 from beacon_rl.envs.geometry import gripper_segments
 from beacon_rl.envs.latched_door import past_threshold
 from beacon_rl.envs.stalk_render import capsule_outlines
 from beacon_rl.experts.teleop_keys import DISCARD_KEYS, FINE_STEP, KEY_MAPS, QUIT_KEYS, TOGGLE_GRIP, key_table
+from beacon_rl.files import UserError
 from beacon_rl.seeding import derive_seed
 from beacon_rl.tasks import env_config, make_recording_env, parse_k, record_keys, record_next_keys
 from beacon_rl.transforms.categorical_belief import CategoricalBelief
@@ -184,6 +188,11 @@ class StalkView:
         surface.set_clip(clip)
         return top + side
 
+    def outcome(self, metrics: TensorDictBase) -> str:
+        """The errors of a deploy (its ("next", "metrics") at the last step)."""
+        inserted = "inserted" if bool(metrics["inserted"][0]) else "not inserted"
+        return f"{inserted}, dist {float(metrics['dist_cm'][0]):.1f} cm, align {float(metrics['align_deg'][0]):.0f} deg"
+
     def status(self, td: TensorDictBase) -> str:
         contact = int(td["contact"][0])
         return (
@@ -269,6 +278,9 @@ class DoorView:
         )
         return top + 18
 
+    def outcome(self, metrics: TensorDictBase) -> str:
+        return f"{int(metrics['n_grasp'][0])} grasps"
+
     def status(self, td: TensorDictBase) -> str:
         closed = "closed" if bool(td["proprio"][0, 3] > 0.5) else "open"
         outcome = ""
@@ -287,18 +299,14 @@ _MATCHED_FIELDS = ("source", "domain", "k", "particles")
 
 
 def check_output_folder(out: str | os.PathLike, info: dict) -> None:
-    """An existing dataset at `out` must hold human demonstrations recorded with the same settings."""
-    out = Path(out)
-    if out.exists() and not (out / MANIFEST).exists():
-        if any(out.iterdir()):
-            raise ValueError(f"{out} exists and is not a beacon_rl dataset: choose an empty or new --out folder")
-        return
-    if not out.exists():
+    """`out` must be new, empty, or a dataset of human demonstrations recorded with the same settings."""
+    out = check_dataset_output(out, replace=True)
+    if not (out / MANIFEST).exists():
         return
     manifest = read_manifest(out)
     for field in _MATCHED_FIELDS:
         if manifest.get(field) != info.get(field):
-            raise ValueError(
+            raise UserError(
                 f"{out} holds episodes with {field}={manifest.get(field)!r}, this session records {field}={info.get(field)!r}: "
                 "teleop appends only to a human dataset of the same domain and settings; choose another --out"
             )
@@ -307,14 +315,22 @@ def check_output_folder(out: str | os.PathLike, info: dict) -> None:
 class TeleopSession:
     """One operator session on a B = 1 recording env: keys -> actions, steps, recorded episodes, drawing."""
 
-    def __init__(self, env: EnvBase, domain: str, out: str | os.PathLike, info: dict, show_truth: bool = False):
+    def __init__(
+        self,
+        env: EnvBase,
+        domain: str,
+        out: str | os.PathLike,
+        info: dict,
+        show_truth: bool = False,
+        keep_failed: bool = False,
+    ):
         if tuple(env.batch_size) != (1,):
             raise ValueError(
                 f"teleop drives one env: the recording env must have batch_size [1], got {list(env.batch_size)}"
             )
         if domain not in VIEWS:
             raise ValueError(f"unknown domain {domain!r}; choose one of {', '.join(VIEWS)}")
-        self.env, self.domain, self.out = env, domain, Path(out)
+        self.env, self.domain, self.out, self.keep_failed = env, domain, Path(out), keep_failed
         self.info = {**info, "domain": domain, "source": "human", "demonstrator": "teleop"}
         check_output_folder(self.out, self.info)
         pygame.display.init()
@@ -326,7 +342,7 @@ class TeleopSession:
         self.commands.update({pygame.key.key_code(n): Command.QUIT for n in QUIT_KEYS})
         self.help = key_table(domain)
         self.keys, self.next_keys = record_keys(domain), record_next_keys(domain)
-        self.saved = self.discarded = self._unreported_discards = 0
+        self.saved = self.failed = self.discarded = self._unreported_discards = 0
         self.message = f"recording into {self.out}"
         self._new_episode()
 
@@ -345,7 +361,8 @@ class TeleopSession:
         return self.view.action(self.bindings[key], self.td, fine=bool(mod & pygame.KMOD_SHIFT))
 
     def step(self, action: torch.Tensor) -> TensorDictBase:
-        """Apply one action [A], record the step; an ended episode is written (or dropped if truncated)."""
+        """Apply one action [A], record the step; an ended episode is written if it succeeded (or with
+        keep_failed), else dropped, and so is a truncated one."""
         td = self.td.clone(False).set("action", torch.as_tensor(action, dtype=torch.float32).reshape(1, -1))
         td, root = self.env.step_and_maybe_reset(td)
         record = td.select(*self.keys, "action")
@@ -353,30 +370,36 @@ class TeleopSession:
         self.steps.append(record)
         self.td = root
         if bool(td["next", "done"].any()):
-            if bool(td["next", "terminated"].any()):
-                self._write_episode()
+            metrics = td["next", "metrics"]
+            success = bool(metrics["success"].any())
+            outcome = f"{'SUCCESS' if success else 'FAILED'} ({self.view.outcome(metrics)})"
+            if not bool(td["next", "terminated"].any()):
+                self._drop(f"episode truncated after {len(self.steps)} steps: not saved")
+            elif success or self.keep_failed:
+                self._write_episode(success, outcome)
             else:
-                self.discarded += 1
-                self._unreported_discards += 1
-                self.message = f"episode truncated after {len(self.steps)} steps: not saved"
+                self._drop(f"{outcome}: not saved (--keep-failed keeps failed episodes)")
             self.steps = []
             self.view.on_reset(self.td)
         return record
 
-    def _write_episode(self) -> None:
+    def _write_episode(self, success: bool, outcome: str) -> None:
         episode = torch.cat(self.steps, 0)
-        manifest = write_dataset(
-            self.out, [episode], {**self.info, "discarded": self._unreported_discards}, append=True
-        )
+        counts = {"successful": int(success), "failed": int(not success), "discarded": self._unreported_discards}
+        manifest = write_dataset(self.out, [episode], {**self.info, **counts}, append=True)
         self._unreported_discards = 0
         self.saved += 1
-        self.message = f"saved episode {manifest['episodes'] - 1} ({episode.shape[0]} steps) to {self.out}"
+        self.failed += not success
+        self.message = f"{outcome}: saved episode {manifest['episodes'] - 1} ({episode.shape[0]} steps) to {self.out}"
+
+    def _drop(self, message: str) -> None:
+        self.discarded += 1
+        self._unreported_discards += 1
+        self.message = message
 
     def discard(self) -> None:
         """Drop the running episode and start a new one."""
-        self.discarded += 1
-        self._unreported_discards += 1
-        self.message = f"discarded the episode after {len(self.steps)} steps"
+        self._drop(f"discarded the episode after {len(self.steps)} steps")
         self._new_episode()
 
     # ---------------------------------------------------------------- drawing
@@ -392,7 +415,10 @@ class TeleopSession:
             panel.blit(self.small.render(label, True, TEXT), (100, top + 20 + 15 * i))
         bar = surface.subsurface((0, SCENE, WINDOW_SIZE[0], STATUS))
         bar.fill(PANEL_BG)
-        head = f"{self.domain}   saved {self.saved}   discarded {self.discarded}   step {len(self.steps)}   "
+        head = (
+            f"{self.domain}   saved {self.saved} ({self.failed} failed)   discarded {self.discarded}   "
+            f"step {len(self.steps)}   "
+        )
         bar.blit(self.font.render(head + self.view.status(self.td), True, TEXT), (8, 6))
         bar.blit(self.small.render(self.message + "   (keys: see the panel)", True, DIM), (8, 28))
 
@@ -440,14 +466,20 @@ def pygame_events():
 
 
 def make_teleop_session(
-    domain: str, out, seed: int = 0, k: str | None = None, particles: int = 1000, show_truth: bool = False
+    domain: str,
+    out,
+    seed: int = 0,
+    k: str | None = None,
+    particles: int = 1000,
+    show_truth: bool = False,
+    keep_failed: bool = False,
 ):
     """A TeleopSession on the recording stack of `beacon collect` (one env)."""
     if particles < 1:
-        raise ValueError(f"--particles must be >= 1, got {particles}")
+        raise UserError(f"--particles must be >= 1, got {particles}")
     config = env_config(domain, parse_k(k, domain))
     env = make_recording_env(domain, 1, config, derive_seed(seed, 0, 0), derive_seed(seed, 0, 1), particles)
     info = {"seed": seed, "k": None if domain == "door" else (k or "1.0")}
     if domain == "stalk":
         info["particles"] = particles
-    return TeleopSession(env, domain, out, info, show_truth=show_truth)
+    return TeleopSession(env, domain, out, info, show_truth=show_truth, keep_failed=keep_failed)

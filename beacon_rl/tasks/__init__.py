@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from types import ModuleType
 
+from beacon_rl.files import UserError
 from beacon_rl.tasks import door, stalk
 from beacon_rl.tasks.row_spec import DemoSet, RowSpec
 
@@ -25,13 +26,13 @@ OUTCOME_KEYS = ("reward", "done", "terminated", "truncated", "metrics")
 
 def task(domain: str) -> ModuleType:
     if domain not in TASKS:
-        raise ValueError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAINS)}")
+        raise UserError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAINS)}")
     return TASKS[domain]
 
 
 def get_row(name: str) -> RowSpec:
     if name not in ROWS:
-        raise ValueError(f"unknown row {name!r}; known rows: {', '.join(ROWS)}")
+        raise UserError(f"unknown row {name!r}; known rows: {', '.join(ROWS)}")
     return ROWS[name]
 
 
@@ -52,7 +53,7 @@ def parse_k(k: str | float | None, domain: str):
     """The stalk's k as the env config takes it ("1.0" -> 1.0, "0:1" -> (0.0, 1.0)); None for the door."""
     if task(domain) is door:
         if k is not None:
-            raise ValueError(f"k (the initial-estimate noise scale) is a stalk setting; the door takes none, got {k!r}")
+            raise UserError(f"k (the initial-estimate noise scale) is a stalk setting; the door takes none, got {k!r}")
         return None
     return stalk.parse_k(k)
 

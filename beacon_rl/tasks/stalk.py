@@ -10,6 +10,7 @@ from __future__ import annotations
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from beacon_rl.envs.stalk_align import StalkAlignConfig, StalkAlignEnv
+from beacon_rl.files import UserError
 from beacon_rl.tasks.row_spec import DemoSet, RowSpec
 from beacon_rl.transforms.gaussian_summary import GaussianSummary
 from beacon_rl.transforms.particle_belief import ParticleBelief
@@ -47,14 +48,16 @@ EXTRA_NEXT_KEYS = ("contacts",)
 
 
 def parse_k(k: str | float | None) -> float | tuple[float, float]:
-    """The k the env config takes: "1.0" -> 1.0, "0:1" -> (0.0, 1.0); None -> 1.0."""
+    """The k the env config takes: "1.0" -> 1.0, "0:1" -> (0.0, 1.0); None -> 1.0. Values lie in [0, 1], LO <= HI."""
     text = "1.0" if k is None else str(k)
     try:
         parts = [float(v) for v in text.split(":")]
     except ValueError:
         parts = []
-    if not 1 <= len(parts) <= 2:
-        raise ValueError(f"k must be a number in [0, 1] or a range LO:HI such as 0:1, got {text!r}")
+    if not 1 <= len(parts) <= 2 or not all(0.0 <= v <= 1.0 for v in parts) or parts[0] > parts[-1]:
+        raise UserError(
+            f"k must be a number in [0, 1] or a range LO:HI with 0 <= LO <= HI <= 1 such as 0:1, got {text!r}"
+        )
     return parts[0] if len(parts) == 1 else (parts[0], parts[1])
 
 

@@ -14,6 +14,7 @@ from typing import Any
 
 import torch
 
+from beacon_rl.files import UserError
 from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 
 FORMAT = "beacon_rl.diffusion_checkpoint"
@@ -34,15 +35,15 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """Load a checkpoint dict (tensors on CPU), with a clear error for a missing or foreign file."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
+        raise UserError(f"no checkpoint at {path}")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises several types for truncated / foreign files
-        raise ValueError(f"{path} is not a readable checkpoint ({type(err).__name__}: {err})") from err
+        raise UserError(f"{path} is not a readable checkpoint ({type(err).__name__}: {err})") from err
     if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a beacon_rl diffusion checkpoint")
+        raise UserError(f"{path} is not a beacon_rl diffusion checkpoint")
     if state.get("format_version") != FORMAT_VERSION:
-        raise ValueError(
+        raise UserError(
             f"{path} has checkpoint format version {state.get('format_version')}, this code reads {FORMAT_VERSION}"
         )
     return state
@@ -64,20 +65,20 @@ def check_checkpoint_matches(
     trainer_ignore: tuple[str, ...] = (),
     manifest: dict | None = None,
 ) -> None:
-    """Raise ValueError naming what differs between a checkpoint and the run about to use it."""
+    """Raise UserError naming what differs between a checkpoint and the run about to use it."""
     if row is not None and state["row"] != row:
-        raise ValueError(f"checkpoint {path} was trained for row {state['row']!r}, not {row!r}")
+        raise UserError(f"checkpoint {path} was trained for row {state['row']!r}, not {row!r}")
     if policy_config is not None:
         diff = config_mismatches(state["policy_config"], policy_config.to_dict())
         if diff:
-            raise ValueError(f"checkpoint {path} has a different policy config: {'; '.join(diff)}")
+            raise UserError(f"checkpoint {path} has a different policy config: {'; '.join(diff)}")
     if trainer_config is not None:
         diff = config_mismatches(state["trainer_config"], trainer_config, trainer_ignore)
         if diff:
-            raise ValueError(f"checkpoint {path} has a different trainer config: {'; '.join(diff)}")
+            raise UserError(f"checkpoint {path} has a different trainer config: {'; '.join(diff)}")
     if manifest is not None and state["manifest"] != manifest:
         diff = config_mismatches(state["manifest"], manifest)
-        raise ValueError(f"checkpoint {path} was trained on a different dataset: {'; '.join(diff)}")
+        raise UserError(f"checkpoint {path} was trained on a different dataset: {'; '.join(diff)}")
 
 
 def load_policy(

@@ -18,6 +18,7 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
+from beacon_rl.files import UserError
 from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from beacon_rl.trainers.checkpoint import check_checkpoint_matches, read_checkpoint, save_checkpoint
 from beacon_rl.trainers.ema import EMA
@@ -126,8 +127,16 @@ class DiffusionTrainer:
         }
 
     def resume(self, path) -> None:
-        """Continue from a checkpoint of the same row, dataset, policy config and trainer config."""
+        """Continue from a checkpoint of the same row, dataset, policy config and trainer config.
+
+        A `steps` below the checkpoint's step is refused (UserError) before anything changes: the
+        run is already past it, and its checkpoint and config stay as they were."""
         state = read_checkpoint(path)
+        if int(state["step"]) > self.config.steps:
+            raise UserError(
+                f"{path} is at step {int(state['step'])}, past --steps {self.config.steps}: resume with "
+                f"--steps >= {int(state['step'])} or train into another --out (nothing was changed)"
+            )
         check_checkpoint_matches(
             state,
             path,
@@ -177,10 +186,17 @@ class DiffusionTrainer:
                 self.logger.log_scalar(name, value, step=self.step)
 
     # ---- the loop ------------------------------------------------------------------------------
+    def end_step(self, stop_at: int | None = None) -> int:
+        """The step `fit` stops after; a `stop_at` before the current step is a UserError."""
+        if stop_at is not None and stop_at < self.step:
+            raise UserError(f"--stop-at {stop_at} is before the run's step {self.step}: nothing to train")
+        return self.config.steps if stop_at is None else min(stop_at, self.config.steps)
+
     def fit(self, stop_at: int | None = None, progress: bool = True) -> dict[str, Any]:
         """Train up to `config.steps` (or stop after step `stop_at`, keeping the schedule of
-        `config.steps`, as a preempted job would), then save latest.pt."""
-        end = self.config.steps if stop_at is None else min(stop_at, self.config.steps)
+        `config.steps`, as a preempted job would), then save latest.pt. The summary's best_val_loss
+        and best are None when no validation has run yet (no best.pt)."""
+        end = self.end_step(stop_at)
         bar = tqdm(total=self.config.steps, initial=self.step, disable=not progress, desc=f"train {self.dataset.row}")
         window_loss, window_steps, t0 = 0.0, 0, time.perf_counter()
         last_loss = math.nan
@@ -209,10 +225,11 @@ class DiffusionTrainer:
                 save_checkpoint(self.out_dir / "latest.pt", self.checkpoint_state())
         bar.close()
         save_checkpoint(self.out_dir / "latest.pt", self.checkpoint_state())
+        validated = math.isfinite(self.best_val_loss)
         return {
             "step": self.step,
-            "loss": last_loss,
-            "best_val_loss": self.best_val_loss,
+            "loss": last_loss if math.isfinite(last_loss) else None,
+            "best_val_loss": self.best_val_loss if validated else None,
             "latest": str(self.out_dir / "latest.pt"),
-            "best": str(self.out_dir / "best.pt"),
+            "best": str(self.out_dir / "best.pt") if validated else None,
         }

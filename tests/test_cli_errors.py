@@ -1,0 +1,257 @@
+"""The command line's contract: one-line user errors (exit 2), Ctrl-C (exit 130), nothing lost or half-written.
+
+Every refusal here happens before any work: the commands that would compute are replaced by
+functions that fail the test if called.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from beacon_rl import cli
+from beacon_rl.cli import eval as eval_cli
+from beacon_rl.cli import train as train_cli
+from beacon_rl.data import row_dataset
+from beacon_rl.data.dataset_store import load_dataset, write_dataset
+from beacon_rl.data.synthetic import synthetic_row_dataset
+from beacon_rl.experiments import collect as collect_module
+from beacon_rl.files import to_json, write_json
+from beacon_rl.tasks import RowSpec
+
+PRETRAINED = Path(cli.__file__).resolve().parents[1] / "pretrained" / "beacon_stalk.pt"  # a DDPM policy
+COLLECT = ["collect", "--domain", "stalk", "--demonstrator", "privileged", "--episodes", "2", "--envs", "2"]
+COLLECT += ["--particles", "16"]
+
+
+def _no_work(*args, **kwargs):
+    raise AssertionError("the command computed before refusing its input")
+
+
+@pytest.fixture
+def no_episodes(monkeypatch):
+    """collect and eval fail the test if they run an episode."""
+    monkeypatch.setattr(collect_module, "make_recording_env", _no_work)
+    monkeypatch.setattr(eval_cli, "evaluate_policy", _no_work)
+
+
+def _one_line_error(capsys, command: str) -> str:
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"beacon {command}: error: "), err
+    assert "Traceback" not in err
+    return err
+
+
+@pytest.mark.parametrize(
+    "argv, cause",
+    [
+        (COLLECT + ["--episodes", "0", "--out", "x"], "--episodes: must be >= 1, got 0"),
+        (COLLECT + ["--k", "1.5", "--out", "x"], "--k: k must be a number in [0, 1]"),
+        (COLLECT + ["--k", "abc", "--out", "x"], "'abc'"),
+        (COLLECT + ["--k", "1:0", "--out", "x"], "LO <= HI"),
+        (COLLECT + ["--particles", "0", "--out", "x"], "--particles: must be >= 1"),
+        (COLLECT + ["--envs", "0", "--out", "x"], "--envs: must be >= 1"),
+        (COLLECT + ["--seed", "-1", "--out", "x"], "--seed: must be >= 0, got -1"),
+        (["train", "--data", "d", "--row", "beacon", "--out", "r", "--lr", "-1"], "--lr: must be > 0"),
+        (["train", "--data", "d", "--row", "beacon", "--out", "r", "--seed", "-1"], "--seed: must be >= 0"),
+        (["train", "--data", "d", "--row", "beacon", "--out", "r", "--steps", "2.5"], "expected an integer"),
+        (["eval", "--checkpoint", "c.pt", "--out", "e", "--seed", "-1"], "--seed: must be >= 0"),
+        (["reproduce", "--domain", "stalk", "--out", "r", "--seed", "-1"], "--seed: must be >= 0"),
+    ],
+)
+def test_bad_numbers_fail_when_parsed_in_one_line(argv, cause, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(argv)
+    assert exit_.value.code == 2
+    assert cause in _one_line_error(capsys, argv[0])
+
+
+@pytest.mark.parametrize(
+    "argv, cause",
+    [
+        (["train", "--data", "d", "--row", "nope", "--out", "r"], "unknown row 'nope'"),
+        (COLLECT[:3] + ["--demonstrator", "wizard", "--episodes", "1", "--out", "x"], "no demonstrator 'wizard'"),
+        (["collect", "--domain", "door", "--demonstrator", "belief", "--episodes", "1", "--particles", "9"]
+         + ["--out", "x"], "--particles sets the stalk's particle filter"),
+        (["eval", "--checkpoint", str(PRETRAINED), "--out", "e", "--workers", "3", "--envs", "2"],
+         "--workers 3 must divide --envs 2"),
+        (["eval", "--checkpoint", str(PRETRAINED), "--out", "e", "--inference-steps", "5"],
+         "samples with ddpm (add --sampler ddim)"),
+        (["eval", "--checkpoint", "missing.pt", "--out", "e"], "no checkpoint at missing.pt"),
+    ],
+)  # fmt: skip
+def test_user_errors_are_one_line_and_exit_2(argv, cause, capsys, tmp_path, monkeypatch, no_episodes):
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(argv) == 2
+    assert cause in _one_line_error(capsys, argv[0])
+    assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+def test_debug_shows_the_traceback(monkeypatch):
+    argv = ["train", "--data", "d", "--row", "nope", "--out", "r"]
+    with pytest.raises(ValueError, match="unknown row"):
+        cli.main(["--debug", *argv])
+    monkeypatch.setenv("BEACON_DEBUG", "1")
+    with pytest.raises(ValueError, match="unknown row"):
+        cli.main(argv)
+
+
+def test_the_beacon_executable_prints_one_line(tmp_path):
+    """The installed entry point itself, as a user runs it."""
+    beacon = Path(sys.executable).with_name("beacon")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env.pop("BEACON_DEBUG", None)
+    run = subprocess.run(
+        [str(beacon), "collect", "--domain", "stalk", "--demonstrator", "belief", "--episodes", "1", "--k", "abc"]
+        + ["--out", str(tmp_path / "x")],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    assert run.returncode == 2 and run.stderr.count("\n") == 1, run.stderr
+    assert run.stderr.startswith("beacon collect: error: argument --k:") and "Traceback" not in run.stderr
+
+
+# ---- data loss and wrong writes -----------------------------------------------------------------------
+
+
+def test_collect_never_touches_a_folder_that_is_not_a_dataset(tmp_path, capsys, monkeypatch, no_episodes):
+    user = tmp_path / "userdir"
+    user.mkdir()
+    (user / "thesis.txt").write_text("x")
+    assert cli.main(COLLECT + ["--out", str(user), "--overwrite"]) == 2
+    assert "holds files that are not a beacon_rl dataset" in _one_line_error(capsys, "collect")
+    assert (user / "thesis.txt").read_text() == "x" and sorted(p.name for p in tmp_path.iterdir()) == ["userdir"]
+
+    afile = tmp_path / "afile"
+    afile.write_text("y")
+    assert cli.main(COLLECT + ["--out", str(afile)]) == 2
+    assert "is a file, not a folder" in _one_line_error(capsys, "collect")
+    assert afile.read_text() == "y" and sorted(p.name for p in tmp_path.iterdir()) == ["afile", "userdir"]
+
+    monkeypatch.chdir(user)
+    assert cli.main(COLLECT + ["--out", "."]) == 2
+    assert "working directory" in _one_line_error(capsys, "collect")
+    assert [p.name for p in user.iterdir()] == ["thesis.txt"]
+
+
+def _episode(length):
+    return TensorDict({"obs": torch.arange(length, dtype=torch.float32)[:, None]}, [length])
+
+
+def test_replacing_a_dataset_keeps_other_folders_and_files(tmp_path):
+    out = tmp_path / "demos"
+    write_dataset(out, [_episode(3)], {"domain": "stalk"})
+    for sibling in ("demos.old", "demos.partial"):  # someone else's folders with our suffixes
+        (tmp_path / sibling).mkdir()
+        (tmp_path / sibling / "keep.txt").write_text(sibling)
+    write_dataset(out, [_episode(5)], {"domain": "stalk"})
+    assert load_dataset(out)[1]["steps"] == 5
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demos", "demos.old", "demos.partial"]
+    assert (tmp_path / "demos.old" / "keep.txt").read_text() == "demos.old"
+    (out / "notes.txt").write_text("mine")  # a dataset folder with a user's file in it is not replaced
+    with pytest.raises(ValueError, match="not a beacon_rl dataset"):
+        write_dataset(out, [_episode(2)], {"domain": "stalk"})
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_ctrl_c_while_writing_keeps_the_last_good_dataset(tmp_path, monkeypatch, capsys):
+    from beacon_rl.cli import collect as collect_cli
+
+    out = tmp_path / "demos"
+    write_dataset(out, [_episode(3)], {"domain": "stalk"})
+    monkeypatch.setattr(
+        collect_cli,
+        "collect",
+        lambda domain, demonstrator, episodes, seed, folder, **kwargs: write_dataset(folder, [_episode(7)], {}),
+    )
+    real_replace = os.replace
+
+    def interrupted_replace(src, dst):  # Ctrl-C between retiring the old folder and moving the new one in
+        if Path(src).name.startswith("demos.partial"):
+            raise KeyboardInterrupt
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", interrupted_replace)
+    assert cli.main(COLLECT + ["--out", str(out), "--overwrite"]) == 130
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("beacon collect: interrupted")
+    assert load_dataset(out)[1]["steps"] == 3 and sorted(p.name for p in tmp_path.iterdir()) == ["demos"]
+
+
+def test_eval_checks_its_output_before_evaluating(tmp_path, capsys, no_episodes):
+    afile = tmp_path / "metrics"
+    afile.write_text("z")
+    base = ["eval", "--checkpoint", str(PRETRAINED), "--episodes", "2", "--envs", "2", "--logger", "none"]
+    assert cli.main(base + ["--out", str(afile)]) == 2
+    assert "is a file" in _one_line_error(capsys, "eval")
+    assert cli.main(base + ["--out", str(afile / "run")]) == 2
+    assert "cannot be created" in _one_line_error(capsys, "eval")
+    assert afile.read_text() == "z"
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+def test_eval_refuses_a_read_only_folder_before_evaluating(tmp_path, capsys, no_episodes):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    try:
+        assert cli.main(["eval", "--checkpoint", str(PRETRAINED), "--out", str(locked / "run")]) == 2
+        assert "cannot be written" in _one_line_error(capsys, "eval")
+    finally:
+        locked.chmod(0o755)
+
+
+# ---- train: resume below the checkpoint, strict JSON --------------------------------------------------
+
+
+@pytest.fixture
+def synthetic_train(tmp_path, monkeypatch):
+    ds = synthetic_row_dataset(episodes=4, steps_per_episode=8)
+    monkeypatch.setattr(row_dataset, "load_row_dataset", lambda data_dir, row, **horizons: ds)
+    synthetic = RowSpec("synthetic", "stalk", ("observation",), "none", "a synthetic row")
+    monkeypatch.setattr(train_cli, "get_row", lambda name: synthetic)
+    out = tmp_path / "run"
+    argv = ["train", "--data", str(tmp_path), "--row", "synthetic", "--out", str(out), "--batch-size", "8"]
+    return out, argv + ["--down-dims", "16", "32", "--logger", "none", "--no-progress"]
+
+
+def test_resume_below_the_checkpoint_step_is_refused_and_changes_nothing(synthetic_train, capsys):
+    out, argv = synthetic_train
+    assert cli.main(argv + ["--steps", "4"]) == 0
+    before = {name: (out / name).read_bytes() for name in ("latest.pt", "config.json")}
+    capsys.readouterr()
+    assert cli.main(argv + ["--steps", "2", "--resume"]) == 2
+    assert "is at step 4, past --steps 2" in _one_line_error(capsys, "train")
+    assert {name: (out / name).read_bytes() for name in before} == before
+
+
+def _strict_load(text):
+    def refuse(name):
+        raise AssertionError(f"{name} is not strict JSON")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_a_run_that_never_validated_writes_strict_json_and_names_no_best(synthetic_train, capsys):
+    out, argv = synthetic_train
+    assert cli.main(argv + ["--steps", "4", "--val-every", "4", "--stop-at", "2"]) == 0
+    summary = _strict_load((out / "train_summary.json").read_text())
+    assert summary["best_val_loss"] is None and summary["best"] is None and not (out / "best.pt").exists()
+    assert _strict_load(capsys.readouterr().out) == summary
+    _strict_load((out / "config.json").read_text())
+
+
+def test_strict_json_writes_null_for_nan_and_infinity(tmp_path):
+    value = {"a": float("nan"), "b": [float("inf"), 1.5], "c": (-float("inf"),)}
+    assert to_json(value, indent=None) == '{"a": null, "b": [null, 1.5], "c": [null]}'
+    assert _strict_load(write_json(tmp_path / "x.json", value).read_text()) == {
+        "a": None,
+        "b": [None, 1.5],
+        "c": [None],
+    }
