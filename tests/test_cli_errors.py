@@ -255,3 +255,21 @@ def test_strict_json_writes_null_for_nan_and_infinity(tmp_path):
         "b": [None, 1.5],
         "c": [None],
     }
+
+
+def test_ctrl_c_while_saving_a_checkpoint_keeps_the_last_good_one(synthetic_train, capsys, monkeypatch):
+    out, argv = synthetic_train
+    argv += ["--steps", "4", "--checkpoint-every", "2", "--val-every", "2"]
+    assert cli.main(argv + ["--stop-at", "2"]) == 0
+    before = {name: (out / name).read_bytes() for name in ("latest.pt", "best.pt")}
+
+    def interrupted_save(obj, path):  # half a file, then Ctrl-C
+        Path(path).write_bytes(b"half")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", interrupted_save)
+    capsys.readouterr()
+    assert cli.main(argv + ["--resume"]) == 130
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("beacon train: interrupted")
+    assert {name: (out / name).read_bytes() for name in before} == before
