@@ -19,6 +19,7 @@ STALK_SIZES = {
     "init_estimate": 11,
     "belief_k1": 32,
     "beacon": 32,
+    "beacon_world": 32,
     "belief_transformer": 5,
     "privileged": 11,
     "privileged_on_init_estimate": 11,

@@ -11,26 +11,38 @@ from beacon_rl.experiments.evaluate import DOOR_METRICS, STALK_METRICS
 from beacon_rl.experiments.reproduce import PRESETS, collect_demos, reproduce
 from beacon_rl.tasks import DOOR_ROWS, ROWS, STALK_ROWS
 
+DEMONSTRATOR_KEYS = ("demonstrator_success_rate", "demonstrator_success_ci95", "demonstrator_episodes")
 
-@pytest.mark.parametrize("domain", ["stalk", "door"])
-def test_tiny_reproduction_writes_every_row_and_the_schema(tmp_path, domain):
-    reproduce(domain, tmp_path, PRESETS["tiny"], seed=0, logger="csv", preset_name="tiny", progress=False)
+
+@pytest.mark.parametrize("domain, seeds", [("stalk", 1), ("door", 2)])  # the pooling over seeds on the cheaper domain
+def test_tiny_reproduction_writes_every_row_and_the_schema(tmp_path, domain, seeds):
+    tiny = dataclasses.replace(PRESETS["tiny"], seeds=seeds)
+    reproduce(domain, tmp_path, tiny, seed=0, logger="csv", preset_name="tiny", progress=False)
     results = json.loads((tmp_path / "results.json").read_text())
     rows, metric_keys = (STALK_ROWS, STALK_METRICS) if domain == "stalk" else (DOOR_ROWS, DOOR_METRICS)
     assert results["domain"] == domain and list(results["rows"]) == list(rows)
     for name in rows:
-        assert tuple(results["rows"][name]) == metric_keys
-        assert results["rows"][name]["episodes"] == PRESETS["tiny"].episodes
-        assert (tmp_path / "logs" / name).is_dir()  # one logger run per row, in the reproduction's folder
+        m = results["rows"][name]
+        assert tuple(m) == (*metric_keys, "seeds", "demonstrator", *DEMONSTRATOR_KEYS)
+        assert [e["seed"] for e in m["seeds"]] == list(range(tiny.seeds))
+        assert m["episodes"] == sum(e["episodes"] for e in m["seeds"]) == tiny.seeds * tiny.episodes  # pooled
+        pooled = sum(e["success_rate"] * e["episodes"] for e in m["seeds"]) / m["episodes"]
+        assert m["success_rate"] == pytest.approx(pooled)
+        assert m["demonstrator_episodes"] == tiny.episodes and 0 <= m["demonstrator_success_rate"] <= 1
+        for s in range(tiny.seeds):  # one logger run per row and seed, in the reproduction's folder
+            assert (tmp_path / "logs" / f"{name}_seed{s}").is_dir()
+            if ROWS[name].trained_as is None:
+                log = json.loads((tmp_path / "rows" / name / f"seed{s}" / "train" / "selection.json").read_text())
+                assert [c["step"] for c in log["candidates"]] == [1, 2]
     table = (tmp_path / "results.md").read_text()
     for name in rows:
-        assert ROWS[name].label in table and f"n={PRESETS['tiny'].episodes}" in table
+        assert ROWS[name].label in table and f"n={tiny.seeds * tiny.episodes}" in table
         assert f"({ROWS[name].paper['SR']})" in table  # the paper's figure beside ours
     if domain == "stalk":
         assert list(results) == ["domain", "rows", "ablation", "entropy"]
         assert list(results["ablation"]) == ["0.1", "0.5", "1.0"]
         for entry in results["ablation"].values():
-            assert list(entry) == ["steps_mean", "contacts_mean", "episodes"]
+            assert list(entry) == ["steps_mean", "contacts_mean", "episodes", "seeds"]
         assert list(results["entropy"]) == ["beacon_final_mean", "billiard_final_mean"]
         assert (tmp_path / "ablation.png").stat().st_size > 0 and (tmp_path / "entropy.png").stat().st_size > 0
     else:

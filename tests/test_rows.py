@@ -10,6 +10,7 @@ def test_rows_match_the_design_names():
         "init_estimate",
         "belief_k1",
         "beacon",
+        "beacon_world",
         "belief_transformer",
         "privileged",
         "privileged_on_init_estimate",

@@ -22,6 +22,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--envs", type=int, default=50, help="batch size B of the env")
     parser.add_argument("--keep-failed", action="store_true", help="also store failed episodes")
     parser.add_argument("--particles", type=int, default=1000, help="particles N of the stalk filter")
+    parser.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        metavar="SIGMA",
+        help="execute the demonstrator's motion + N(0, (SIGMA * max step)^2) and store its clean action as the label",
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
 
 
@@ -37,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
         keep_failed=args.keep_failed,
         particles=args.particles,
         overwrite=args.overwrite,
+        action_noise=args.action_noise,
     )
     s = manifest["expert"]
     extra = "".join(

@@ -6,7 +6,9 @@ biased towards short ones. Batch i seeds its env, its particle filter and its de
 from (seed, i), so one seed reproduces the dataset byte for byte. Episodes are taken in
 (batch, env) order; by default only successful ones are kept, until N are, and the failed
 ones before the N-th success are counted as discarded (in the manifest). With
-`--keep-failed` the first N episodes are kept whatever their outcome.
+`--keep-failed` the first N episodes are kept whatever their outcome. With `--action-noise SIGMA`
+the env executes the demonstrator's action plus seeded noise (experts/action_noise.py, stream 7 of
+each batch) and "action" holds the demonstrator's clean action, "executed_action" what ran.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from tqdm import tqdm
 from beacon_rl.data.dataset_store import MANIFEST, write_dataset
 from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
 from beacon_rl.experts import make_demonstrator
+from beacon_rl.experts.action_noise import EXPERT_ACTION, ActionNoise, as_labelled
 from beacon_rl.tasks import (
     DOMAINS,
     env_config,
@@ -29,6 +32,7 @@ from beacon_rl.tasks import (
     record_next_keys,
 )
 
+NOISE_STREAM = 7  # derive_seed stream of the action noise (0-2 here, 3-6 evaluation)
 MAX_RUNS_PER_EPISODE = 10  # give up when the demonstrator needs more than this many runs per kept episode
 
 
@@ -49,12 +53,15 @@ def collect(
     particles: int = 1000,
     overwrite: bool = False,
     progress: bool = True,
+    action_noise: float = 0.0,
 ) -> dict:
     """Record the episodes, write the dataset and return its manifest (with the run statistics)."""
     if domain not in DOMAINS:
         raise ValueError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAINS)}")
     if episodes < 1 or envs < 1 or particles < 1:
         raise ValueError(f"--episodes, --envs and --particles must be >= 1, got {episodes}, {envs}, {particles}")
+    if not action_noise >= 0:
+        raise ValueError(f"--action-noise must be >= 0, got {action_noise}")
     out = Path(out)
     if (out / MANIFEST).exists() and not overwrite:
         raise ValueError(f"{out} already holds a dataset; pass --overwrite to replace it")
@@ -76,11 +83,16 @@ def collect(
             domain, size, config, derive_seed(seed, batch, 0), derive_seed(seed, batch, 1), particles
         )
         policy = make_demonstrator(domain, demonstrator, config, derive_seed(seed, batch, 2))
+        keys = record_keys(domain)
+        if action_noise > 0:
+            bounds = env.action_spec.space
+            policy = ActionNoise(policy, action_noise, bounds.low, bounds.high, derive_seed(seed, batch, NOISE_STREAM))
+            keys = (*keys, EXPERT_ACTION)
         with torch.no_grad():
-            run = first_episodes(
-                env, policy, keys=record_keys(domain), next_keys=record_next_keys(domain), progress=bar
-            )
+            run = first_episodes(env, policy, keys=keys, next_keys=record_next_keys(domain), progress=bar)
         env.close()
+        if action_noise > 0:
+            run = [as_labelled(episode) for episode in run]
         for episode in run:
             success = bool(episode.get(("next", "metrics", "success"))[-1])
             outcomes.append(episode_outcomes([episode])[0])
@@ -105,6 +117,7 @@ def collect(
         "k": None if domain == "door" else (k or "1.0"),
         "envs": envs,
         "keep_failed": keep_failed,
+        "action_noise": action_noise,
         "discarded": discarded,
         "episodes_run": len(outcomes),
         **({"particles": particles} if domain == "stalk" else {}),

@@ -1,16 +1,22 @@
 """`beacon reproduce`: the paper's experiment of one domain, end to end, into one folder.
 
 Stages (each skipped or resumed when its output is already there, so an interrupted run continues):
-1. demonstrations: every set of rows.DEMO_SETS of the domain, via collect.collect -> DIR/demos/SET;
-2. training: every row of the domain's table via DiffusionTrainer -> DIR/rows/ROW/train (resumed
-   from latest.pt when present); the EMA weights of best.pt (lowest validation loss) are evaluated;
-3. evaluation: every row on the same seeded episodes (evaluate.evaluate_policy) at k = 1.0, with
-   a few GIFs; stalk: the BEACON policy also at k = 0.1 and 0.5 (its k = 1.0 run is the row's own),
-   and the billiard search baseline on the same initial states for the entropy figure; door: the
-   latch / handle belief over a PTHB episode;
+1. demonstrations: every set of rows.DEMO_SETS of the domain, via collect.collect -> DIR/demos/SET,
+   with the preset's action noise (DART: noisy execution, clean labels);
+2. training: every row of the domain's table, once per training seed (seed, seed + 1, ...), via
+   training.train_row -> DIR/rows/ROW/seedS/train (resumed from latest.pt when present); the
+   checkpoint evaluated is the one with the best closed-loop success on validation episodes
+   (training.RolloutSelection; seeded apart from the test episodes), or the last one;
+3. evaluation: every row and seed on the same seeded test episodes (evaluate.evaluate_policy) at
+   k = 1.0, with a few GIFs, and the row's demonstrator on those same episodes; stalk: the BEACON
+   policies also at k = 0.1 and 0.5 (their k = 1.0 runs are the row's own), and the billiard search
+   baseline on the same initial states for the entropy figure; door: the latch / handle belief over
+   a PTHB episode;
 4. DIR/results.md (the paper's table layout, our figures beside the paper's, rates with their 95%
-   Wilson interval and trial count), DIR/results.json, DIR/*.png, one logger run per row under
-   DIR/logs (wandb: grouped by the reproduction, offline unless wandb is configured).
+   Wilson interval and trial count, the between-seed spread), DIR/results.json (per row: the metrics
+   of the episodes pooled over the seeds, `seeds: [{seed, success_rate, episodes}]`,
+   `demonstrator_success_rate`), DIR/*.png, one logger run per row and seed under DIR/logs (wandb:
+   grouped by the reproduction, offline unless wandb is configured).
 
 Presets (`PRESETS`): "full" is the paper's protocol (50 demos per set, >= 100 eval episodes per
 row); "quick" finishes in under 15 minutes on 2 cores; "tiny" is the test's smoke run.
@@ -30,15 +36,20 @@ from beacon_rl.data.dataset_store import MANIFEST
 from beacon_rl.experiments.collect import collect
 from beacon_rl.experiments.evaluate import (
     ENTROPY,
+    METRICS,
+    Evaluation,
     entropy_trace,
     evaluate_policy,
     format_table,
     run_first_episodes,
     save_videos,
 )
-from beacon_rl.experiments.training import train_row
+from beacon_rl.experiments.rollouts import episode_outcomes
+from beacon_rl.experiments.stats import rate_with_interval
+from beacon_rl.experiments.training import RolloutSelection, train_row
+from beacon_rl.experts import make_demonstrator
 from beacon_rl.experts.billiard import BilliardSearch
-from beacon_rl.tasks import DEMO_SETS, DOMAIN_ROWS, ROWS, env_config, make_recording_env, parse_k
+from beacon_rl.tasks import DEMO_SETS, DOMAIN_ROWS, ROWS, env_config, make_recording_env, parse_k, record_next_keys
 from beacon_rl.trainers.loggers import finish, log_run, make_logger
 
 ABLATION_K = ("0.1", "0.5", "1.0")
@@ -51,7 +62,10 @@ class Preset:
     experiments.training.build_configs); encoder: overrides of the particle-set encoder's settings
     (rows whose condition is "particle_set"); eval_max_steps caps evaluation episodes (None: the
     env's own cap, 400 stalk / 500 door steps); showcase: GIF episodes per row; stalk_demonstrator:
-    which belief-reading stalk demonstrator records the belief sets (STALK_BELIEF_DEMONSTRATORS)."""
+    which belief-reading stalk demonstrator records the belief sets (STALK_BELIEF_DEMONSTRATORS);
+    seeds: training seeds per row; selection_episodes: validation episodes per candidate checkpoint
+    (0: evaluate the last checkpoint), selection_candidates: how many; action_noise: the DART sigma of
+    the demonstrations (collect.collect)."""
 
     demos: int
     episodes: int
@@ -63,6 +77,10 @@ class Preset:
     eval_max_steps: int | None = None
     keep_failed: bool = False
     stalk_demonstrator: str = "belief"
+    seeds: int = 1
+    selection_episodes: int = 0
+    selection_candidates: int = 3
+    action_noise: float = 0.0
 
     def training_overrides(self, row, seed: int) -> dict:
         """The row's training settings under this preset."""
@@ -75,7 +93,16 @@ class Preset:
 PRESETS = {
     # the paper: 50 demos per setting; >= 100 eval episodes per row (ablation: 100 per k). Evaluation samples
     # with DDIM-10 (the paper: DDPM-100, 10x the time here; `beacon eval --sampler ddpm` runs it)
-    "full": Preset(demos=50, episodes=100, envs=50, particles=1000, training={"steps": 3000, "sampler": "ddim"}),
+    # 3 training seeds; the checkpoint with the best success on 20 validation episodes of 3 candidates
+    "full": Preset(
+        demos=50,
+        episodes=100,
+        envs=50,
+        particles=1000,
+        training={"steps": 3000, "sampler": "ddim"},
+        seeds=3,
+        selection_episodes=20,
+    ),
     # < 15 min on 2 cores: 20 demos, 1500 steps, 20 episodes, 200 particles, DDIM-10, small U-Net
     "quick": Preset(
         demos=20,
@@ -97,6 +124,8 @@ PRESETS = {
         showcase=1,
         eval_max_steps=30,
         keep_failed=True,
+        selection_episodes=2,
+        selection_candidates=2,
     ),
 }
 
@@ -123,6 +152,7 @@ def collect_demos(domain: str, out: Path, preset: Preset, seed: int, progress: b
                 keep_failed=preset.keep_failed,
                 particles=preset.particles,
                 progress=progress,
+                action_noise=preset.action_noise,
             )
         folders[name] = folder
     return folders
@@ -133,15 +163,20 @@ def _config(domain: str, preset: Preset, k: str | None = None):
     return config if preset.eval_max_steps is None else dataclasses.replace(config, max_steps=preset.eval_max_steps)
 
 
+def _recording_env_factory(domain: str, config, particles: int):
+    """make_env(size, env_seed, filter_seed) of the recording stack: the initial states of the eval stack."""
+
+    def make_env(size, env_seed, filter_seed):
+        return make_recording_env(domain, size, config, env_seed, filter_seed=filter_seed, particles=particles)
+
+    return make_env
+
+
 def billiard_traces(preset: Preset, seed: int, progress: bool) -> list[torch.Tensor]:
     """Entropy traces of the billiard search on the stalk's evaluation episodes (k = 1.0, same seeds)."""
     config = _config("stalk", preset, "1.0")
-
-    def make_env(size, env_seed, filter_seed):
-        return make_recording_env("stalk", size, config, env_seed, filter_seed=filter_seed, particles=preset.particles)
-
     run = run_first_episodes(
-        make_env,
+        _recording_env_factory("stalk", config, preset.particles),
         lambda s: BilliardSearch(speed=config.max_translation, seed=s),
         preset.episodes,
         preset.envs,
@@ -154,6 +189,41 @@ def billiard_traces(preset: Preset, seed: int, progress: bool) -> list[torch.Ten
     return [entropy_trace(ep) for ep in run]
 
 
+def row_demonstrator(row, preset: Preset) -> str:
+    """The demonstrator that recorded the row's demonstrations under this preset."""
+    demonstrator = DEMO_SETS[row.demos].demonstrator
+    return preset.stalk_demonstrator if (row.domain, demonstrator) == ("stalk", "belief") else demonstrator
+
+
+def demonstrator_success(row, preset: Preset, config, seed: int, progress: bool) -> dict:
+    """Success of the row's demonstrator, as it recorded the row's demonstrations (its config: the demo
+    set's), on the row's test episodes (the base env `config`, evaluate_policy's env and filter seeds)."""
+    domain, demonstrator = row.domain, row_demonstrator(row, preset)
+    recorded_as = env_config(domain, parse_k(DEMO_SETS[row.demos].k, domain))
+    run = run_first_episodes(
+        _recording_env_factory(domain, config, preset.particles),
+        lambda s: make_demonstrator(domain, demonstrator, recorded_as, s),
+        preset.episodes,
+        preset.envs,
+        seed,
+        keys=[],
+        next_keys=record_next_keys(domain),
+        desc=f"demonstrator {demonstrator}",
+        progress=progress,
+    )
+    rate, ci = rate_with_interval(episode_outcomes(run).get(("metrics", "success")))
+    return {"demonstrator_success_rate": rate, "demonstrator_success_ci95": ci, "demonstrator_episodes": len(run)}
+
+
+def pooled_metrics(domain: str, runs: list[tuple[int, Evaluation]]) -> dict:
+    """The metrics of the episodes of every seed together, and each seed's success rate."""
+    pooled = METRICS[domain]([ep for _, ev in runs for ep in ev.episodes])
+    pooled["seeds"] = [
+        {"seed": s, "success_rate": ev.metrics["success_rate"], "episodes": ev.metrics["episodes"]} for s, ev in runs
+    ]
+    return pooled
+
+
 def _cell(ours: float, paper, fmt: str = "{:.1f}") -> str:
     return f"{fmt.format(ours)} ({'-' if paper is None else paper})"
 
@@ -163,33 +233,51 @@ def _rate(m: dict, rate: str, ci: str, paper) -> str:
     return f"{100 * m[rate]:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] n={m['episodes']} ({paper})"
 
 
+def _seeds(m: dict) -> str:
+    """The between-seed spread: each seed's success rate (%), and the row's demonstrator on the same episodes."""
+    spread = " / ".join(f"{100 * e['success_rate']:.0f}" for e in m["seeds"])
+    demo = m.get("demonstrator_success_rate")
+    return f"{spread} | {'-' if demo is None else f'{100 * demo:.0f}'}"
+
+
 def results_markdown(domain: str, results: dict, preset_name: str) -> str:
     """results.md: the paper's table with our figures, each cell 'ours (paper)'."""
     rows = results["rows"]
     lines = [
         f"# BEACON reproduction: {domain} ({preset_name} preset)",
         "",
-        "Each cell: our figure (the paper's). Rates in %, with their 95% Wilson interval and trial count n.",
+        "Each cell: our figure (the paper's). Rates in %, with their 95% Wilson interval and trial count n, pooled",
+        "over the training seeds; 'SR by seed' gives each seed's rate, 'Demo SR' the row's demonstrator on the same",
+        "test episodes.",
         "",
     ]
     if domain == "stalk":
-        lines += ["| Train -> Infer | SR % | Ins % | Steps | Dist (cm) | Align (deg) |", "|---|---|---|---|---|---|"]
+        lines += [
+            "| Train -> Infer | SR % | SR by seed | Demo SR | Ins % | Steps | Dist (cm) | Align (deg) |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         for name, m in rows.items():
             p = ROWS[name].paper
             lines.append(
                 f"| {ROWS[name].label} (`{name}`) | {_rate(m, 'success_rate', 'success_ci95', p['SR'])} | "
-                f"{_rate(m, 'insertion_rate', 'insertion_ci95', p['Ins'])} | {_cell(m['steps_mean'], p['Steps'])} | "
+                f"{_seeds(m)} | {_rate(m, 'insertion_rate', 'insertion_ci95', p['Ins'])} | {_cell(m['steps_mean'], p['Steps'])} | "
                 f"{_cell(m['dist_cm_mean'], p['Dist'], '{:.2f}')} | {_cell(m['align_deg_mean'], p['Align'])} |"
             )
         lines += [
             "",
             "## Ablation: the BEACON policy at initial belief spread k",
             "",
-            "| k | episodes | steps (mean) | contacts (mean) |",
-            "|---|---|---|---|",
+            "| k | episodes | steps (mean) | contacts (mean) | steps by seed | contacts by seed |",
+            "|---|---|---|---|---|---|",
         ]
         for k, a in results["ablation"].items():
-            lines.append(f"| {k} | {a['episodes']} | {a['steps_mean']:.1f} | {a['contacts_mean']:.2f} |")
+            by_seed = [
+                " / ".join(f"{e[key]:.{d}f}" for e in a["seeds"])
+                for key, d in (("steps_mean", 1), ("contacts_mean", 2))
+            ]
+            lines.append(
+                f"| {k} | {a['episodes']} | {a['steps_mean']:.1f} | {a['contacts_mean']:.2f} | {by_seed[0]} | {by_seed[1]} |"
+            )
         e = results["entropy"]
         lines += [
             "",
@@ -201,14 +289,14 @@ def results_markdown(domain: str, results: dict, preset_name: str) -> str:
         ]
     else:
         lines += [
-            "| Model | Features | SR % | T_exec | dtheta_H / dtheta_L (deg) | N_grasp |",
-            "|---|---|---|---|---|---|",
+            "| Model | Features | SR % | SR by seed | Demo SR | T_exec | dtheta_H / dtheta_L (deg) | N_grasp |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for name, m in rows.items():
             p = ROWS[name].paper
             lines.append(
                 f"| {ROWS[name].label} | {name} | {_rate(m, 'success_rate', 'success_ci95', p['SR'])} | "
-                f"{_cell(m['steps_mean'], p['T_exec'])} | {m['dtheta_H_mean']:.1f} / {m['dtheta_L_mean']:.1f} "
+                f"{_seeds(m)} | {_cell(m['steps_mean'], p['T_exec'])} | {m['dtheta_H_mean']:.1f} / {m['dtheta_L_mean']:.1f} "
                 f"({p['dtheta_H']} / {p['dtheta_L']}) | {_cell(m['n_grasp_mean'], p['N_grasp'], '{:.2f}')} |"
             )
         lines += ["", "Figure: door_belief.png (latch and handle beliefs over a PTHB episode); videos/ holds GIFs."]
@@ -240,72 +328,101 @@ def reproduce(
     demos = collect_demos(domain, out, preset, seed, progress)
     config = _config(domain, preset, "1.0" if domain == "stalk" else None)
     results = {"domain": domain, "rows": {}}
-    evaluations = {}
+    seeds = [seed + i for i in range(preset.seeds)]
+    evaluations, checkpoints, demonstrators = {}, {}, {}
     for name in DOMAIN_ROWS[domain]:
-        row = ROWS[name]
-        row_dir = out / "rows" / name
-        run_logger = make_logger(logger, out / "logs", name, group=group)
-        if row.trained_as is None:
-            best = train_row(
-                row, demos[row.demos], row_dir / "train", preset.training_overrides(row, seed), run_logger, progress
+        row, runs = ROWS[name], []
+        for training_seed in seeds:
+            seed_dir = out / "rows" / name / f"seed{training_seed}"
+            run_logger = make_logger(logger, out / "logs", f"{name}_seed{training_seed}", group=group)
+            if row.trained_as is None:
+                selection = None
+                if preset.selection_episodes:
+                    selection = RolloutSelection(
+                        preset.selection_episodes, training_seed, preset.selection_candidates, config, preset.envs
+                    )
+                checkpoints[name, training_seed] = train_row(
+                    row,
+                    demos[row.demos],
+                    seed_dir / "train",
+                    preset.training_overrides(row, training_seed),
+                    run_logger,
+                    progress,
+                    selection,
+                )
+            else:  # the same training as another row (same data, keys and seed): evaluate that row's policy
+                checkpoints[name, training_seed] = checkpoints[row.trained_as, training_seed]
+            policy = load_policy(checkpoints[name, training_seed], row=row.trained_as or name)
+            ev = evaluate_policy(
+                row,
+                policy,
+                preset.episodes,
+                seed,  # every row and training seed meets the same test episodes
+                config,
+                num_envs=preset.envs,
+                particles=preset.particles,
+                showcase=preset.showcase if training_seed == seeds[0] else 0,
+                progress=progress,
             )
-        else:  # the same training as another row (same data, keys and seed): evaluate that row's policy
-            best = out / "rows" / row.trained_as / "train" / "best.pt"
-        policy = load_policy(best, row=row.trained_as or name)
-        ev = evaluate_policy(
-            row,
-            policy,
-            preset.episodes,
-            seed,
-            config,
-            num_envs=preset.envs,
-            particles=preset.particles,
-            showcase=preset.showcase,
-            progress=progress,
-        )
-        row_dir.mkdir(parents=True, exist_ok=True)
-        (row_dir / "metrics.json").write_text(json.dumps(ev.metrics, indent=2))
-        videos = save_videos(row, ev.showcase, out / "videos", config)
-        log_run(
-            run_logger,
-            {"row": name, "demos": row.demos, "seed": seed, **dataclasses.asdict(preset)},
-            ev.metrics,
-            {p.stem: p for p in videos},
-        )
-        results["rows"][name], evaluations[name] = ev.metrics, (policy, ev)
-        finish(run_logger)
+            seed_dir.mkdir(parents=True, exist_ok=True)
+            (seed_dir / "metrics.json").write_text(json.dumps(ev.metrics, indent=2))
+            videos = save_videos(row, ev.showcase, out / "videos", config)
+            log_run(
+                run_logger,
+                {"row": name, "demos": row.demos, "seed": training_seed, **dataclasses.asdict(preset)},
+                ev.metrics,
+                {p.stem: p for p in videos},
+            )
+            finish(run_logger)
+            runs.append((training_seed, ev))
+            evaluations[name, training_seed] = (policy, ev)
+        demonstrator = row_demonstrator(row, preset)
+        if demonstrator not in demonstrators:
+            demonstrators[demonstrator] = demonstrator_success(row, preset, config, seed, progress)
+        results["rows"][name] = {**pooled_metrics(domain, runs), "demonstrator": demonstrator}
+        results["rows"][name].update(demonstrators[demonstrator])
+        (out / "rows" / name / "metrics.json").write_text(json.dumps(results["rows"][name], indent=2))
     figures = {}
     if domain == "stalk":
-        policy, beacon = evaluations["beacon"]
-        per_k, results["ablation"] = {}, {}
+        per_k, results["ablation"], beacon_traces = {}, {}, []
         for k in ABLATION_K:
-            ev = (
-                beacon
-                if k == "1.0"
-                else evaluate_policy(
-                    ROWS["beacon"],
-                    policy,
-                    preset.episodes,
-                    seed,
-                    _config("stalk", preset, k),
-                    num_envs=preset.envs,
-                    particles=preset.particles,
-                    progress=progress,
+            runs = []
+            for training_seed in seeds:
+                policy, beacon = evaluations["beacon", training_seed]
+                ev = (
+                    beacon
+                    if k == "1.0"
+                    else evaluate_policy(
+                        ROWS["beacon"],
+                        policy,
+                        preset.episodes,
+                        seed,
+                        _config("stalk", preset, k),
+                        num_envs=preset.envs,
+                        particles=preset.particles,
+                        progress=progress,
+                    )
                 )
-            )
+                runs.append((training_seed, ev))
+            episodes = [ep for _, ev in runs for ep in ev.episodes]
             per_k[k] = {
-                "steps": torch.tensor([ep.shape[0] for ep in ev.episodes]),
-                "contacts": torch.stack([ep.get(("next", "contacts"))[-1, 0] for ep in ev.episodes]),
+                "steps": torch.tensor([ep.shape[0] for ep in episodes]),
+                "contacts": torch.stack([ep.get(("next", "contacts"))[-1, 0] for ep in episodes]),
             }
             results["ablation"][k] = {
-                "steps_mean": ev.metrics["steps_mean"],
-                "contacts_mean": ev.metrics["contacts_mean"],
-                "episodes": ev.metrics["episodes"],
+                "steps_mean": float(per_k[k]["steps"].double().mean()),
+                "contacts_mean": float(per_k[k]["contacts"].double().mean()),
+                "episodes": len(episodes),
+                "seeds": [
+                    {"seed": s, "steps_mean": ev.metrics["steps_mean"], "contacts_mean": ev.metrics["contacts_mean"]}
+                    for s, ev in runs
+                ],
             }
+        for training_seed in seeds:
+            beacon_traces += [entropy_trace(ep) for ep in evaluations["beacon", training_seed][1].episodes]
         billiard = billiard_traces(preset, seed, progress)
-        beacon_traces = [entropy_trace(ep) for ep in beacon.episodes]
         results["entropy"] = {
-            "beacon_final_mean": beacon.metrics["entropy_final_mean"],
+            "beacon_final_mean": results["rows"]["beacon"]["entropy_final_mean"],
             "billiard_final_mean": float(torch.stack([t[-1] for t in billiard]).double().mean()),
         }
         figures["ablation"] = plots.ablation_bars(per_k, out / "ablation.png")
@@ -315,7 +432,7 @@ def reproduce(
     else:
         from beacon_rl.transforms.categorical_belief import CategoricalBelief
 
-        _, pthb = evaluations["PTHB"]
+        _, pthb = evaluations["PTHB", seeds[0]]
         if pthb.showcase:
             episode = pthb.showcase[0]
             centres = CategoricalBelief(episode.get("belief").shape[-1] // 2, config.epsilon).bin_centres

@@ -4,16 +4,30 @@ A policy's and a trainer's settings are their dataclasses' defaults (DiffusionPo
 TrainerConfig), then the row's (its condition encoder and encoder settings), then the
 caller's overrides: a preset is a set of overrides, and so are the `beacon train` flags.
 The warm-up, validation and checkpoint periods follow a short run's length unless set.
+
+Model selection (`RolloutSelection`): the diffusion loss says little about closed-loop success
+(a lower-loss checkpoint can fail more often), so train_row keeps, among checkpoints at evenly
+spaced steps, the one with the highest success on seeded validation episodes (ties: the later
+one), as diffusion_policy keeps its top-k by rollout score. The validation episodes are drawn from
+a seed of their own stream (validation_seed), never the test episodes of the same user seed.
+Without a selection train_row returns the last checkpoint; best.pt (lowest diffusion loss) is
+never what it hands on.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from beacon_rl.data.row_dataset import load_row_dataset
+from beacon_rl.experiments.evaluate import checkpoint_particles, evaluate_policy
 from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
-from beacon_rl.tasks import RowSpec
+from beacon_rl.seeding import derive_seed
+from beacon_rl.tasks import RowSpec, env_config
+from beacon_rl.trainers.checkpoint import export_policy, load_policy
 from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer, TrainerConfig
 
 POLICY_FIELDS = tuple(
@@ -22,6 +36,33 @@ POLICY_FIELDS = tuple(
 TRAINER_FIELDS = tuple(f.name for f in dataclasses.fields(TrainerConfig))
 # period -> the fraction of `steps` it may take at most (a 100-step run validates every 100 steps)
 _PERIODS = {"warmup_steps": 0.1, "val_every": 1.0, "checkpoint_every": 1.0}
+VALIDATION_STREAM = 8  # derive_seed stream of the validation episodes' seed (collect 0-2, 7; evaluate 3-6)
+SELECTED, SELECTION_LOG = "selected.pt", "selection.json"
+
+
+def validation_seed(seed: int) -> int:
+    """The evaluation seed of the validation episodes of user seed `seed`: a stream of its own, so its
+    episodes are not the test episodes (evaluate_policy(..., seed)) nor the demonstrations."""
+    return derive_seed(seed, 0, VALIDATION_STREAM)
+
+
+@dataclass(frozen=True)
+class RolloutSelection:
+    """Choose the checkpoint by closed-loop success: `candidates` checkpoints at steps * i / candidates,
+    each run on `episodes` validation episodes of the base env `config` (None: the domain's, k = 1.0)."""
+
+    episodes: int
+    seed: int
+    candidates: int = 3
+    config: Any = None
+    num_envs: int = 50
+
+    def __post_init__(self):
+        if self.episodes < 1 or self.candidates < 1:
+            raise ValueError(f"selection episodes and candidates must be >= 1, got {self.episodes}, {self.candidates}")
+
+    def steps(self, total: int) -> list[int]:
+        return sorted({max(1, round(total * i / self.candidates)) for i in range(1, self.candidates + 1)})
 
 
 def build_configs(row: RowSpec, dataset, overrides: dict | None = None) -> tuple[DiffusionPolicyConfig, TrainerConfig]:
@@ -43,13 +84,43 @@ def build_configs(row: RowSpec, dataset, overrides: dict | None = None) -> tuple
     return policy_config, TrainerConfig(**trainer)
 
 
-def train_row(row: RowSpec, data: Path, out: Path, overrides: dict, logger=None, progress: bool = True) -> Path:
-    """Train (or resume from out/latest.pt) the row's policy on the dataset folder `data`; returns best.pt."""
+def train_row(
+    row: RowSpec,
+    data: Path,
+    out: Path,
+    overrides: dict,
+    logger=None,
+    progress: bool = True,
+    selection: RolloutSelection | None = None,
+) -> Path:
+    """Train (or resume from out/latest.pt) the row's policy on the dataset folder `data`; returns the
+    checkpoint to evaluate: out/selected.pt under a `selection` (log: out/selection.json), else latest.pt."""
     horizons = {k: overrides[k] for k in ("obs_horizon", "pred_horizon") if k in overrides}
     dataset = load_row_dataset(data, row, **horizons)
     policy_config, trainer_config = build_configs(row, dataset, overrides)
     trainer = DiffusionTrainer(dataset, policy_config, trainer_config, out, logger)
     if (out / "latest.pt").exists():
         trainer.resume(out / "latest.pt")
-    trainer.fit(progress=progress)
-    return out / "best.pt"
+    if selection is None:
+        trainer.fit(progress=progress)
+        return out / "latest.pt"
+    log = json.loads((out / SELECTION_LOG).read_text()) if (out / SELECTION_LOG).exists() else {"candidates": []}
+    done = {c["step"] for c in log["candidates"]}
+    config = env_config(row.domain) if selection.config is None else selection.config
+    for step in selection.steps(trainer_config.steps):
+        if step in done or step < trainer.step:  # evaluated before an interruption, or trained past
+            continue
+        trainer.fit(stop_at=step, progress=progress)
+        policy = load_policy(out / "latest.pt", row=row.name)
+        ev = evaluate_policy(
+            row, policy, selection.episodes, validation_seed(selection.seed), config,
+            num_envs=min(selection.num_envs, selection.episodes), particles=checkpoint_particles({"manifest": dataset.manifest}),
+            progress=progress,
+        )  # fmt: skip
+        rate = ev.metrics["success_rate"]
+        if not log["candidates"] or rate >= max(c["success_rate"] for c in log["candidates"]):
+            export_policy(out / "latest.pt", out / SELECTED)
+            log["selected_step"] = step
+        log["candidates"].append({"step": step, "success_rate": rate, "episodes": selection.episodes})
+        (out / SELECTION_LOG).write_text(json.dumps(log, indent=2))
+    return out / SELECTED

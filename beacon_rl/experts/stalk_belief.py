@@ -95,7 +95,8 @@ class BeliefStalkExpert(TensorDictModuleBase):
     count) is re-initialised on the rows where "is_init" is set. Thresholds: commit when
     std_along < `max_std_along` cm, std_across < `max_std_depth` cm and std_phi <
     `max_std_phi_deg`, chosen well inside the success thresholds (1.5 cm, 15 deg) so that a
-    2-3 sigma error still succeeds; `commit_after` steps force a commit on the mean.
+    2-3 sigma error still succeeds; `commit_after` steps force a commit on the mean (None: never,
+    so a policy that cannot see the step count is not asked to imitate a commit it triggers).
     """
 
     def __init__(
@@ -106,14 +107,14 @@ class BeliefStalkExpert(TensorDictModuleBase):
         max_std_along: float = 0.4,
         max_std_depth: float = 1.0,
         max_std_phi_deg: float = 4.0,
-        commit_after: int = 300,
+        commit_after: int | None = 300,
         slide_limit: float = 7.0,
         backoff: float = 0.5,
         tip_offset: float = 1.0,
         tilt_deg: float = 45.0,
     ):
         super().__init__()
-        if commit_after >= config.max_steps:
+        if commit_after is not None and commit_after >= config.max_steps:
             raise ValueError(
                 f"BeliefStalkExpert commit_after={commit_after} must be below the env's max_steps={config.max_steps}"
             )
@@ -203,7 +204,9 @@ class BeliefStalkExpert(TensorDictModuleBase):
             & (m["std_across"] < self.max_std_depth)
             & (m["std_phi"] < self.max_std_phi)
         )
-        committed = s["committed"] | confident | (s["steps"] >= self.commit_after)
+        committed = s["committed"] | confident
+        if self.commit_after is not None:
+            committed = committed | (s["steps"] >= self.commit_after)
         drawn = self._draw_particle(states, tensordict.get(WEIGHTS_KEY).reshape(states.shape[:2]).to(pose.dtype))
         aim = torch.where(starts[:, None], drawn, s["aim"])
         u, axis = facing_frame(aim[:, :2], stalk_angle(aim), pose)

@@ -2,7 +2,7 @@
 
 Evaluation runs the very stack the demonstrations were recorded with (tasks.make_recording_env), so
 every row of a domain meets the same seeded episodes and the same filter, and then adds:
-- the stalk's contact label cast to float (the dataset casts it the same way);
+- the integer inputs (the stalk's contact label, a step count) cast to float (as the dataset casts them);
 - CatTensors(row.observation_keys_at_eval -> "observation"), in the row's key order (as the
   dataset concatenates them; `privileged_on_init_estimate` swaps the truth for the estimate here);
 - the T_o observation window, and for rows that read per-step clouds (`window_keys`) a window of
@@ -34,8 +34,9 @@ def window_key(key: NestedKey) -> tuple:
 def make_row_env(row: RowSpec, num_envs: int, config, seed: int, particles: int = 1000, filter_seed: int = 0):
     """The recording stack of the row's domain plus the row's float "observation" (in the row's key order)."""
     env = make_recording_env(row.domain, num_envs, config, seed, filter_seed=filter_seed, particles=particles)
-    if row.domain == "stalk":
-        env.append_transform(DTypeCastTransform(torch.int64, torch.float32, in_keys=["contact"]))
+    integer_keys = [k for k in row.observation_keys_at_eval if env.observation_spec[k].dtype == torch.int64]
+    if integer_keys:  # the stalk's contact label, a step count: the dataset casts them the same way
+        env.append_transform(DTypeCastTransform(torch.int64, torch.float32, in_keys=integer_keys))
     env.append_transform(CatTensors(list(row.observation_keys_at_eval), "observation", del_keys=False, sort=False))
     return env
 

@@ -1,21 +1,26 @@
 """The stalk alignment task (Table 1): its rows, demonstration sets and env stacks.
 
-Recording stack: StalkAlignEnv (its k) + InitTracker + ParticleBelief + GaussianSummary. It
-computes every input any stalk row reads: gripper, contact, the particle set, the 27D Gaussian
-"belief", ("prior", "estimate") and ("truth", "state"); rows pick theirs by key.
+Recording stack: StalkAlignEnv (its k) + InitTracker + ParticleBelief + GaussianSummary + the
+gripper-frame views (transforms/gripper_frame.py). It computes every input any stalk row reads:
+gripper, contact, the particle set, the 27D world-frame Gaussian "belief", ("prior", "estimate"),
+("truth", "state"), and their views relative to the gripper under "gripper_frame"; rows pick
+theirs by key. Every row reads the gripper-frame view by default (the actions act in that frame);
+`beacon_world` is BEACON on the paper's world-frame 27D summary, the ablation of that choice.
 """
 
 from __future__ import annotations
 
-from torchrl.envs import Compose, InitTracker, TransformedEnv
+from torchrl.envs import Compose, InitTracker, StepCounter, TransformedEnv
 
 from beacon_rl.envs.stalk_align import StalkAlignConfig, StalkAlignEnv
 from beacon_rl.tasks.row_spec import DemoSet, RowSpec
 from beacon_rl.transforms.gaussian_summary import GaussianSummary
+from beacon_rl.transforms.gripper_frame import GRIPPER_FRAME, GripperFrameGaussian, GripperFrameState
 from beacon_rl.transforms.particle_belief import ParticleBelief
 
-GRIPPER, CONTACT = "gripper", "contact"
+GRIPPER, CONTACT, STEP_COUNT = "gripper", "contact", "step_count"
 ESTIMATE, TRUTH, GAUSSIAN = ("prior", "estimate"), ("truth", "state"), "belief"
+G_ESTIMATE, G_TRUTH, G_GAUSSIAN = ((GRIPPER_FRAME, name) for name in ("estimate", "truth", "belief"))
 PARTICLES = (("particles", "states"), ("particles", "weights"))
 
 DEMO_SETS = {
@@ -25,24 +30,35 @@ DEMO_SETS = {
 }
 
 ROWS = (
-    RowSpec("init_estimate", "stalk", (GRIPPER, CONTACT, ESTIMATE), "stalk_belief_mixed", "Init Est. -> Init Est. (6D)",
+    RowSpec("init_estimate", "stalk", (GRIPPER, CONTACT, G_ESTIMATE), "stalk_belief_mixed", "Init Est. -> Init Est. (6D)",
             {"SR": 20, "Ins": 50, "Steps": 278, "Dist": 4.3, "Align": 31.3}),
-    RowSpec("belief_k1", "stalk", (GRIPPER, CONTACT, GAUSSIAN), "stalk_belief_k1", "Belief k=1.0 -> Belief (27D)",
+    RowSpec("belief_k1", "stalk", (GRIPPER, CONTACT, G_GAUSSIAN), "stalk_belief_k1", "Belief k=1.0 -> Belief (27D)",
             {"SR": 50, "Ins": 70, "Steps": 231, "Dist": 2.0, "Align": 18.0}),
-    RowSpec("beacon", "stalk", (GRIPPER, CONTACT, GAUSSIAN), "stalk_belief_mixed", "Belief k in [0,1] (BEACON) -> Belief (27D)",
+    RowSpec("beacon", "stalk", (GRIPPER, CONTACT, G_GAUSSIAN), "stalk_belief_mixed", "Belief k in [0,1] (BEACON) -> Belief (27D)",
+            {"SR": 80, "Ins": 100, "Steps": 139, "Dist": 1.4, "Align": 11.9}),
+    RowSpec("beacon_world", "stalk", (GRIPPER, CONTACT, GAUSSIAN), "stalk_belief_mixed",
+            "BEACON, world-frame mean + covariance (the paper's input)",
             {"SR": 80, "Ins": 100, "Steps": 139, "Dist": 1.4, "Align": 11.9}),
     RowSpec("belief_transformer", "stalk", (GRIPPER, CONTACT), "stalk_belief_mixed", "Belief (transformer) -> Belief (128D)",
             {"SR": 80, "Ins": 90, "Steps": 137, "Dist": 2.3, "Align": 17.5}, window_keys=PARTICLES,
             condition="particle_set", condition_kwargs={"num_particles": 64}),
-    RowSpec("privileged", "stalk", (GRIPPER, CONTACT, TRUTH), "stalk_privileged", "Privileged -> Privileged (6D)",
+    RowSpec("privileged", "stalk", (GRIPPER, CONTACT, G_TRUTH), "stalk_privileged", "Privileged -> Privileged (6D)",
             {"SR": 100, "Ins": 100, "Steps": 73, "Dist": 1.2, "Align": 4.1}),
-    RowSpec("privileged_on_init_estimate", "stalk", (GRIPPER, CONTACT, TRUTH), "stalk_privileged",
+    RowSpec("privileged_on_init_estimate", "stalk", (GRIPPER, CONTACT, G_TRUTH), "stalk_privileged",
             "Privileged -> Init Est. (6D)", {"SR": 30, "Ins": 80, "Steps": 146, "Dist": 2.9, "Align": 26.7},
-            eval_keys=(GRIPPER, CONTACT, ESTIMATE), trained_as="privileged"),
+            eval_keys=(GRIPPER, CONTACT, G_ESTIMATE), trained_as="privileged"),
 )  # fmt: skip
 
 # recorded besides the rows' inputs: what the demonstrators and the analyses read
-EXTRA_KEYS = ("contacts", ("prior", "std"), ("prior", "k"), ("belief_info", "entropy"), ("belief_info", "ess"))
+EXTRA_KEYS = (
+    ESTIMATE,
+    TRUTH,
+    "contacts",
+    ("prior", "std"),
+    ("prior", "k"),
+    ("belief_info", "entropy"),
+    ("belief_info", "ess"),
+)
 EXTRA_NEXT_KEYS = ("contacts",)
 
 
@@ -68,9 +84,16 @@ def belief_transforms(particles: int = 1000, filter_seed: int = 0, gripper=None)
     return [ParticleBelief(particles, seed=filter_seed, gripper=gripper), GaussianSummary()]
 
 
+def representation_transforms() -> list:
+    """The gripper-frame views of the estimate, the truth and the Gaussian summary (after belief_transforms)."""
+    return [GripperFrameState(ESTIMATE, G_ESTIMATE), GripperFrameState(TRUTH, G_TRUTH), GripperFrameGaussian(GAUSSIAN)]
+
+
 def make_recording_env(
     num_envs: int, config: StalkAlignConfig, seed: int, filter_seed: int = 0, particles: int = 1000
 ) -> TransformedEnv:
     """The batched recording stack (see the module docstring)."""
     base = StalkAlignEnv(config, num_envs=num_envs, seed=seed)
-    return TransformedEnv(base, Compose(InitTracker(), *belief_transforms(particles, filter_seed, config.gripper)))
+    transforms = [*belief_transforms(particles, filter_seed, config.gripper), *representation_transforms()]
+    # StepCounter: the step t (int64 [1]) the demonstrator's forced commit depends on, as a readable input
+    return TransformedEnv(base, Compose(InitTracker(), StepCounter(), *transforms))
