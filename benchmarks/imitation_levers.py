@@ -7,13 +7,14 @@ Stages (each cached under OUT, so the script can be rerun stage by stage):
                  keeping a snapshot of every candidate step for the selection lever
   eval NAME ROW [CHECKPOINT]   evaluate a checkpoint (default latest.pt) at k = 1 on the test seed
   select NAME ROW   closed-loop success of each snapshot on the validation seed (training.validation_seed)
-Sizes: the module constants below. Run with OMP_NUM_THREADS=1.
+Sizes: BUDGETS below, chosen by the env var LEVER_BUDGET (default small). Run with OMP_NUM_THREADS=1.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import sys
 import time
@@ -32,10 +33,16 @@ from beacon_rl.tasks.row_spec import RowSpec
 from beacon_rl.trainers.checkpoint import load_policy
 from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer
 
-DEMOS, PARTICLES, EPISODES, ENVS, TEST_SEED = 40, 200, 40, 20, 0
-TRAINING = {"steps": 1500, "batch_size": 64, "down_dims": (16, 32), "sampler": "ddim", "seed": 0}
-SNAPSHOTS = (500, 1000, 1500)
-NOISE = {"plain": 0.0, "noise0.1": 0.1, "noise0.3": 0.3, "untimed": 0.0}
+# budgets (LEVER_BUDGET): small = the quick preset's network; medium = the default U-Net (32, 64, 128)
+BUDGETS = {
+    "small": (40, {"steps": 1500, "batch_size": 64, "down_dims": (16, 32)}),
+    "medium": (100, {"steps": 2000, "batch_size": 128}),
+}
+DEMOS, TRAINING = BUDGETS[os.environ.get("LEVER_BUDGET", "small")]
+TRAINING = {**TRAINING, "sampler": "ddim", "seed": 0}
+PARTICLES, EPISODES, ENVS, TEST_SEED = 200, 40, 20, 0
+SNAPSHOTS = tuple(TRAINING["steps"] * i // 3 for i in (1, 2, 3))
+NOISE = {"plain": 0.0, "noise0.1": 0.1, "noise0.3": 0.3, "untimed": 0.0, "privileged": 0.0}
 
 
 def _untimed(config, seed):
@@ -47,9 +54,17 @@ def _untimed(config, seed):
 DEMONSTRATORS["stalk", "belief_untimed"] = _untimed
 G = stalk
 LEVER_ROWS = {
-    **{name: ROWS[name] for name in ("beacon", "beacon_world")},
+    **{name: ROWS[name] for name in ("beacon", "beacon_world", "privileged")},
+    "privileged_world": dataclasses.replace(
+        ROWS["privileged"], name="privileged_world", train_keys=(G.GRIPPER, G.CONTACT, G.TRUTH)
+    ),  # fmt: skip
+    # the dataset's "step" is the recorded step count (tests/test_action_noise.py), so sets recorded before
+    # step_count was stored train on it
     "beacon_t": dataclasses.replace(
-        ROWS["beacon"], name="beacon_t", train_keys=(*ROWS["beacon"].train_keys, G.STEP_COUNT)
+        ROWS["beacon"],
+        name="beacon_t",
+        train_keys=(*ROWS["beacon"].train_keys, "step"),
+        eval_keys=(*ROWS["beacon"].train_keys, G.STEP_COUNT),
     ),
 }
 
@@ -58,9 +73,10 @@ def demos(out: Path, name: str) -> None:
     folder = out / "demos" / name
     if (folder / MANIFEST).exists():
         return
-    who = "belief_untimed" if name == "untimed" else "belief"
+    who = {"untimed": "belief_untimed", "privileged": "privileged"}.get(name, "belief")
+    k = "1.0" if name == "privileged" else "0:1"
     t0 = time.perf_counter()
-    m = collect("stalk", who, DEMOS, 0, folder, k="0:1", envs=20, particles=PARTICLES, action_noise=NOISE[name])
+    m = collect("stalk", who, DEMOS, 0, folder, k=k, envs=20, particles=PARTICLES, action_noise=NOISE[name])
     print(json.dumps({"demos": name, **m["expert"], "discarded": m["discarded"], "steps": m["steps"],
                       "seconds": round(time.perf_counter() - t0)}))  # fmt: skip
 

@@ -53,6 +53,7 @@ ROWS = (
 EXTRA_KEYS = (
     ESTIMATE,
     TRUTH,
+    STEP_COUNT,
     "contacts",
     ("prior", "std"),
     ("prior", "k"),
