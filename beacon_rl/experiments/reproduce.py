@@ -93,7 +93,8 @@ class Preset:
 PRESETS = {
     # the paper: 50 demos per setting; >= 100 eval episodes per row (ablation: 100 per k). Evaluation samples
     # with DDIM-10 (the paper: DDPM-100, 10x the time here; `beacon eval --sampler ddpm` runs it)
-    # 3 training seeds; the checkpoint with the best success on 20 validation episodes of 3 candidates
+    # 3 training seeds; the checkpoint with the best success on 20 validation episodes of 3 candidates; clean
+    # demonstrations (action noise 0.3 cost insertions at a medium budget: docs/imitation_levers.md)
     "full": Preset(
         demos=50,
         episodes=100,
@@ -103,7 +104,8 @@ PRESETS = {
         seeds=3,
         selection_episodes=20,
     ),
-    # < 15 min on 2 cores: 20 demos, 1500 steps, 20 episodes, 200 particles, DDIM-10, small U-Net
+    # < 15 min on 2 cores: 20 demos, 1500 steps, 20 episodes, 200 particles, DDIM-10, small U-Net; 1 seed,
+    # the last checkpoint (no validation rollouts)
     "quick": Preset(
         demos=20,
         episodes=20,
