@@ -48,6 +48,14 @@ def positive_float(text: str) -> float:
     return value
 
 
+def non_negative_float(text: str) -> float:
+    """A finite number >= 0 (noise levels)."""
+    value = _number(float, text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value:g}")
+    return value
+
+
 def k_spec(text: str) -> str:
     """The stalk's k: a number in [0, 1] or a range LO:HI with LO <= HI; kept as the text given."""
     try:

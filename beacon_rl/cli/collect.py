@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from beacon_rl.cli.arg_types import k_spec, non_negative_int, positive_int
+from beacon_rl.cli.arg_types import k_spec, non_negative_float, non_negative_int, positive_int
 from beacon_rl.experiments.collect import collect
 from beacon_rl.files import UserError
 from beacon_rl.tasks import DOMAINS
@@ -32,6 +32,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--particles", type=positive_int, default=None, help="particles N of the stalk filter (default 1000)"
     )
+    parser.add_argument(
+        "--action-noise",
+        type=non_negative_float,
+        default=0.0,
+        metavar="SIGMA",
+        help="execute the demonstrator's motion + N(0, (SIGMA * max step)^2) and store its clean action as the label",
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace the dataset in --out (only a dataset)")
 
 
@@ -49,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
         keep_failed=args.keep_failed,
         particles=1000 if args.particles is None else args.particles,
         overwrite=args.overwrite,
+        action_noise=args.action_noise,
     )
     s = manifest["expert"]
     extra = "".join(
