@@ -86,7 +86,8 @@ def test_door_opens_only_after_latch_and_handle():
     m = td["metrics"]
     assert m["success"][:, 0].tolist() == [False, False, True]
     torch.testing.assert_close(m["dtheta_L"][:, 0], torch.zeros(3))
-    torch.testing.assert_close(m["dtheta_H"][:, 0], torch.tensor([10.0, 170.0, 0.0]))
+    # the unlock error is the farthest turn's residual: turning the wrong way (-90) never came closer than 0
+    torch.testing.assert_close(m["dtheta_H"][:, 0], torch.tensor([10.0, 80.0, 0.0]))
     assert m["n_grasp"][:, 0].tolist() == [2, 2, 2]
     # T_exec: 31 (grasp) + 30 (turn) + 31 (grasp) + 30 (turn) + 2 (pulls) steps
     assert m["steps"].dtype == torch.int64 and m["steps"][:, 0].tolist() == [124, 124, 124]
@@ -107,6 +108,29 @@ def test_pulls_never_open_a_latched_door_and_the_handle_springs_back():
     td = act(env, td)
     assert td["handle_angle"][0, 0] == 0.0 and td["latch_angle"][0, 0] == 80.0
     assert td["metrics", "n_grasp"][0, 0] == 3
+
+
+def test_unlock_error_is_the_residual_of_the_farthest_turn():
+    # handles: threshold -70 turned to -75, then released (it springs back to 0): 0; +80 stopped at 75: 5 short
+    # latches: +70 turned to +80 then back to +50 (it holds 50): 0; -85 turned to -60, then +90: 25 short
+    env, td = door_with([[70.0, -70.0], [-85.0, 80.0]])
+    td = grasp(env, td, CONFIG.latch_pos)
+    td = turn(env, td, torch.tensor([80.0, -60.0]), "latch_angle")
+    td = turn(env, td, torch.tensor([80.0, 90.0]), "latch_angle")
+    td = act(env, td)
+    env.thresholds[1, 0] = 85.0  # unlock env 1's latch at +90 so its handle turns; its latch error is checked below
+    td = grasp(env, td, CONFIG.handle_pos)
+    td = turn(env, td, torch.tensor([-75.0, 75.0]), "handle_angle")
+    td = act(env, td)  # release: both handles spring back to 0
+    assert td["handle_angle"][:, 0].tolist() == [0.0, 0.0]
+    torch.testing.assert_close(td["metrics", "dtheta_H"][:, 0], torch.tensor([0.0, 5.0]))
+    env.thresholds[1, 0] = -85.0
+    td = grasp(env, td, CONFIG.latch_pos)
+    td = turn(env, td, torch.tensor([50.0, 90.0]), "latch_angle")
+    assert td["latch_angle"][:, 0].tolist() == [50.0, 90.0]
+    torch.testing.assert_close(td["metrics", "dtheta_L"][:, 0], torch.tensor([0.0, 25.0]))
+    td = env.reset(td.set("_reset", torch.tensor([[False], [True]])))  # a reset forgets env 1's turns only
+    assert td["metrics", "dtheta_H"][0, 0] == 0.0 and td["metrics", "dtheta_H"][1, 0] == env.thresholds[1, 1].abs()
 
 
 def test_slips_are_false_negatives_at_the_configured_rate():

@@ -38,8 +38,10 @@ Keys (all [B, ...]):
   handle_angle      float [1] deg: the handle angle the robot holds (0 when released)
   ("truth", "thresholds")  float [2] = (theta_L, theta_H), signed degrees
   ("metrics", ...)  each [1], running values, final at done: success (bool), steps
-                    (int64, T_exec), dtheta_L and dtheta_H (float, degrees still to go
-                    past each threshold, 0 once passed), n_grasp (int64)
+                    (int64, T_exec), dtheta_L and dtheta_H (float, the unlock error: degrees
+                    the farthest turn of the episode in the threshold's direction fell short
+                    of it, 0 once passed, even after a released handle sprang back), n_grasp
+                    (int64)
 """
 
 from __future__ import annotations
@@ -94,9 +96,10 @@ def past_threshold(angle: torch.Tensor, threshold: torch.Tensor) -> torch.Tensor
     return angle * torch.sign(threshold) >= threshold.abs()
 
 
-def residual_to_threshold(angle: torch.Tensor, threshold: torch.Tensor) -> torch.Tensor:
-    """Degrees still to turn, in the threshold's direction, to pass it; 0 once passed."""
-    return (threshold.abs() - angle * torch.sign(threshold)).clamp_min(0.0)
+def unlock_error(angle_min: torch.Tensor, angle_max: torch.Tensor, threshold: torch.Tensor) -> torch.Tensor:
+    """max(0, |threshold| - the farthest turn in its direction), from the extreme angles reached so far."""
+    farthest = torch.where(threshold >= 0, angle_max, -angle_min)
+    return (threshold.abs() - farthest).clamp_min(0.0)
 
 
 class LatchedDoorEnv(EnvBase):
@@ -174,6 +177,7 @@ class LatchedDoorEnv(EnvBase):
         self.latch_angle = zeros()
         self.handle_angle = zeros()
         self.door_angle = zeros()
+        self.angle_min, self.angle_max = zeros(2), zeros(2)  # extreme (latch, handle) angles of the episode
         self.thresholds = zeros(2)
         self.steps = zeros(dtype=torch.int64)
         self.n_grasp = zeros(dtype=torch.int64)
@@ -206,6 +210,8 @@ class LatchedDoorEnv(EnvBase):
         self.latch_angle = torch.where(mask, 0.0, self.latch_angle)
         self.handle_angle = torch.where(mask, 0.0, self.handle_angle)
         self.door_angle = torch.where(mask, 0.0, self.door_angle)
+        self.angle_min = torch.where(m1, 0.0, self.angle_min)
+        self.angle_max = torch.where(m1, 0.0, self.angle_max)
         self.steps = torch.where(mask, 0, self.steps)
         self.n_grasp = torch.where(mask, 0, self.n_grasp)
         self._flags = self._flags & ~m1
@@ -258,6 +264,8 @@ class LatchedDoorEnv(EnvBase):
         o_d = attempt_d & latch_unlocked & handle_unlocked & (self._rand(attempt_d.shape[0]) >= c.epsilon)
         self.door_angle = self.door_angle + o_d.float() * c.door_pull_step
         self._flags = torch.stack((attempt_h, o_h, attempt_d, o_d), dim=-1)
+        angles = torch.stack((self.latch_angle, self.handle_angle), dim=-1)
+        self.angle_min, self.angle_max = self.angle_min.minimum(angles), self.angle_max.maximum(angles)
 
         self.steps = self.steps + 1
         terminated = (self.door_angle >= c.door_open)[:, None]
@@ -293,6 +301,7 @@ class LatchedDoorEnv(EnvBase):
         proprio = torch.cat((self.ee, wrist[:, None], self.gripper_closed[:, None].float()), dim=-1)
         flags = self._flags[:, :, None].clone()
         success = (self.door_angle >= c.door_open)[:, None]
+        unlock_error_ = unlock_error(self.angle_min, self.angle_max, self.thresholds)
         return TensorDict(
             {
                 "proprio": proprio,
@@ -307,8 +316,8 @@ class LatchedDoorEnv(EnvBase):
                 "metrics": {
                     "success": success,
                     "steps": self.steps[:, None].clone(),
-                    "dtheta_L": residual_to_threshold(self.latch_angle, self.thresholds[:, 0])[:, None],
-                    "dtheta_H": residual_to_threshold(self.handle_angle, self.thresholds[:, 1])[:, None],
+                    "dtheta_L": unlock_error_[:, :1],
+                    "dtheta_H": unlock_error_[:, 1:],
                     "n_grasp": self.n_grasp[:, None].clone(),
                 },
             },
