@@ -2,10 +2,12 @@
 
 import torch
 from tensordict import TensorDict
+from torchrl.envs.utils import step_mdp
 
-from beacon_rl.envs.latched_door import HANDLE, LATCH, NONE, LatchedDoorConfig
+from beacon_rl.envs.latched_door import HANDLE, LATCH, NONE, LatchedDoorConfig, past_threshold
 from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
 from beacon_rl.experts.door_belief import BeliefDoorExpert
+from beacon_rl.experts.door_oracle import OracleDoorExpert
 from beacon_rl.tasks import make_recording_env
 
 CONFIG = LatchedDoorConfig()
@@ -26,6 +28,7 @@ def _obs(held, latch_belief, handle_belief=None, latch=0.0, handle=0.0, ee=None,
             "latch_angle": torch.full((b, 1), latch),
             "handle_angle": torch.full((b, 1), handle),
             "belief": torch.cat((latch_belief, uniform if handle_belief is None else handle_belief), -1),
+            "attempt_H": torch.zeros(b, 1, dtype=torch.bool),
             "is_init": torch.full((b, 1), is_init),
         },
         [b],
@@ -47,51 +50,68 @@ def test_cover_is_the_outer_edge_of_the_farthest_bin_with_mass():
     assert cover.tolist() == [75.0, 65.0, 90.0]
 
 
-def test_turns_the_latch_the_more_likely_way_until_the_mass_is_covered():
-    expert = BeliefDoorExpert(CONFIG, seed=0)
+def test_turns_the_latch_the_more_likely_way_a_margin_past_the_mass():
+    expert = BeliefDoorExpert(CONFIG, seed=0, handle_first=0.0)
     td = expert(_obs([LATCH, LATCH, LATCH], torch.cat((_side(0.2), _side(0.8), _side(0.8))), latch=0.0, is_init=True))
     # most likely CW / CCW: full rotation steps of 7.5 deg; the grip stays closed on the latch
     assert td["action"][:, 2].tolist() == [-7.5, 7.5, 7.5] and td["action"][:, 3].tolist() == [1.0, 1.0, 1.0]
-    td = expert(_obs([LATCH], _side(0.8), latch=87.0))
-    assert td["action"][0, 2].item() == 3.0  # the last 3 degrees to 90
+    td = expert(_obs([LATCH], _side(0.8), latch=92.0))
+    assert td["action"][0, 2].item() == 3.0  # the last 3 degrees to 95: the cover (90) and the 5 degree margin
 
 
 def test_a_failed_attempt_switches_direction_and_a_tie_keeps_it():
-    expert = BeliefDoorExpert(CONFIG, seed=0)
+    expert = BeliefDoorExpert(CONFIG, seed=0, handle_first=0.0)
     expert(_obs([LATCH], _side(0.8), is_init=True))  # commits to CCW
     # a tie (e.g. one failure on each side) keeps the committed direction
     assert expert(_obs([LATCH], _side(0.5), latch=30.0))["action"][0, 2].item() == 7.5
-    # latch at +90, a failed handle turn: P(CCW) = 0.05 / 0.55; the expert releases the handle and heads back
-    td = expert(_obs([HANDLE], _side(0.05 / 0.55), latch=90.0))
+    # latch at +95, a failed handle turn: P(CCW) = 0.05 / 0.55; the expert releases the handle and heads back
+    td = expert(_obs([HANDLE], _side(0.05 / 0.55), latch=95.0))
     assert td["action"][0, 3].item() == -1.0 and td["action"][0, 1].item() == 2.0  # open, move up towards the latch
-    assert expert(_obs([LATCH], _side(0.05 / 0.55), latch=90.0))["action"][0, 2].item() == -7.5
+    assert expert(_obs([LATCH], _side(0.05 / 0.55), latch=95.0))["action"][0, 2].item() == -7.5
 
 
 def test_handle_turn_pull_and_approach():
-    expert = BeliefDoorExpert(CONFIG, seed=0)
+    expert = BeliefDoorExpert(CONFIG, seed=0, handle_first=0.0)
     latch_ccw = _side(1.0)
-    expert(_obs([HANDLE], latch_ccw, _side(1.0), latch=90.0, is_init=True))
+    expert(_obs([HANDLE], latch_ccw, _side(1.0), latch=95.0, is_init=True))
     td = expert(
         _obs(
-            [HANDLE, HANDLE, NONE],
-            latch_ccw.expand(3, -1),
-            _side(1.0, 3),
-            latch=90.0,
+            [HANDLE, HANDLE, NONE, NONE],
+            latch_ccw.expand(4, -1),
+            _side(1.0, 4),
+            latch=95.0,
             handle=89.5,
-            ee=[CONFIG.handle_pos, CONFIG.handle_pos, (-12.0, 0.0)],
-            closed=[1.0, 1.0, 0.0],
+            ee=[CONFIG.handle_pos, CONFIG.handle_pos, (-12.0, 0.0), (9.0, -7.5)],
+            closed=[1.0, 1.0, 0.0, 0.0],
         )
     )
-    # a handle turn is an attempt only from 1 degree on: the last 0.5 degree is turned as 1
-    assert td["action"][0, 2].item() == 1.0 and td["action"][0, 4].item() == 0.0
+    # short of the cover (90): turn on towards 95 (cover + margin), no pull yet
+    assert td["action"][0, 2].item() == 5.5 and td["action"][0, 4].item() == 0.0
     # env 2 is free and far from the handle: open gripper, full-speed step towards it
     assert td["action"][2].tolist() == [2.0, -2.0, 0.0, -1.0, 0.0]
-    td = expert(_obs([HANDLE], latch_ccw, _side(1.0), latch=90.0, handle=90.0))
-    assert td["action"][0].tolist() == [0.0, 0.0, 0.0, 1.0, 1.0]  # covered: hold and pull
+    # env 3 is 1.8 cm from the handle, within the 2 cm grasp radius: close now, no move
+    assert td["action"][3].tolist() == [0.0, 0.0, 0.0, 1.0, 0.0]
+    td = expert(_obs([HANDLE], latch_ccw, _side(1.0), latch=95.0, handle=90.0))
+    assert td["action"][0].tolist() == [0.0, 0.0, 5.0, 1.0, 1.0]  # past the cover: pull while turning on
+    td = expert(_obs([HANDLE], latch_ccw, _side(1.0), latch=95.0, handle=95.0))
+    assert td["action"][0].tolist() == [0.0, 0.0, 0.0, 1.0, 1.0]  # the margin reached: hold and pull
+
+
+def test_handle_first_tries_the_handle_once_then_sets_the_latch():
+    expert = BeliefDoorExpert(CONFIG, seed=0, handle_first=1.0)
+    td = expert(_obs([NONE], _side(0.5), is_init=True))
+    assert td["action"][0, 1].item() == -2.0  # from (-12, 0) down towards the handle, not up to the latch
+    td = expert(_obs([HANDLE], _side(0.5)))
+    assert td["action"][0, 2].abs().item() == 7.5 and td["action"][0, 4].item() == 0.0  # one try, no pull
+    tried = _obs([HANDLE], _side(0.5))
+    tried["attempt_H"][:] = True  # the try happened (it failed: the latch is at 0)
+    td = expert(tried)
+    assert td["action"][0, 3].item() == -1.0 and td["action"][0, 1].item() == 2.0  # release, up to the latch
+    assert expert(_obs([NONE], _side(0.5), ee=[CONFIG.handle_pos]))["action"][0, 1].item() == 2.0  # stays done
 
 
 def test_is_init_redraws_the_tie_break():
-    expert = BeliefDoorExpert(CONFIG, seed=1)
+    expert = BeliefDoorExpert(CONFIG, seed=1, handle_first=0.0)
     firsts = []
     for _ in range(8):
         firsts.append(expert(_obs([LATCH] * 16, _side(0.5, 16), is_init=True))["action"][:, 2].sign())
@@ -107,3 +127,72 @@ def test_opens_at_least_95_percent_of_a_seeded_batch():
     assert len(episodes) == 64
     assert metrics["success"].float().mean() >= 0.95
     assert metrics["steps"].max() < CONFIG.max_steps
+
+
+def _run(env, td, expert, on_step=None):
+    """Steps every env's first episode to its end; returns success [B] (on_step sees each ("next") td)."""
+    b = env.batch_size[0]
+    done, success = torch.zeros(b, dtype=torch.bool), torch.zeros(b, dtype=torch.bool)
+    with torch.no_grad():
+        for _ in range(CONFIG.max_steps):
+            td = env.step(expert(td))
+            if on_step is not None:
+                on_step(td["next"], ~done)
+            new = td["next", "done"][:, 0] & ~done
+            success |= new & td["next", "metrics", "success"][:, 0]
+            done |= new
+            if done.all():
+                break
+            td = step_mdp(td)
+    assert done.all()
+    return success
+
+
+def test_opens_99_percent_of_200_doors_from_randomized_initial_conditions():
+    """Margins and recovery: the end effector anywhere, the gripper closed on nothing or open, the latch
+    already turned anywhere in its range; the demonstrator still opens the doors."""
+    env = make_recording_env("door", 200, CONFIG, seed=11)
+    base, gen = env.base_env, torch.Generator().manual_seed(5)
+    td = env.reset()
+    base.ee = (torch.rand(200, 2, generator=gen) * 2 - 1) * CONFIG.workspace
+    base.gripper_closed = torch.rand(200, generator=gen) < 0.5
+    base.latch_angle = (torch.rand(200, generator=gen) * 2 - 1) * CONFIG.part_limit
+    td.update(base._observation().select("proprio", "latch_angle"))
+    assert _run(env, td, BeliefDoorExpert(CONFIG, seed=3)).float().mean() >= 0.99
+
+
+def test_oracle_belief_is_one_hot_on_the_thresholds_fine_bin():
+    oracle = OracleDoorExpert(CONFIG)  # 0.5 degree bins: 60 per direction
+    belief = oracle.certain_belief(torch.tensor([[60.0, -90.0], [72.3, -60.2]]))
+    assert belief.shape == (2, 240) and (belief.sum(-1) == 2).all()
+    # CCW 60 -> bin 60 (first CCW bin); CW 90 -> bin 0 (farthest CW); 72.3 -> 60 + 24; -60.2 -> 59 - 0
+    assert belief.nonzero()[:, 1].tolist() == [60, 120 + 0, 84, 120 + 59]
+    cover = oracle.expert.cover(belief[:, :120], torch.tensor([1.0, 1.0]))
+    assert cover.tolist() == [60.5, 72.5]  # the threshold rounded up to the bin's outer edge
+
+
+def _failed_attempts(counts):
+    """A step hook counting failed attempts, and those that a locked part explains (not a slip)."""
+
+    def check(nxt, live):
+        thresholds = nxt["truth", "thresholds"]
+        latch_open = past_threshold(nxt["latch_angle"][:, 0], thresholds[:, 0])
+        handle_open = past_threshold(nxt["handle_angle"][:, 0], thresholds[:, 1])
+        failed_h = nxt["attempt_H"][:, 0] & ~nxt["o_H"][:, 0] & live
+        failed_d = nxt["attempt_D"][:, 0] & ~nxt["o_D"][:, 0] & live
+        counts["failed"] += int(failed_h.sum() + failed_d.sum())
+        counts["not_a_slip"] += int((failed_h & ~latch_open).sum() + (failed_d & ~(latch_open & handle_open)).sum())
+
+    return check
+
+
+def test_oracle_fails_an_attempt_only_through_a_slip():
+    """Every failed handle turn happens with the latch unlocked, every failed pull with both parts unlocked."""
+    for expert, slips_only in ((OracleDoorExpert(CONFIG), True), (BeliefDoorExpert(CONFIG, seed=3), False)):
+        env = make_recording_env("door", 100, CONFIG, seed=21)
+        counts = {"failed": 0, "not_a_slip": 0}
+        assert _run(env, env.reset(), expert, _failed_attempts(counts)).all()
+        if slips_only:
+            assert counts["failed"] > 0 and counts["not_a_slip"] == 0  # slips happen (eps = 0.1), nothing else
+        else:
+            assert counts["not_a_slip"] > 0  # the belief reader explores: its failures are evidence

@@ -83,3 +83,16 @@ def test_bad_row_and_window_are_clear_errors():
         make_door_row_env("PB")
     with pytest.raises(ValueError, match="window"):
         DoorAttemptHistory(0)
+
+
+def test_replan_event_marks_grasp_changes_and_attempts():
+    env = door.make_recording_env(2, CONFIG, 0)
+    td = env.reset()
+    assert not td["replan_event"].any()
+    env.base_env.ee = torch.tensor([CONFIG.handle_pos, (-12.0, 0.0)])  # env 0 at the handle, env 1 far away
+    events = []
+    for action in ({"grip": 1.0}, {"grip": 1.0}, {"dpsi": 5.0, "grip": 1.0}, {"grip": 1.0, "pull": 1.0}, {}):
+        td = _step(env, td, **action)
+        events.append(td["replan_event"][:, 0].tolist())
+    # grasp (env 1 closes on nothing: no change), hold, handle turn, pull, release
+    assert events == [[True, False], [False, False], [True, False], [True, False], [True, False]]

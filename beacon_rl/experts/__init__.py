@@ -32,11 +32,18 @@ def _door_belief(config, seed: int):
     return BeliefDoorExpert(config, seed=seed)
 
 
+def _door_oracle(config, seed: int):
+    from beacon_rl.experts.door_oracle import OracleDoorExpert
+
+    return OracleDoorExpert(config)  # deterministic: it reads the thresholds, the env's seed draws them
+
+
 DEMONSTRATORS = {
     ("stalk", "belief"): _stalk_belief,
     ("stalk", "belief_markov"): _stalk_belief_markov,
     ("stalk", "privileged"): _stalk_privileged,
     ("door", "belief"): _door_belief,
+    ("door", "oracle"): _door_oracle,
 }
 
 

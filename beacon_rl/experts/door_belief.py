@@ -2,16 +2,24 @@
 
 Per env it commits to a turning direction for the latch and one for the handle (a seeded
 coin at a tie, e.g. the uniform belief at reset) and keeps it until the belief makes the
-other direction more likely. It turns the latch in its direction far enough to cover the
-belief mass there (to the outer edge of the farthest bin with mass), moves to the handle,
-turns it the same way to cover the handle belief, then pulls until the door opens.
+other direction more likely. It turns the latch in its direction `margin` degrees past the
+belief mass there (the outer edge of the farthest bin with mass), moves to the handle,
+turns it the same way past the handle belief, then pulls until the door opens.
+
+Margins, so that a policy that drifts a little meets states the demonstrations show: it
+closes the gripper as soon as the part is within the grasp radius, turns `margin` degrees
+past the cover angle, and pulls as soon as the held handle is past the cover angle. Like a
+human operator, it does not follow one fixed plan: in a seeded `handle_first` share of the
+episodes it first tries the handle (one attempt, in its seeded direction) before the latch,
+so proprioception alone does not tell which part comes next.
 
 Failures are evidence, and the belief already weighs them: a failed handle turn lowers
 the latch direction's mass (eps-weighted, slips happen), a failed pull the handle
 direction's. One failure makes the other direction more likely, so the expert switches;
 a slip shows up as a second failure on the other side, which restores the tie, and the
 expert then retries where it is. Everything is a batched torch expression over [B]; the
-only per-env state is the two committed directions, reset on "is_init".
+only per-env state is the two committed directions and the pending handle try, reset on
+"is_init".
 """
 
 from __future__ import annotations
@@ -29,16 +37,29 @@ _MASS = 1e-3  # a bin with less probability than this is ignored when choosing h
 class BeliefDoorExpert(TensorDictModuleBase):
     """Batched belief-following door demonstrator writing "action" [B, 5] = (dx, dy, dpsi, grip, pull).
 
-    Reads "proprio", "grasp", "latch_angle", "handle_angle", "belief" (CategoricalBelief with
-    `n_bins` bins over the config's threshold range) and "is_init" (InitTracker).
+    Reads "proprio", "grasp", "latch_angle", "handle_angle", "attempt_H", "belief"
+    (CategoricalBelief with `n_bins` bins over the config's threshold range) and "is_init"
+    (InitTracker).
     """
 
-    def __init__(self, config: LatchedDoorConfig | None = None, n_bins: int = 12, seed: int = 0):
+    def __init__(
+        self,
+        config: LatchedDoorConfig | None = None,
+        n_bins: int = 12,
+        seed: int = 0,
+        margin: float = 5.0,
+        handle_first: float = 0.5,
+    ):
         super().__init__()
         if isinstance(n_bins, bool) or not isinstance(n_bins, int) or n_bins < 2 or n_bins % 2:
             raise ValueError(f"n_bins must be an even integer >= 2, got {n_bins!r}")
         self.config = config or LatchedDoorConfig()
-        self.in_keys = ["proprio", "grasp", "latch_angle", "handle_angle", "belief", "is_init"]
+        if not 0.0 <= margin <= self.config.part_limit - self.config.threshold_max:
+            raise ValueError(f"margin must be in [0, part_limit - threshold_max], got {margin}")
+        if not 0.0 <= handle_first <= 1.0:
+            raise ValueError(f"handle_first is a probability, got {handle_first}")
+        self.margin, self.handle_first = float(margin), float(handle_first)
+        self.in_keys = ["proprio", "grasp", "latch_angle", "handle_angle", "attempt_H", "belief", "is_init"]
         self.out_keys = ["action"]
         self.half = n_bins // 2
         c = self.config
@@ -49,6 +70,7 @@ class BeliefDoorExpert(TensorDictModuleBase):
         self._generator = torch.Generator().manual_seed(seed)
         self._latch_dir: torch.Tensor | None = None  # [B] +1 CCW / -1 CW
         self._handle_dir: torch.Tensor | None = None
+        self._try_handle: torch.Tensor | None = None  # [B] the handle try before the latch is pending
 
     # ---------------------------------------------------------------- belief reading
     def _commit(self, current: torch.Tensor, p_ccw: torch.Tensor) -> torch.Tensor:
@@ -68,15 +90,18 @@ class BeliefDoorExpert(TensorDictModuleBase):
         if self._latch_dir is None or self._latch_dir.shape[0] != b:
             self._latch_dir = torch.ones(b, device=is_init.device)
             self._handle_dir = torch.ones(b, device=is_init.device)
+            self._try_handle = torch.zeros(b, dtype=torch.bool, device=is_init.device)
             is_init = torch.ones_like(is_init)
-        coins = torch.rand(2, b, generator=self._generator).to(is_init.device)
+        coins = torch.rand(3, b, generator=self._generator).to(is_init.device)
         self._latch_dir = torch.where(is_init, torch.where(coins[0] < 0.5, 1.0, -1.0), self._latch_dir)
         self._handle_dir = torch.where(is_init, torch.where(coins[1] < 0.5, 1.0, -1.0), self._handle_dir)
+        self._try_handle = torch.where(is_init, coins[2] < self.handle_first, self._try_handle)
 
     # ---------------------------------------------------------------- the policy
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         c, h = self.config, self.half
         self._state(tensordict.get("is_init").reshape(-1))
+        self._try_handle = self._try_handle & ~tensordict.get("attempt_H").reshape(-1)  # tried: on to the latch
         proprio, held = tensordict.get("proprio"), tensordict.get("grasp")[:, 0]
         ee, closed = proprio[:, :2], proprio[:, 3] > 0.5
         latch, handle = tensordict.get("latch_angle")[:, 0], tensordict.get("handle_angle")[:, 0]
@@ -84,25 +109,25 @@ class BeliefDoorExpert(TensorDictModuleBase):
         latch_belief, handle_belief = belief[:, : 2 * h], belief[:, 2 * h :]
         self._latch_dir = self._commit(self._latch_dir, latch_belief[:, h:].sum(-1))
         self._handle_dir = self._commit(self._handle_dir, handle_belief[:, h:].sum(-1))
-        latch_target = self._latch_dir * self.cover(latch_belief, self._latch_dir)
+        latch_target = self._latch_dir * (self.cover(latch_belief, self._latch_dir) + self.margin)
         handle_cover = self.cover(handle_belief, self._handle_dir)
 
         latch_set = latch * self._latch_dir >= latch_target * self._latch_dir - 1e-3
-        goal = torch.where(latch_set, HANDLE, LATCH)
+        goal = torch.where(latch_set | self._try_handle, HANDLE, LATCH)
         goal_xy = torch.where((goal == LATCH)[:, None], self.latch_xy, self.handle_xy)
         holding_goal = held == goal
         free = held == NONE
-        near = (goal_xy - ee).norm(dim=-1) <= 0.5 * c.grasp_radius
+        near = (goal_xy - ee).norm(dim=-1) <= c.grasp_radius
         grasp_now = free & ~closed & near  # closing now grasps the goal part
         grip = torch.where(holding_goal | grasp_now, 1.0, -1.0)  # otherwise open: release the other part / reopen
         move = (goal_xy - ee).clamp(-c.max_move, c.max_move) * (~holding_goal & ~grasp_now)[:, None]
 
         # the latch turns by any amount; a handle turn must be an attempt (|dpsi| >= rotation_attempt)
-        handle_to_go = handle_cover - handle * self._handle_dir
-        handle_set = handle_to_go <= 1e-3
-        handle_turn = self._handle_dir * handle_to_go.clamp(c.rotation_attempt, c.max_rotation) * ~handle_set
+        handle_to_go = handle_cover + self.margin - handle * self._handle_dir
+        handle_turn = self._handle_dir * handle_to_go.clamp(c.rotation_attempt, c.max_rotation) * (handle_to_go > 1e-3)
         latch_turn = (latch_target - latch).clamp(-c.max_rotation, c.max_rotation)
         dpsi = torch.where(goal == LATCH, latch_turn, handle_turn) * holding_goal
-        pull = (holding_goal & (goal == HANDLE) & handle_set).float()
+        past_cover = handle * self._handle_dir >= handle_cover - 1e-3
+        pull = (holding_goal & (goal == HANDLE) & ~self._try_handle & past_cover).float()
         tensordict.set("action", torch.stack((move[:, 0], move[:, 1], dpsi, grip, pull), dim=-1))
         return tensordict

@@ -1,7 +1,7 @@
 """The latched door task (Table 2): its rows, demonstration set and env stack.
 
 Recording stack: LatchedDoorEnv + InitTracker + DoorTactile + DoorAttemptHistory +
-CategoricalBelief. Feature groups (key, size with the defaults n_bins = 12, window = 4):
+CategoricalBelief + DoorEvents ("replan_event", which a policy that re-plans on events reads). Feature groups (key, size with the defaults n_bins = 12, window = 4):
   P  "proprio"                 4   end-effector x, y (cm), wrist angle (deg), gripper closed
   T  "tactile"                 6   o_H, o_D, attempt_H, attempt_D, holds latch, holds handle
   H  "attempt_history"  6 window   last attempts and outcomes with latch/handle angles
@@ -17,11 +17,12 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 from beacon_rl.envs.latched_door import LatchedDoorConfig, LatchedDoorEnv
 from beacon_rl.tasks.row_spec import DemoSet, RowSpec
 from beacon_rl.transforms.categorical_belief import CategoricalBelief
-from beacon_rl.transforms.door_features import EVENT_SIZE, DoorAttemptHistory, DoorTactile
+from beacon_rl.transforms.door_features import EVENT_SIZE, DoorAttemptHistory, DoorEvents, DoorTactile
 
 FEATURE_KEYS = {"P": "proprio", "T": "tactile", "H": "attempt_history", "B": "belief", "O": ("truth", "thresholds")}
 
-DEMO_SETS = {"door_belief": DemoSet("door", "belief", None)}
+# the oracle rows (O) learn from a demonstrator that reads the thresholds, the others from the belief reader
+DEMO_SETS = {"door_belief": DemoSet("door", "belief", None), "door_oracle": DemoSet("door", "oracle", None)}
 
 _PAPER = {
     "P": ("DP (baseline)", {"SR": 30, "T_exec": 341, "dtheta_H": 0.1, "dtheta_L": 0.9, "N_grasp": 7.3}),
@@ -31,10 +32,18 @@ _PAPER = {
     "PTHO": ("- belief (oracle)", {"SR": 80, "T_exec": 222, "dtheta_H": 0.0, "dtheta_L": 0.1, "N_grasp": 2.9}),
 }
 ROWS = tuple(
-    RowSpec(name, "door", tuple(FEATURE_KEYS[g] for g in name), "door_belief", label, paper)
+    RowSpec(
+        name,
+        "door",
+        tuple(FEATURE_KEYS[g] for g in name),
+        "door_oracle" if "O" in name else "door_belief",
+        label,
+        paper,
+    )
     for name, (label, paper) in _PAPER.items()
 )
 
+REPLAN_EVENT_KEY = "replan_event"
 EXTRA_KEYS = ("grasp", "latch_angle", "handle_angle", ("belief_info", "entropy"))
 EXTRA_NEXT_KEYS = ()
 
@@ -57,4 +66,5 @@ def belief_transforms(epsilon: float, n_bins: int = 12, window: int = 4) -> list
 def make_recording_env(num_envs: int, config: LatchedDoorConfig, seed: int, n_bins: int = 12, window: int = 4):
     """The batched recording stack (see the module docstring)."""
     base = LatchedDoorEnv(num_envs, config, seed=seed)
-    return TransformedEnv(base, Compose(InitTracker(), *belief_transforms(config.epsilon, n_bins, window)))
+    transforms = [InitTracker(), *belief_transforms(config.epsilon, n_bins, window), DoorEvents(REPLAN_EVENT_KEY)]
+    return TransformedEnv(base, Compose(*transforms))

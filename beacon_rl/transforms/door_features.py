@@ -7,13 +7,16 @@
   handle angle) with the angles in degrees; zero rows until that many attempts happened.
   Only attempt steps enter the window: a per-step frame stack (CatFrames) would be
   flushed by the many steps spent moving, and the outcomes are what the history is for.
+- `DoorEvents`: "replan_event" bool [1], True on a step whose outcome a plan made before it
+  could not foresee: the grasp changed (a part grasped or released) or an attempt (handle
+  turn, pull) was made; the chunk executor can re-plan on it (modules/action_chunks.py).
 """
 
 from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import Transform
 
 from beacon_rl.envs.latched_door import HANDLE, LATCH
@@ -88,4 +91,25 @@ class DoorAttemptHistory(Transform):
         observation_spec[self.out_key] = Unbounded(
             shape=(*observation_spec.shape, self.size), device=observation_spec.device
         )
+        return observation_spec
+
+
+class DoorEvents(Transform):
+    """Writes "replan_event": the grasp changed or an attempt happened on this step (False at reset)."""
+
+    def __init__(self, out_key: str = "replan_event"):
+        super().__init__(in_keys=["grasp", "attempt_H", "attempt_D"], out_keys=[out_key])
+        self.out_key = out_key
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset.set(self.out_key, torch.zeros_like(tensordict_reset.get("attempt_H")))
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        grasp_changed = next_tensordict.get("grasp") != tensordict.get("grasp")
+        event = grasp_changed | next_tensordict.get("attempt_H") | next_tensordict.get("attempt_D")
+        return next_tensordict.set(self.out_key, event)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        shape = (*observation_spec.shape, 1)
+        observation_spec[self.out_key] = Binary(n=1, shape=shape, dtype=torch.bool, device=observation_spec.device)
         return observation_spec
