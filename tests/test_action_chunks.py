@@ -1,4 +1,5 @@
-"""The chunk executor re-plans every T_a steps, and right after a reset only for the envs that reset."""
+"""The chunk executor re-plans every T_a steps, right after a reset and on an event step, only for the envs
+that reset or had the event."""
 
 import torch
 from tensordict import TensorDict
@@ -79,8 +80,27 @@ class RecordingPlanner(TensorDictModuleBase):
         return td
 
 
-def make_env(lengths):
-    env = TransformedEnv(CountdownEnv(lengths))
+class EventCountdownEnv(CountdownEnv):
+    """CountdownEnv whose env i writes "event" = True at its step `event_at[i]` only (-1: never)."""
+
+    def __init__(self, lengths, event_at):
+        super().__init__(lengths)
+        self.event_at = torch.as_tensor(event_at)
+        self.observation_spec["event"] = Bounded(0, 1, (len(lengths), 1), dtype=torch.bool)
+
+    def _with_event(self, td):
+        return td.set("event", (self.t == self.event_at)[:, None])
+
+    def _reset(self, td):
+        return self._with_event(super()._reset(td))
+
+    def _step(self, td):
+        return self._with_event(super()._step(td))
+
+
+def make_env(lengths, event_at=None):
+    base = CountdownEnv(lengths) if event_at is None else EventCountdownEnv(lengths, event_at)
+    env = TransformedEnv(base)
     for t in observation_window_transforms(T_O) + chunk_executor_transforms(T_P, ACT_DIM):
         env.append_transform(t)
     return env
@@ -118,6 +138,31 @@ def test_replans_every_t_a_steps_and_only_for_reset_envs():
     env_t = rollout["observation"][..., -1, 1]
     assert torch.equal(actions[..., 0], env_t)
     assert torch.equal(actions[..., 1], torch.arange(3.0)[:, None].expand(3, 10))
+
+
+def test_replans_on_an_event_step_only_for_the_envs_that_had_the_event():
+    # env 0 has an event at step 2, env 1 at step 5, env 2 none; no episode ends in 10 steps
+    env = make_env([100, 100, 100], event_at=[2, 5, -1])
+    check_env_specs(env, seed=0)
+    planner = RecordingPlanner()
+    policy = chunked_policy(planner, action_horizon=T_A, pred_horizon=T_P, event_key="event")
+    rollout = env.rollout(10, policy, break_when_any_done=False)
+    expected = [  # (envs queried, their step t)
+        ([0, 1, 2], [0, 0, 0]),  # step 0: every env starts an episode
+        ([0], [2]),  # step 2: env 0's event, mid-chunk
+        ([1, 2], [4, 4]),  # step 4: T_a actions consumed by envs 1 and 2
+        ([1], [5]),  # step 5: env 1's event, one step into its second chunk
+        ([0], [6]),  # step 6: T_a actions since env 0's event re-plan
+        ([2], [8]),  # step 8: env 2, no event, every T_a steps
+        ([1], [9]),  # step 9: T_a actions since env 1's event re-plan
+    ]
+    assert planner.calls == expected
+    # after an event re-plan each step still executes the new chunk's entries in order
+    torch.testing.assert_close(rollout["action"][..., 0], rollout["observation"][..., -1, 1])
+    # without the event key the same rollout re-plans every T_a steps only
+    planner = RecordingPlanner()
+    env.rollout(10, chunked_policy(planner, action_horizon=T_A, pred_horizon=T_P), break_when_any_done=False)
+    assert planner.calls == [([0, 1, 2], [0, 0, 0]), ([0, 1, 2], [4, 4, 4]), ([0, 1, 2], [8, 8, 8])]
 
 
 def test_diffusion_policy_runs_chunked_on_the_batched_env():

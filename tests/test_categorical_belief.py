@@ -8,6 +8,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from beacon_rl.envs.latched_door import LatchedDoorConfig, LatchedDoorEnv, past_threshold
+from beacon_rl.tasks import make_recording_env
 from beacon_rl.transforms import CategoricalBelief
 
 T, F = torch.tensor([[True]]), torch.tensor([[False]])
@@ -142,3 +143,22 @@ def test_belief_sums_to_one_in_a_rollout_and_resets_partially():
 def test_bad_parameters_are_clear_errors(kwargs, match):
     with pytest.raises(ValueError, match=match):
         CategoricalBelief(**kwargs)
+
+
+def test_repeated_failures_at_one_angle_are_independent_evidence_as_the_env_draws_them():
+    """The env draws a slip independently at every attempt, so each failed handle turn at the same latch
+    angle is new evidence: after n failures P(latch CCW) = eps^n / (eps^n + 1), and the filter matches
+    the empirical rate (counting one failure per angle would stay at eps / (1 + eps) = 0.09)."""
+    b, config = 4000, LatchedDoorConfig()
+    env = make_recording_env("door", b, config, seed=0)
+    td, base = env.reset(), env.base_env
+    base.latch_angle = torch.full((b,), 95.0)  # past every CCW bin: a CCW latch is unlocked
+    base.ee = torch.tensor(config.handle_pos).expand(b, 2).clone()
+    failed = torch.ones(b, dtype=torch.bool)
+    for dpsi in (0.0, 1.0, 1.0):  # grasp the handle, then two 1-degree turns (attempts)
+        td = env.step(td.set("action", torch.tensor([0.0, 0.0, dpsi, 1.0, 0.0]).expand(b, 5).clone()))["next"]
+        failed &= ~td["o_H"][:, 0] | (dpsi == 0.0)
+    p_ccw = td["belief"][failed, 6:12].sum(-1)
+    torch.testing.assert_close(p_ccw, torch.full_like(p_ccw, 0.01 / 1.01))
+    empirical = (base.thresholds[failed, 0] > 0).float().mean()
+    assert failed.sum() > 1800 and 0.004 < empirical < 0.02

@@ -31,6 +31,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--sampler", choices=SAMPLERS, default=None, help="override the stored sampler")
     parser.add_argument("--inference-steps", type=int, default=None, help="override the stored DDIM step count")
+    parser.add_argument("--action-horizon", type=int, default=None, help="override the stored T_a (steps per chunk)")
+    parser.add_argument(
+        "--replan-on-events",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="also re-plan on event steps (door: grasp change, attempt); default: the stored choice",
+    )
     parser.add_argument("--particles", type=int, default=None, help="filter particles N (default: the demos')")
     parser.add_argument(
         "--max-steps", type=int, default=None, help="cap episodes at this many steps (default: the env's)"
@@ -46,7 +53,13 @@ def run(args: argparse.Namespace) -> int:
     state = read_checkpoint(args.checkpoint)
     row = get_row(state["row"])
     k = parse_k(args.k, row.domain)
-    policy = load_policy(args.checkpoint, sampler=args.sampler, num_inference_steps=args.inference_steps)
+    policy = load_policy(
+        args.checkpoint,
+        sampler=args.sampler,
+        num_inference_steps=args.inference_steps,
+        action_horizon=args.action_horizon,
+        replan_on_events=args.replan_on_events,
+    )
     particles = args.particles if args.particles is not None else checkpoint_particles(state)
     config = env_config(row.domain, k)
     if args.max_steps is not None:
@@ -80,6 +93,8 @@ def run(args: argparse.Namespace) -> int:
         "particles": particles,
         "sampler": policy.config.sampler,
         "inference_steps": policy.config.num_inference_steps,
+        "action_horizon": policy.config.action_horizon,
+        "replan_on_events": policy.config.replan_on_events,
     }
     (out / "config.json").write_text(json.dumps(run_config, indent=2))
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))

@@ -49,13 +49,33 @@ def chunk_executor_transforms(
     return [InitTracker(), primer]
 
 
-def chunked_policy(policy: TensorDictModuleBase, action_horizon: int, pred_horizon: int) -> MultiStepActorWrapper:
+class EventReplanWrapper(MultiStepActorWrapper):
+    """A MultiStepActorWrapper that also re-plans the envs whose `event_key` entry is True."""
+
+    def __init__(self, actor: TensorDictModuleBase, event_key: NestedKey, **kwargs):
+        super().__init__(actor, **kwargs)
+        self.event_key = event_key
+
+    @property
+    def in_keys(self):
+        return [*super().in_keys, self.event_key]
+
+    def _init(self, tensordict):
+        counter = tensordict.get(self.counter_key, None)
+        if counter is not None:
+            interval = self.replan_interval if self.replan_interval is not None else self.n_steps
+            event = tensordict.get(self.event_key).reshape(counter.shape)
+            tensordict.set(self.counter_key, torch.where(event, torch.full_like(counter, interval), counter))
+        super()._init(tensordict)
+
+
+def chunked_policy(
+    policy: TensorDictModuleBase, action_horizon: int, pred_horizon: int, event_key: NestedKey | None = None
+) -> MultiStepActorWrapper:
     """The per-step policy: replays `policy`'s "action_chunk" and re-plans every `action_horizon` steps
-    (and on the first step of every episode), querying only the envs that need a new chunk."""
-    return MultiStepActorWrapper(
-        policy,
-        n_steps=pred_horizon,
-        action_keys=["action"],
-        chunk_keys=["action_chunk"],
-        replan_interval=action_horizon,
-    )
+    (and on the first step of every episode, and with an `event_key` on every event step), querying
+    only the envs that need a new chunk."""
+    kwargs = dict(n_steps=pred_horizon, action_keys=["action"], chunk_keys=["action_chunk"])
+    if event_key is None:
+        return MultiStepActorWrapper(policy, replan_interval=action_horizon, **kwargs)
+    return EventReplanWrapper(policy, event_key, replan_interval=action_horizon, **kwargs)

@@ -25,6 +25,8 @@ class DiffusionPolicyConfig:
     action_low / action_high: the bounds sampled actions are clipped to after unnormalization
     (e.g. the env's action spec); empty means the training data's per-dimension range.
     condition / condition_kwargs: which `CONDITION_ENCODERS` entry builds the condition vector.
+    replan_on_events: the chunk executor also re-plans on the env's event steps (a grasp change,
+    an attempt), for the envs that had one (a domain that writes an event key: the door).
     """
 
     obs_dim: int
@@ -44,6 +46,7 @@ class DiffusionPolicyConfig:
     action_high: tuple[float, ...] = ()
     condition: str = "observation_window"
     condition_kwargs: dict[str, Any] = field(default_factory=dict)
+    replan_on_events: bool = False
 
     def __post_init__(self):
         self.down_dims = tuple(int(d) for d in self.down_dims)

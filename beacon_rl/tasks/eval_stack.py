@@ -20,7 +20,7 @@ from tensordict.utils import NestedKey
 from torchrl.envs import CatFrames, CatTensors, DTypeCastTransform, TransformedEnv, UnsqueezeTransform
 
 from beacon_rl.modules.action_chunks import chunk_executor_transforms, chunked_policy, observation_window_transforms
-from beacon_rl.tasks import make_recording_env
+from beacon_rl.tasks import make_recording_env, task
 from beacon_rl.tasks.row_spec import RowSpec
 
 WINDOW = "window"
@@ -84,6 +84,12 @@ class PolicyInputs(TensorDictModuleBase):
 
 
 def eval_policy(policy, row: RowSpec) -> TensorDictModuleBase:
-    """The per-step policy of a trained diffusion policy on the row's eval env: chunks replayed T_a steps."""
+    """The per-step policy of a trained diffusion policy on the row's eval env: chunks replayed T_a steps
+    (re-planned early on the domain's event steps when the policy's config says so)."""
     c = policy.config
-    return chunked_policy(PolicyInputs(policy, row.window_keys), c.action_horizon, c.pred_horizon)
+    event_key = None
+    if c.replan_on_events:
+        event_key = getattr(task(row.domain), "REPLAN_EVENT_KEY", None)  # the domains that write one
+        if event_key is None:
+            raise ValueError(f"replan_on_events: the {row.domain} domain writes no event key to re-plan on")
+    return chunked_policy(PolicyInputs(policy, row.window_keys), c.action_horizon, c.pred_horizon, event_key)

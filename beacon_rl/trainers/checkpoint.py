@@ -86,11 +86,14 @@ def load_policy(
     row: str | None = None,
     sampler: str | None = None,
     num_inference_steps: int | None = None,
+    action_horizon: int | None = None,
+    replan_on_events: bool | None = None,
 ) -> DiffusionPolicy:
     """The EMA policy of a checkpoint, in eval mode, ready for rollouts.
 
     `sampler` / `num_inference_steps` override the stored sampling choice (e.g. DDIM-10 for a
-    policy trained and stored with DDPM); `row`, when given, must match the checkpoint's row.
+    policy trained and stored with DDPM), `action_horizon` (T_a) / `replan_on_events` the stored
+    chunk execution; `row`, when given, must match the checkpoint's row.
     """
     state = read_checkpoint(path)
     check_checkpoint_matches(state, path, row=row)
@@ -99,6 +102,10 @@ def load_policy(
         config_dict["sampler"] = sampler
     if num_inference_steps is not None:
         config_dict["num_inference_steps"] = num_inference_steps
+    if action_horizon is not None:
+        config_dict["action_horizon"] = action_horizon
+    if replan_on_events is not None:
+        config_dict["replan_on_events"] = replan_on_events
     policy = DiffusionPolicy(DiffusionPolicyConfig.from_dict(config_dict))
     policy.load_state_dict(state["ema"]["model"])
     return policy.eval().requires_grad_(False)
