@@ -96,3 +96,16 @@ def test_replan_event_marks_grasp_changes_and_attempts():
         events.append(td["replan_event"][:, 0].tolist())
     # grasp (env 1 closes on nothing: no change), hold, handle turn, pull, release
     assert events == [[True, False], [False, False], [True, False], [True, False], [True, False]]
+
+
+def test_progress_group_is_the_set_latch_angle_and_p_stays_proprioception():
+    row = door.make_row("PTHBS")
+    assert row.train_keys[-1] == "latch_angle" and row.demos == "door_belief"
+    assert door.make_row("PTHO").demos == "door_oracle" and get_row("P").train_keys == ("proprio",)
+    env = make_row_env(row, 2, CONFIG, 0)
+    check_env_specs(env, seed=0)
+    td = env.rollout(3)["next"]
+    assert td["observation"].shape[-1] == door.observation_size("PTHBS") == 59
+    torch.testing.assert_close(td["observation"][..., -1:], td["latch_angle"])
+    with pytest.raises(ValueError, match="unknown feature groups"):
+        door.make_row("PTHX")
