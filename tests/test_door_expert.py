@@ -89,8 +89,8 @@ def test_handle_turn_pull_and_approach():
     assert td["action"][0, 2].item() == 5.5 and td["action"][0, 4].item() == 0.0
     # env 2 is free and far from the handle: open gripper, full-speed step towards it
     assert td["action"][2].tolist() == [2.0, -2.0, 0.0, -1.0, 0.0]
-    # env 3 is 1.8 cm from the handle, within the 2 cm grasp radius: close now, no move
-    assert td["action"][3].tolist() == [0.0, 0.0, 0.0, 1.0, 0.0]
+    # env 3 is 1.8 cm from the handle, within reach: it steps onto the handle first (closing there, not at the radius)
+    assert td["action"][3].tolist() == [-1.0, 1.5, 0.0, -1.0, 0.0]
     td = expert(_obs([HANDLE], latch_ccw, _side(1.0), latch=95.0, handle=90.0))
     assert td["action"][0].tolist() == [0.0, 0.0, 5.0, 1.0, 1.0]  # past the cover: pull while turning on
     td = expert(_obs([HANDLE], latch_ccw, _side(1.0), latch=95.0, handle=95.0))

@@ -7,8 +7,8 @@ belief mass there (the outer edge of the farthest bin with mass), moves to the h
 turns it the same way past the handle belief, then pulls until the door opens.
 
 Margins, so that a policy that drifts a little meets states the demonstrations show: it
-closes the gripper as soon as the part is within the grasp radius, turns `margin` degrees
-past the cover angle, and pulls as soon as the held handle is past the cover angle. Like a
+turns `margin` degrees past the cover angle and pulls as soon as the held handle is past
+the cover angle. (A gripper closed on nothing is reopened, a wrong part released.) Like a
 human operator, it does not follow one fixed plan: in a seeded `handle_first` share of the
 episodes it first tries the handle (one attempt, in its seeded direction) before the latch,
 so proprioception alone does not tell which part comes next.
@@ -117,7 +117,10 @@ class BeliefDoorExpert(TensorDictModuleBase):
         goal_xy = torch.where((goal == LATCH)[:, None], self.latch_xy, self.handle_xy)
         holding_goal = held == goal
         free = held == NONE
-        near = (goal_xy - ee).norm(dim=-1) <= c.grasp_radius
+        # close once on the part (a step lands on it from within max_move), not as soon as it is in reach:
+        # closing at first reach puts the demonstrations' grasps at the 2 cm radius itself (measured:
+        # median 2.0 cm), where an imitating policy closes on nothing half the time
+        near = (goal_xy - ee).norm(dim=-1) <= 0.5 * c.grasp_radius
         grasp_now = free & ~closed & near  # closing now grasps the goal part
         grip = torch.where(holding_goal | grasp_now, 1.0, -1.0)  # otherwise open: release the other part / reopen
         move = (goal_xy - ee).clamp(-c.max_move, c.max_move) * (~holding_goal & ~grasp_now)[:, None]
