@@ -201,7 +201,8 @@ def test_every_registered_demonstrator_builds_for_its_domain():
     from beacon_rl.tasks import env_config
 
     assert demonstrator_names("stalk") == ["belief", "belief_markov", "privileged"] and demonstrator_names("door") == [
-        "belief"
+        "belief",
+        "oracle",
     ]
     for domain, name in DEMONSTRATORS:
         policy = make_demonstrator(domain, name, env_config(domain), seed=0)
