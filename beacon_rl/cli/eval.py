@@ -37,6 +37,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--sampler", choices=SAMPLERS, default=None, help="override the stored sampler")
     parser.add_argument(
+        "--action-horizon", type=positive_int, default=None, help="override the stored T_a (steps per chunk)"
+    )
+    parser.add_argument(
+        "--replan-on-events",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="also re-plan on event steps (door: grasp change, attempt); default: the stored choice",
+    )
+    parser.add_argument(
         "--inference-steps",
         type=positive_int,
         default=None,
@@ -72,7 +81,13 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.particles is not None and row.domain != "stalk":
         raise UserError(f"--particles sets the stalk's particle filter; row {row.name!r} is a {row.domain} row")
-    policy = load_policy(args.checkpoint, sampler=args.sampler, num_inference_steps=args.inference_steps)
+    policy = load_policy(
+        args.checkpoint,
+        sampler=args.sampler,
+        num_inference_steps=args.inference_steps,
+        action_horizon=args.action_horizon,
+        replan_on_events=args.replan_on_events,
+    )
     particles = args.particles if args.particles is not None else checkpoint_particles(state)
     config = env_config(row.domain, k)
     if args.max_steps is not None:
@@ -103,6 +118,8 @@ def run(args: argparse.Namespace) -> int:
         "particles": particles if row.domain == "stalk" else None,
         "sampler": policy.config.sampler,
         "inference_steps": policy.config.num_inference_steps,
+        "action_horizon": policy.config.action_horizon,
+        "replan_on_events": policy.config.replan_on_events,
     }
     write_json(out / "config.json", run_config)
     write_json(out / "metrics.json", metrics)
