@@ -21,8 +21,8 @@ from torchrl.envs.utils import step_mdp
 
 from beacon_rl.envs.latched_door import LatchedDoorConfig, LatchedDoorEnv
 from beacon_rl.envs.stalk_align import StalkAlignConfig, StalkAlignEnv
-from beacon_rl.experts.door_probe import DoorProbe
-from beacon_rl.experts.stalk_probe import ProbeScript, belief_errors
+from beacon_rl.experts import make_scripted_policy
+from beacon_rl.experts.stalk_probe import belief_errors
 from beacon_rl.transforms.categorical_belief import CategoricalBelief
 from beacon_rl.transforms.gaussian_summary import GaussianSummary
 from beacon_rl.transforms.particle_belief import ParticleBelief
@@ -45,7 +45,7 @@ def probe_stalk(args: argparse.Namespace) -> int:
     steps, frame_steps = 240, (0, 30, 90, 240)
     config = StalkAlignConfig(max_steps=steps + 1)
     base = StalkAlignEnv(config, num_envs=args.envs, seed=args.seed)
-    probe = ProbeScript(config)
+    probe = make_scripted_policy("stalk", "probe", config)
     belief = [ParticleBelief(1000, gripper=config.gripper, seed=args.seed), GaussianSummary()]
     env = TransformedEnv(base, Compose(InitTracker(), *belief, probe.make_tensordict_primer()))
     td = env.reset()
@@ -113,7 +113,7 @@ def probe_door(args: argparse.Namespace) -> int:
     belief = CategoricalBelief(n_bins=12, epsilon=config.epsilon)
     base = LatchedDoorEnv(config, num_envs=args.envs, seed=args.seed)
     env = TransformedEnv(base, belief)
-    probe = DoorProbe(config, belief.n_bins)
+    probe = make_scripted_policy("door", "probe", config)
     B, n, h = args.envs, belief.n_bins, belief.n_bins // 2
 
     td = env.reset()

@@ -46,8 +46,7 @@ from beacon_rl.experiments.evaluate import (
 from beacon_rl.experiments.rollouts import episode_outcomes
 from beacon_rl.experiments.stats import rate_with_interval
 from beacon_rl.experiments.training import RolloutSelection, train_row
-from beacon_rl.experts import make_demonstrator
-from beacon_rl.experts.billiard import BilliardSearch
+from beacon_rl.experts import make_demonstrator, make_scripted_policy
 from beacon_rl.files import write_json
 from beacon_rl.tasks import DEMO_SETS, DOMAIN_ROWS, ROWS, env_config, make_recording_env, parse_k, record_next_keys
 from beacon_rl.trainers.loggers import finish, log_run, make_logger
@@ -179,7 +178,7 @@ def billiard_traces(preset: Preset, seed: int, progress: bool) -> list[torch.Ten
     config = _config("stalk", preset, "1.0")
     run = run_first_episodes(
         _recording_env_factory("stalk", config, preset.particles),
-        lambda s: BilliardSearch(speed=config.max_translation, seed=s),
+        lambda s: make_scripted_policy("stalk", "billiard", config, s),
         preset.episodes,
         preset.envs,
         seed,

@@ -49,16 +49,51 @@ DEMONSTRATORS = {
 }
 
 
+def _stalk_billiard(config, seed: int):
+    from beacon_rl.experts.billiard import BilliardSearch
+
+    return BilliardSearch(speed=config.max_translation, seed=seed)
+
+
+def _stalk_probe(config, seed: int):
+    from beacon_rl.experts.stalk_probe import ProbeScript
+
+    return ProbeScript(config)  # deterministic: blind
+
+
+def _door_probe(config, seed: int):
+    from beacon_rl.experts.door_probe import DoorProbe
+
+    return DoorProbe(config, n_bins=12)  # deterministic: it follows the recording stack's 12-bin belief
+
+
+# scripted policies that record no demonstrations: the entropy baseline and the filters' showcase probes
+SCRIPTED_POLICIES = {
+    ("stalk", "billiard"): _stalk_billiard,
+    ("stalk", "probe"): _stalk_probe,
+    ("door", "probe"): _door_probe,
+}
+
+
+def _make(registry: dict, kind: str, domain: str, name: str, config, seed: int):
+    if (domain, name) not in registry:
+        known = ", ".join(f"{d}/{n}" for d, n in sorted(registry))
+        raise UserError(f"no {kind} {name!r} for domain {domain!r}; known: {known}")
+    return registry[domain, name](config, seed)
+
+
+def make_scripted_policy(domain: str, name: str, config, seed: int = 0):
+    """The (domain, name) scripted policy of SCRIPTED_POLICIES for an env built from `config`."""
+    return _make(SCRIPTED_POLICIES, "scripted policy", domain, name, config, seed)
+
+
 def demonstrator_names(domain: str) -> list[str]:
     return sorted(name for d, name in DEMONSTRATORS if d == domain)
 
 
 def make_demonstrator(domain: str, name: str, config, seed: int = 0):
     """The (domain, name) demonstrator for an env built from `config`, seeded where it draws anything."""
-    if (domain, name) not in DEMONSTRATORS:
-        known = ", ".join(f"{d}/{n}" for d, n in sorted(DEMONSTRATORS))
-        raise UserError(f"no demonstrator {name!r} for domain {domain!r}; known: {known}")
-    return DEMONSTRATORS[domain, name](config, seed)
+    return _make(DEMONSTRATORS, "demonstrator", domain, name, config, seed)
 
 
-__all__ = ["DEMONSTRATORS", "demonstrator_names", "make_demonstrator"]
+__all__ = ["DEMONSTRATORS", "SCRIPTED_POLICIES", "demonstrator_names", "make_demonstrator", "make_scripted_policy"]

@@ -221,3 +221,21 @@ def test_oracle_fails_an_attempt_only_through_a_slip():
             assert counts["failed"] > 0 and counts["not_a_slip"] == 0  # slips happen (eps = 0.1), nothing else
         else:
             assert counts["not_a_slip"] > 0  # the belief reader explores: its failures are evidence
+
+
+def test_scripted_policies_are_registered_and_unknown_names_are_clear():
+    from beacon_rl.envs.stalk_align import StalkAlignConfig
+    from beacon_rl.experts import SCRIPTED_POLICIES, make_scripted_policy
+    from beacon_rl.experts.billiard import BilliardSearch
+    from beacon_rl.experts.door_probe import DoorProbe
+    from beacon_rl.experts.stalk_probe import ProbeScript
+    from beacon_rl.files import UserError
+
+    assert sorted(SCRIPTED_POLICIES) == [("door", "probe"), ("stalk", "billiard"), ("stalk", "probe")]
+    stalk = StalkAlignConfig()
+    billiard = make_scripted_policy("stalk", "billiard", stalk, seed=3)
+    assert isinstance(billiard, BilliardSearch) and billiard.speed == stalk.max_translation
+    assert isinstance(make_scripted_policy("stalk", "probe", stalk), ProbeScript)
+    assert isinstance(make_scripted_policy("door", "probe", CONFIG), DoorProbe)
+    with pytest.raises(UserError, match="no scripted policy 'billiard' for domain 'door'; known: door/probe"):
+        make_scripted_policy("door", "billiard", CONFIG)
