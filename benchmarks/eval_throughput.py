@@ -21,6 +21,7 @@ from timing import cpu_model  # benchmarks/timing.py (run as scripts)
 
 from beacon_rl.experiments.evaluate import checkpoint_particles, eval_env_factory, evaluate_policy
 from beacon_rl.experiments.showcase import BEACON_ROW, pretrained_checkpoint
+from beacon_rl.seeding import env_seeds
 from beacon_rl.tasks import env_config, get_row
 from beacon_rl.tasks.eval_stack import eval_policy
 from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
@@ -49,9 +50,8 @@ def time_rollout(domain: str, fast: bool, envs: int, steps: int, seed: int) -> d
     policy.fast = fast
     timer = QueryTimer(policy)
     env = eval_env_factory(row, policy, env_config(domain), checkpoint_particles(read_checkpoint(path)))(
-        envs, seed, seed + 1
+        *(env_seeds(seed + stream, envs) for stream in range(3))
     )
-    policy.set_seed(seed + 2)
     with torch.no_grad():
         env.rollout(2, eval_policy(policy, row), break_when_any_done=False)  # warm-up (first query, allocations)
         timer.seconds, timer.calls = 0.0, 0

@@ -52,7 +52,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from beacon_rl.seeding import seed_generator
+from beacon_rl.seeding import Seeds, counter_uniform, env_keys, fold_in
 
 NONE, LATCH, HANDLE = 0, 1, 2
 
@@ -107,18 +107,17 @@ class LatchedDoorEnv(EnvBase):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
     batch_locked = True
 
-    def __init__(
-        self, config: LatchedDoorConfig | None = None, *, num_envs: int = 1, seed: int | None = None, device=None
-    ):
-        """B = `num_envs` doors; `seed` as seeding.seed_generator (None: drawn from torch's global RNG)."""
+    def __init__(self, config: LatchedDoorConfig | None = None, *, num_envs: int = 1, seed: Seeds = None, device=None):
+        """B = `num_envs` doors; `seed`: one per env or an int, as seeding.env_seeds (None: drawn from torch's
+        global RNG). Door b's episodes depend on its own seed only: its scene (at position 0) and its slips
+        (at position t + 1 of step t) come from a counter-based stream keyed by (seed_b, episode number)."""
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.config = config or LatchedDoorConfig()
-        self._generator = torch.Generator(device=self.device)
-        seed_generator(self._generator, seed)
         self._make_specs()
         self._init_state()
+        self._set_seed(seed)
         self._latch_xy = torch.tensor(self.config.latch_pos, device=self.device)
         self._handle_xy = torch.tensor(self.config.handle_pos, device=self.device)
 
@@ -182,11 +181,11 @@ class LatchedDoorEnv(EnvBase):
         self.n_grasp = zeros(dtype=torch.int64)
         self._flags = zeros(4, dtype=torch.bool)  # attempt_H, o_H, attempt_D, o_D of the last step
 
-    def _set_seed(self, seed: int | None) -> None:
-        seed_generator(self._generator, seed)
-
-    def _rand(self, *shape: int) -> torch.Tensor:
-        return torch.rand(*shape, generator=self._generator, device=self.device)
+    def _set_seed(self, seed: Seeds) -> None:
+        B = self.batch_size[0]
+        self._keys = env_keys(seed, B, self.device)
+        self._episodes = torch.zeros(B, dtype=torch.int64, device=self.device)
+        self._episode_key = torch.zeros_like(self._keys)  # set at each reset
 
     # ---------------------------------------------------------------- reset / step
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
@@ -194,10 +193,13 @@ class LatchedDoorEnv(EnvBase):
         mask = torch.ones(B, dtype=torch.bool, device=self.device)
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(B)
-        magnitude = c.threshold_min + (c.threshold_max - c.threshold_min) * self._rand(B, 2)
-        sign = torch.where(self._rand(B, 2) < 0.5, -1.0, 1.0)
+        self._episode_key = torch.where(mask, fold_in(self._keys, self._episodes), self._episode_key)
+        self._episodes = self._episodes + mask.long()
+        u = counter_uniform(self._episode_key, 0, 6, self.ee.dtype)
+        magnitude = c.threshold_min + (c.threshold_max - c.threshold_min) * u[:, :2]
+        sign = torch.where(u[:, 2:4] < 0.5, -1.0, 1.0)
         x0, x1, y0, y1 = c.start_box
-        start = torch.stack((x0 + (x1 - x0) * self._rand(B), y0 + (y1 - y0) * self._rand(B)), dim=-1)
+        start = torch.stack((x0 + (x1 - x0) * u[:, 4], y0 + (y1 - y0) * u[:, 5]), dim=-1)
         m1 = mask[:, None]
         self.thresholds = torch.where(m1, magnitude * sign, self.thresholds)
         self.ee = torch.where(m1, start, self.ee)
@@ -247,7 +249,8 @@ class LatchedDoorEnv(EnvBase):
         )
         latch_unlocked = past_threshold(self.latch_angle, self.thresholds[:, 0])
         attempt_h = holds_handle & (dpsi.abs() >= c.rotation_attempt)
-        o_h = attempt_h & latch_unlocked & (self._rand(attempt_h.shape[0]) >= c.epsilon)
+        slip = counter_uniform(self._episode_key, self.steps + 1, 2, self.ee.dtype)  # this step's two draws
+        o_h = attempt_h & latch_unlocked & (slip[:, 0] >= c.epsilon)
         self.handle_angle = torch.where(
             o_h, (self.handle_angle + dpsi).clamp(-c.part_limit, c.part_limit), self.handle_angle
         )
@@ -255,7 +258,7 @@ class LatchedDoorEnv(EnvBase):
         # pull: opens the door only with both parts unlocked, unless it slips
         handle_unlocked = past_threshold(self.handle_angle, self.thresholds[:, 1])
         attempt_d = holds_handle & pull_cmd
-        o_d = attempt_d & latch_unlocked & handle_unlocked & (self._rand(attempt_d.shape[0]) >= c.epsilon)
+        o_d = attempt_d & latch_unlocked & handle_unlocked & (slip[:, 1] >= c.epsilon)
         self.door_angle = self.door_angle + o_d.float() * c.door_pull_step
         self._flags = torch.stack((attempt_h, o_h, attempt_d, o_d), dim=-1)
 

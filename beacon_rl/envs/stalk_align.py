@@ -31,7 +31,7 @@ from beacon_rl.envs.geometry import (
     rotate,
     stalk_angle,
 )
-from beacon_rl.seeding import seed_generator
+from beacon_rl.seeding import Seeds, counter_normal, counter_uniform, env_keys, fold_in
 
 NO_CONTACT = -1
 
@@ -175,10 +175,10 @@ class StalkAlignEnv(EnvBase):
 
     batch_locked = True
 
-    def __init__(
-        self, config: StalkAlignConfig | None = None, *, num_envs: int = 1, seed: int | None = None, device=None
-    ):
-        """B = `num_envs` stalks; `seed` as seeding.seed_generator (None: drawn from torch's global RNG)."""
+    def __init__(self, config: StalkAlignConfig | None = None, *, num_envs: int = 1, seed: Seeds = None, device=None):
+        """B = `num_envs` stalks; `seed`: one per env or an int, as seeding.env_seeds (None: drawn from torch's
+        global RNG). Env b's episodes depend on its own seed only: each reset draws its scene from a
+        counter-based stream keyed by (seed_b, episode number of env b)."""
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         config = StalkAlignConfig() if config is None else config
@@ -186,7 +186,6 @@ class StalkAlignEnv(EnvBase):
         self.config = config
         self._k_range = config.k_range
         self._contact_probe = PymunkContact(config.contact_tolerance)
-        self._rng = torch.Generator(device=self.device)
         self._set_seed(seed)
         self._make_specs()
         B, dev = num_envs, self.device
@@ -237,25 +236,28 @@ class StalkAlignEnv(EnvBase):
         self.reward_spec = Unbounded(shape=(*B, 1), device=dev)
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=B, device=dev)
 
-    def _set_seed(self, seed: int | None) -> None:
-        seed_generator(self._rng, seed)
+    def _set_seed(self, seed: Seeds) -> None:
+        B = self.batch_size[0]
+        self._keys = env_keys(seed, B, self.device)
+        self._episodes = torch.zeros(B, dtype=torch.int64, device=self.device)
 
     # ----------------------------------------------------------------- reset
-    def _uniform(self, lo: float, hi: float, *shape: int) -> torch.Tensor:
-        return lo + (hi - lo) * torch.rand(*shape, generator=self._rng, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         B, c = self.batch_size[0], self.config
         mask = None if tensordict is None else tensordict.get("_reset", None)
         mask = torch.ones(B, dtype=torch.bool, device=self.device) if mask is None else mask.reshape(B)
-        # Draws cover every row (so the random stream does not depend on the mask); only masked rows are kept.
-        centre = self._uniform(*c.centre_range, B, 2)
-        length = self._uniform(*c.length_range, B)
-        radius = self._uniform(*c.radius_range, B)
-        phi = torch.deg2rad(self._uniform(*c.angle_range_deg, B))
-        k = self._uniform(*self._k_range, B, 1)
+        # Each row's scene comes from its own stream at its episode number; only masked rows are kept.
+        key = fold_in(self._keys, self._episodes)
+        u = counter_uniform(key, 0, 6, self._truth.dtype)
+        span = lambda lo_hi, col: lo_hi[0] + (lo_hi[1] - lo_hi[0]) * u[:, col]  # noqa: E731
+        centre = torch.stack((span(c.centre_range, 0), span(c.centre_range, 1)), -1)
+        length, radius = span(c.length_range, 2), span(c.radius_range, 3)
+        phi = torch.deg2rad(span(c.angle_range_deg, 4))
+        k = span(self._k_range, 5)[:, None]
         std = k * torch.tensor(c.prior_std, device=self.device)
-        noise = std * torch.randn(B, 5, generator=self._rng, device=self.device)
+        noise = std * counter_normal(key, 1, 5, self._truth.dtype)
+        self._episodes = self._episodes + mask.long()
         estimate = encode_stalk(
             centre + noise[:, :2],
             (length + noise[:, 2]).clamp_min(c.min_estimate_length),

@@ -2,10 +2,12 @@
 
 Episodes run in batches of B envs (the row's eval stack, tasks/eval_stack.py) through a TorchRL
 Collector; every env contributes its first episode, whatever its length (rollouts.first_episodes),
-so the rates are over all N episodes, not over the first ones to finish. Batch i seeds its env,
-its particle filter and the policy's sampling noise from (seed, i) on streams of their own, so
-one seed gives every row the same N initial states (for a given B), never those of the
-demonstrations recorded with that seed.
+so the rates are over all N episodes, not over the first ones to finish. Episode i's scene, its
+particle filter's draws and the policy's sampling noise come from seeds of (seed, i) on streams of
+their own (one per env of its batch: seeding.env_seeds), so one seed gives every row the same N
+episodes whatever the batch size B and the number of worker processes (up to float summation
+order, which may depend on torch's thread count), never those of the demonstrations recorded with
+that seed.
 
 Metrics (metrics.json), over the N episodes, at each one's last step:
 - stalk: success and insertion rates with 95% Wilson intervals, steps, the final dist_cm and
@@ -55,8 +57,9 @@ DOOR_METRICS = (
     "dtheta_L_mean",
     "n_grasp_mean",
 )
-# seed streams of an evaluation batch (collect.derive_seed uses 0-2 for the demonstrations)
-ENV_STREAM, FILTER_STREAM, POLICY_STREAM, SHOWCASE_STREAM = 3, 4, 5, 6
+# seed streams of an evaluation episode (env, filter, policy noise) or batch (a policy's own generator,
+# the showcase); collect.derive_seed uses 0-2 for the demonstrations
+ENV_STREAM, FILTER_STREAM, POLICY_STREAM, SHOWCASE_STREAM, NOISE_STREAM = 3, 4, 5, 6, 7
 
 
 def run_first_episodes(
@@ -71,35 +74,39 @@ def run_first_episodes(
     progress: bool = True,
     workers: int = 1,
 ) -> list:
-    """N first episodes over ceil(N / B) seeded batches: make_env(size, env_seed, filter_seed), make_policy(seed).
+    """N first episodes over ceil(N / B) batches: make_env(env_seeds, filter_seeds, noise_seeds) builds a
+    batch of len(env_seeds) envs, env b running the episode of those seeds; make_policy(seed) a policy.
 
-    With workers W > 1 each batch of B envs runs as W processes of B / W envs (make_env must then
-    be picklable: a module-level function or a partial of one); worker w of batch i is seeded as
-    batch i * W + w, and the last batch's extra episodes (in env order, not finishing order) are
-    dropped. One seed gives the same N initial states for the same B and W.
+    Episode i gets derive_seed(seed, i, stream) on the env, filter and noise streams, so its outcome
+    does not depend on B or W. With workers W > 1 each batch of B envs runs as W processes of B / W
+    envs (make_env must then be picklable: a module-level function or a partial of one); the last
+    batch's extra episodes (indices N and above, in env order) are dropped. A policy with a generator
+    of its own (make_policy's seed is derive_seed(seed, batch, POLICY_STREAM)) still depends on the batch.
     """
     if episodes < 1 or num_envs < 1:
         raise ValueError(f"episodes and envs must be >= 1, got {episodes} and {num_envs}")
     if workers < 1 or num_envs % workers:
         raise ValueError(f"workers must be >= 1 and divide the batch size B = {num_envs}, got {workers}")
+
+    def seeds(first: int, count: int) -> tuple[list[int], list[int], list[int]]:
+        ids = range(first, first + count)
+        return tuple(
+            [derive_seed(seed, i, stream) for i in ids] for stream in (ENV_STREAM, FILTER_STREAM, NOISE_STREAM)
+        )
+
     out = []
     bar = tqdm(total=episodes, desc=desc, unit="ep", disable=not progress)
     for batch in range(math.ceil(episodes / num_envs)):
-        size = min(num_envs, episodes - len(out))
+        first, size = len(out), min(num_envs, episodes - len(out))
         policy = make_policy(derive_seed(seed, batch, POLICY_STREAM))
         with torch.no_grad():
             if workers == 1:
-                env = make_env(size, derive_seed(seed, batch, ENV_STREAM), derive_seed(seed, batch, FILTER_STREAM))
+                env = make_env(*seeds(first, size))
                 out += first_episodes(env, policy, keys=keys, next_keys=next_keys, progress=bar)
                 env.close()
             else:
-                per, ids = num_envs // workers, range(batch * workers, (batch + 1) * workers)
-                factories = [
-                    functools.partial(
-                        make_env, per, derive_seed(seed, i, ENV_STREAM), derive_seed(seed, i, FILTER_STREAM)
-                    )
-                    for i in ids
-                ]
+                per = num_envs // workers
+                factories = [functools.partial(make_env, *seeds(first + w * per, per)) for w in range(workers)]
                 out += first_episodes(
                     factories, policy, keys=keys, next_keys=next_keys, progress=bar, envs_per_worker=per
                 )[:size]
@@ -156,23 +163,24 @@ def door_metrics(episodes: list) -> dict:
 METRICS = {"stalk": stalk_metrics, "door": door_metrics}
 
 
-def _make_row_env(row: RowSpec, config, particles: int, policy_config, size: int, env_seed: int, filter_seed: int):
+def _make_row_env(row: RowSpec, config, particles: int, policy_config, env_seeds, filter_seeds, noise_seeds):
     c = policy_config
     return make_eval_env(
         row,
-        size,
+        len(env_seeds),
         config,
-        env_seed,
+        env_seeds,
         c.obs_horizon,
         c.pred_horizon,
         c.action_dim,
         particles=particles,
-        filter_seed=filter_seed,
+        filter_seed=filter_seeds,
+        noise_seed=noise_seeds,
     )
 
 
 def eval_env_factory(row: RowSpec, policy, config, particles: int = 1000) -> Callable:
-    """make_env(size, env_seed, filter_seed) building the row's eval stack (base env `config`) for
+    """make_env(env_seeds, filter_seeds, noise_seeds) building the row's eval stack (base env `config`) for
     `policy`; a partial of a module-level function, so worker processes can unpickle it."""
     return functools.partial(_make_row_env, row, config, particles, policy.config)
 
@@ -205,8 +213,7 @@ def evaluate_policy(
     make_env = eval_env_factory(row, policy, config, particles)
     step_policy = eval_policy(policy, row)
 
-    def make_policy(policy_seed):
-        policy.set_seed(policy_seed)
+    def make_policy(_batch_seed):  # the policy's noise is keyed per episode by the eval env (NoiseKeys)
         return step_policy
 
     next_keys = (*record_next_keys(row.domain), ENTROPY)

@@ -137,8 +137,10 @@ def billiard_traces(preset: Preset, seed: int, progress: bool) -> list[torch.Ten
     """Entropy traces of the billiard search on the stalk's evaluation episodes (k = 1.0, same seeds)."""
     config = _config("stalk", preset, "1.0")
 
-    def make_env(size, env_seed, filter_seed):
-        return make_recording_env("stalk", size, config, env_seed, filter_seed=filter_seed, particles=preset.particles)
+    def make_env(env_seeds, filter_seeds, _noise_seeds):
+        return make_recording_env(
+            "stalk", len(env_seeds), config, env_seeds, filter_seed=filter_seeds, particles=preset.particles
+        )
 
     run = run_first_episodes(
         make_env,

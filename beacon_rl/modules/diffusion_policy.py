@@ -14,8 +14,11 @@ from beacon_rl.modules.condition_encoder import CONDITION_ENCODERS
 from beacon_rl.modules.noise_schedules import DDIMSchedule, DDPMSchedule
 from beacon_rl.modules.normalizer import MinMaxNormalizer
 from beacon_rl.modules.unet1d import ConditionalUnet1D
+from beacon_rl.seeding import counter_normal, fold_in
+from beacon_rl.transforms.noise_keys import NOISE_KEY, NOISE_STEP_KEY
 
 SAMPLERS = ("ddpm", "ddim")
+KEYED_BLOCK = 16  # rows per denoiser call when sampling with noise keys (see sample_chunk)
 
 
 @dataclass
@@ -81,7 +84,10 @@ class DiffusionPolicy(TensorDictModuleBase):
     Reads the encoder's keys ("observation": the [T_o, obs_dim] window by default) and writes
     "action_chunk" [T_p, act_dim] (unnormalized, clipped to the action bounds) and "action"
     (the chunk's first action). `loss(sample_td)` is the DDPM training objective.
-    Sampling draws from `self.generator` when one is set (`set_seed`), so a seed fixes the actions.
+    Sampling noise: when the TensorDict carries NOISE_KEY and NOISE_STEP_KEY (transforms.NoiseKeys: an
+    env's episode key and its step in the episode), env b's noise is the counter-based draw of
+    (key_b, step_b, denoising step), so its actions do not depend on which other envs are queried with
+    it; otherwise it comes from `generator`, else from `self.generator` when one is set (`set_seed`).
     `fast` (default True) runs the U-Net's fast path (`ConditionalUnet1D.prepare` / `denoise`: the
     condition's FiLM share and the timesteps' embeddings computed once per query); False runs the
     plain module forward at every step, the reference the tests and benchmarks compare it with.
@@ -94,6 +100,7 @@ class DiffusionPolicy(TensorDictModuleBase):
             obs_dim=config.obs_dim, obs_horizon=config.obs_horizon, **config.condition_kwargs
         )
         self.in_keys = list(self.condition_encoder.in_keys)
+        self.noise_keys = [NOISE_KEY, NOISE_STEP_KEY]  # read when present (see the class docstring)
         self.out_keys = ["action_chunk", "action"]
         self.action_normalizer = MinMaxNormalizer(config.action_dim)
         self.noise_net = ConditionalUnet1D(
@@ -158,12 +165,35 @@ class DiffusionPolicy(TensorDictModuleBase):
 
     @torch.no_grad()
     def sample_chunk(self, td: TensorDictBase, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Denoise pure Gaussian noise into an unnormalized action chunk [*batch, T_p, act_dim]."""
-        generator = generator if generator is not None else self.generator
+        """Denoise pure Gaussian noise into an unnormalized action chunk [*batch, T_p, act_dim].
+
+        With noise keys (see the class docstring) the rows run in blocks of exactly KEYED_BLOCK (the
+        last one padded with copies of its last row): CPU BLAS and oneDNN kernels pick their summation
+        order by batch size, so a row's floats, and then its episode, would depend on how many envs
+        are queried with it.
+        """
         batch = td.batch_size
-        cond = self.condition_encoder(td.reshape(-1))
+        flat = td.reshape(-1)
+        key, step = flat.get(NOISE_KEY, None), flat.get(NOISE_STEP_KEY, None)
+        if key is None or step is None:
+            action = self._denoise(flat, generator if generator is not None else self.generator, None)
+        else:
+            rows, block = flat.shape[0], KEYED_BLOCK
+            padded = torch.cat((torch.arange(rows), torch.full(((-rows) % block,), rows - 1))).to(key.device)
+            query = fold_in(key.reshape(-1), step.reshape(-1))
+            action = torch.cat([self._denoise(flat[index], None, query[index]) for index in padded.split(block)])[:rows]
+        return action.reshape(*batch, *action.shape[1:])
+
+    def _denoise(self, flat: TensorDictBase, generator: torch.Generator | None, keys: torch.Tensor | None):
+        """Chunks [b, T_p, act_dim] of the rows of `flat`, their noise from `generator` or, with `keys` [b],
+        counter_normal(keys, i) at sampling position i (0: the initial draw, i > 0: step i's)."""
+        cond = self.condition_encoder(flat)
         shape = (cond.shape[0], self.config.pred_horizon, self.config.action_dim)
-        x = torch.randn(shape, generator=generator, device=cond.device, dtype=cond.dtype)
+
+        def keyed(i: int) -> torch.Tensor:
+            return counter_normal(keys, i, shape[1] * shape[2], cond.dtype).reshape(shape)
+
+        x = torch.randn(shape, generator=generator, device=cond.device, dtype=cond.dtype) if keys is None else keyed(0)
         timesteps = self.sample_schedule.timesteps()
         if self.fast:
             plan = self.noise_net.prepare(cond)
@@ -173,14 +203,13 @@ class DiffusionPolicy(TensorDictModuleBase):
                 eps = self.noise_net.denoise(plan, x, step_films[i : i + 1])
             else:
                 eps = self.noise_net(x, torch.full((1,), t, device=cond.device, dtype=torch.long), cond)
-            x = self.sample_schedule.step(eps, t, x, generator)
+            x = self.sample_schedule.step(eps, t, x, generator, None if keys is None else keyed(i + 1))
         action = self.action_normalizer.unnormalize(x.clamp(-1, 1))
         if self.action_low.numel():
             low, high = self.action_low, self.action_high
         else:
             low, high = self.action_normalizer.data_min, self.action_normalizer.data_max
-        action = torch.maximum(torch.minimum(action, high), low)
-        return action.reshape(*batch, *shape[1:])
+        return torch.maximum(torch.minimum(action, high), low)
 
     def forward(self, tensordict: TensorDictBase, generator: torch.Generator | None = None) -> TensorDictBase:
         chunk = self.sample_chunk(tensordict, generator)

@@ -76,13 +76,20 @@ class DDPMSchedule:
         return list(range(self.num_train_steps - 1, -1, -1))
 
     def step(
-        self, eps: torch.Tensor, t: int, x_t: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        eps: torch.Tensor,
+        t: int,
+        x_t: torch.Tensor,
+        generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """One ancestral step x_t -> x_{t-1}; no noise is added at t = 0."""
+        """One ancestral step x_t -> x_{t-1}; no noise is added at t = 0. `noise` (like x_t), when given,
+        is the step's standard normal draw; otherwise it comes from `generator`."""
         mean, var = self.posterior_mean_variance(self.predict_x0(x_t, eps, t), x_t, t)
         if t == 0:
             return mean
-        noise = torch.randn(x_t.shape, generator=generator, device=x_t.device, dtype=x_t.dtype)
+        if noise is None:
+            noise = torch.randn(x_t.shape, generator=generator, device=x_t.device, dtype=x_t.dtype)
         return mean + var.sqrt() * noise
 
 
@@ -116,7 +123,12 @@ class DDIMSchedule(DDPMSchedule):
         return list(self._timesteps)
 
     def step(
-        self, eps: torch.Tensor, t: int, x_t: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        eps: torch.Tensor,
+        t: int,
+        x_t: torch.Tensor,
+        generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
         t_prev = self._prev[t]
         abar = self._at(self.alphas_cumprod, t, x_t)
@@ -126,6 +138,7 @@ class DDIMSchedule(DDPMSchedule):
         sigma2 = self.eta**2 * (1 - abar_prev) / (1 - abar) * (1 - abar / abar_prev)
         x_prev = abar_prev.sqrt() * x0 + (1 - abar_prev - sigma2).clamp(min=0).sqrt() * eps
         if self.eta > 0 and t_prev >= 0:
-            noise = torch.randn(x_t.shape, generator=generator, device=x_t.device, dtype=x_t.dtype)
+            if noise is None:
+                noise = torch.randn(x_t.shape, generator=generator, device=x_t.device, dtype=x_t.dtype)
             x_prev = x_prev + sigma2.sqrt() * noise
         return x_prev

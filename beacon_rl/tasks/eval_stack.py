@@ -8,7 +8,9 @@ every row of a domain meets the same seeded episodes and the same filter, and th
 - the T_o observation window, and for rows that read per-step clouds (`window_keys`) a window of
   each under ("window", *key): the particle filter reads its own last cloud at the next step,
   so the cloud keys themselves must stay single-step; `PolicyInputs` hands the policy the windows;
-- the chunk executor's InitTracker and primer (action_chunks.chunk_executor_transforms).
+- the chunk executor's InitTracker and primer (action_chunks.chunk_executor_transforms);
+- the per-episode keys of the policy's sampling noise (transforms.NoiseKeys), so env b's actions
+  depend on its own `noise_seed` only.
 """
 
 from __future__ import annotations
@@ -20,8 +22,10 @@ from tensordict.utils import NestedKey
 from torchrl.envs import CatFrames, CatTensors, DTypeCastTransform, TransformedEnv, UnsqueezeTransform
 
 from beacon_rl.modules.action_chunks import chunk_executor_transforms, chunked_policy, observation_window_transforms
+from beacon_rl.seeding import Seeds
 from beacon_rl.tasks import make_recording_env
 from beacon_rl.tasks.row_spec import RowSpec
+from beacon_rl.transforms.noise_keys import NoiseKeys
 
 WINDOW = "window"
 
@@ -31,7 +35,7 @@ def window_key(key: NestedKey) -> tuple:
     return (WINDOW, *((key,) if isinstance(key, str) else key))
 
 
-def make_row_env(row: RowSpec, num_envs: int, config, seed: int, particles: int = 1000, filter_seed: int = 0):
+def make_row_env(row: RowSpec, num_envs: int, config, seed: Seeds, particles: int = 1000, filter_seed: Seeds = 0):
     """The recording stack of the row's domain plus the row's float "observation" (in the row's key order)."""
     env = make_recording_env(row.domain, num_envs, config, seed, filter_seed=filter_seed, particles=particles)
     if row.domain == "stalk":
@@ -44,14 +48,16 @@ def make_eval_env(
     row: RowSpec,
     num_envs: int,
     config,
-    seed: int,
+    seed: Seeds,
     obs_horizon: int,
     pred_horizon: int,
     action_dim: int,
     particles: int = 1000,
-    filter_seed: int = 0,
+    filter_seed: Seeds = 0,
+    noise_seed: Seeds = 0,
 ) -> TransformedEnv:
-    """The batched evaluation env of `row` (see the module docstring); `config` is the base env's."""
+    """The batched evaluation env of `row` (see the module docstring); `config` is the base env's. Each seed
+    is one per env or an int (seeding.env_seeds)."""
     env = make_row_env(row, num_envs, config, seed, particles=particles, filter_seed=filter_seed)
     for transform in observation_window_transforms(obs_horizon):
         env.append_transform(transform)
@@ -63,11 +69,13 @@ def make_eval_env(
         )
     for transform in chunk_executor_transforms(pred_horizon, action_dim):
         env.append_transform(transform)
+    env.append_transform(NoiseKeys(noise_seed))
     return env
 
 
 class PolicyInputs(TensorDictModuleBase):
-    """Runs `policy` on its input keys, reading each of `window_keys` from its ("window", ...) copy."""
+    """Runs `policy` on its input keys, reading each of `window_keys` from its ("window", ...) copy, plus
+    the `noise_keys` it declares, when the env carries them."""
 
     def __init__(self, policy: TensorDictModuleBase, window_keys=()):
         super().__init__()
@@ -77,6 +85,7 @@ class PolicyInputs(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         inputs = tensordict.select(*(k for k in self.policy.in_keys if k not in self.window_keys))
+        inputs.update(tensordict.select(*getattr(self.policy, "noise_keys", ()), strict=False))
         for key in self.window_keys:
             inputs.set(key, tensordict.get(window_key(key)))
         out = self.policy(inputs)

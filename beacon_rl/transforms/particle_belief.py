@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -57,6 +58,7 @@ from beacon_rl.envs.geometry import (
     stalk_params,
     stalk_state,
 )
+from beacon_rl.seeding import Seeds, env_generators
 from beacon_rl.transforms.refilter import refilter
 from beacon_rl.transforms.resampling import systematic_draw
 
@@ -103,27 +105,37 @@ def effective_sample_size(weights: torch.Tensor) -> torch.Tensor:
 
 
 class FilterDraws:
-    """Every random number of one filter update comes from here: uniform offsets for the
-    systematic draws and standard normals for the prior draws and roughening."""
+    """Every random number of the filter comes from here: uniform offsets for the systematic draws and
+    standard normals for the prior draws and roughening. Row r draws from its own generator
+    (`generators[r]`), so its numbers depend on its own stream only, not on the other rows nor on how
+    many there are; `rows(index)` hands a subset of rows their generators. The loop runs over generator
+    calls only: one per row and draw."""
 
-    def __init__(self, generator: torch.Generator | None, dtype: torch.dtype, device: torch.device):
-        self.generator, self.dtype, self.device = generator, dtype, device
+    def __init__(self, generators: Sequence[torch.Generator | None], dtype: torch.dtype, device: torch.device):
+        self.generators, self.dtype, self.device = list(generators), dtype, device
 
-    def uniform(self, *shape: int) -> torch.Tensor:
-        return torch.rand(shape, generator=self.generator, device=self.device, dtype=self.dtype)
+    def rows(self, index: torch.Tensor) -> FilterDraws:
+        return FilterDraws([self.generators[i] for i in index.tolist()], self.dtype, self.device)
 
-    def normal(self, *shape: int) -> torch.Tensor:
-        return torch.randn(shape, generator=self.generator, device=self.device, dtype=self.dtype)
+    def uniform(self, *shape: int, dim: int = 0) -> torch.Tensor:
+        """U(0, 1) draws, `shape` per row, rows stacked along `dim`."""
+        kw = dict(device=self.device, dtype=self.dtype)
+        return torch.stack([torch.rand(shape, generator=g, **kw) for g in self.generators], dim)
+
+    def normal(self, *shape: int, dim: int = 0) -> torch.Tensor:
+        """N(0, 1) draws, `shape` per row, rows stacked along `dim`."""
+        kw = dict(device=self.device, dtype=self.dtype)
+        return torch.stack([torch.randn(shape, generator=g, **kw) for g in self.generators], dim)
 
 
 def systematic_resample(weights: torch.Tensor, num: int, draws: FilterDraws) -> torch.Tensor:
     """Indices [B, num] drawn from weights [B, N] by systematic resampling, one random offset per row."""
-    return systematic_draw(weights, num, draws.uniform(weights.shape[0]))
+    return systematic_draw(weights, num, draws.uniform())
 
 
 def draw_around(estimate: torch.Tensor, std: torch.Tensor, num: int, draws: FilterDraws) -> torch.Tensor:
     """num particles [B, num, 6] around estimate [B, 6], Gaussian with std [B, 5] in (c_x, c_y, d, phi, r)."""
-    noise = draws.normal(*estimate.shape[:-1], num, 5)
+    noise = draws.normal(num, 5)
     return columns_first(stalk_state(stalk_params(estimate)[..., None, :] + std[..., None, :] * noise))
 
 
@@ -222,10 +234,10 @@ class ParticleFilter:
         return fn(states, segment)
 
     def initial(
-        self, estimate: torch.Tensor, std: torch.Tensor, generator: torch.Generator | None
+        self, estimate: torch.Tensor, std: torch.Tensor, draws: FilterDraws
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(states [B, N, 6], uniform weights [B, N]) drawn around the prior estimate."""
-        states = draw_around(estimate, std, self.num_particles, FilterDraws(generator, estimate.dtype, estimate.device))
+        states = draw_around(estimate, std, self.num_particles, draws)
         return states, torch.full(states.shape[:-1], 1.0 / self.num_particles, dtype=states.dtype, device=states.device)
 
     def update(
@@ -236,7 +248,7 @@ class ParticleFilter:
         contact: torch.Tensor,
         estimate: torch.Tensor,
         std: torch.Tensor,
-        generator: torch.Generator | None,
+        draws: FilterDraws,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """One step on observation contact [B] at gripper [B, 4]: (states, weights, ess [B], recovered [B]).
 
@@ -244,7 +256,6 @@ class ParticleFilter:
         of the module docstring run on the rows that need them, gathered by index.
         States come back columns-first (see columns_first).
         """
-        draws = FilterDraws(generator, states.dtype, states.device)
         states = columns_first(states)
         contact = contact.long()
         log_prior = weights.log()
@@ -310,7 +321,7 @@ class ParticleFilter:
         by_coordinate = columns_first(states).permute(2, 0, 1)  # [6, rows, n], contiguous
         flat = systematic_resample(weights, n, draws) + torch.arange(0, rows * n, n, device=weights.device)[:, None]
         moved = by_coordinate.reshape(6, rows * n).index_select(1, flat.view(-1)).view(6, rows, n)
-        moved = torch.addcmul(moved, self.roughening * scale.T[..., None], draws.normal(6, rows, n))
+        moved = torch.addcmul(moved, self.roughening * scale.T[..., None], draws.normal(6, n, dim=1))
         moved[2].clamp_(min=0.0)
         moved[5].clamp_(min=0.0)
         moved[3:5] *= (moved[3].square() + moved[4].square()).clamp_min_(1e-18).rsqrt_()
@@ -327,9 +338,15 @@ def _on_rows(rows: torch.Tensor, fn, tensors: tuple[torch.Tensor, ...], *row_arg
         return fn(*tensors, *row_args)
     results = fn(
         *(t.index_select(0, rows) for t in tensors),
-        *(a.index_select(0, rows) if isinstance(a, torch.Tensor) else a for a in row_args),
+        *(_row_subset(a, rows) for a in row_args),
     )
     return tuple(full.index_copy(0, rows, part) for full, part in zip(tensors, results))
+
+
+def _row_subset(arg, rows: torch.Tensor):
+    if isinstance(arg, torch.Tensor):
+        return arg.index_select(0, rows)
+    return arg.rows(rows) if isinstance(arg, FilterDraws) else arg
 
 
 def ensure_composite(spec: Composite, key: str) -> Composite:
@@ -345,8 +362,8 @@ class ParticleBelief(Transform):
     Reads "gripper", "contact", ("prior", "estimate") and ("prior", "std") (the env's k
     already scales that std, so one k governs estimate noise and particle spread); writes
     ("particles", "states"), ("particles", "weights"), ("belief_info", "ess") and
-    ("belief_info", "recovered"); `out_key` names the particle group. `seed` seeds the transform's own generator, so one
-    seed reproduces the particle rollout; `gripper` must match the env's geometry. A reset
+    ("belief_info", "recovered"); `out_key` names the particle group. `seed` (one per env or an int, as
+    seeding.env_seeds) seeds one generator per env, so env b's particles depend on its own seed only; `gripper` must match the env's geometry. A reset
     redraws only the rows in "_reset". `forward` re-filters recorded steps (a [T] or [B, T]
     rollout) and gives back the beliefs a fresh env stack with this seed recorded.
     """
@@ -355,7 +372,7 @@ class ParticleBelief(Transform):
         self,
         num_particles: int = 1000,
         *,
-        seed: int = 0,
+        seed: Seeds = 0,
         out_key: str = "particles",
         **filter_params,
     ):
@@ -367,12 +384,14 @@ class ParticleBelief(Transform):
             out_keys=[self.states_key, self.weights_key, ESS_KEY, RECOVERED_KEY],
         )
         self.seed = seed
-        self._generator: torch.Generator | None = None
+        self._generators: list[torch.Generator] | None = None
 
-    def _rng(self, device: torch.device) -> torch.Generator:
-        if self._generator is None or self._generator.device != torch.device(device):
-            self._generator = torch.Generator(device=device).manual_seed(self.seed)
-        return self._generator
+    def _draws(self, rows: int, dtype: torch.dtype, device: torch.device) -> FilterDraws:
+        """The draws of all `rows` envs, from generators made from `seed` at the first call."""
+        gens = self._generators
+        if gens is None or len(gens) != rows or gens[0].device != torch.device(device):
+            self._generators = env_generators(self.seed, rows, device)
+        return FilterDraws(self._generators, dtype, device)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         """A fresh set around the prior on the rows in "_reset" (all rows without it); the other rows keep theirs."""
@@ -383,9 +402,10 @@ class ParticleBelief(Transform):
         reset = tensordict.get("_reset", None) if tensordict is not None else None
         previous = tensordict.get(self.states_key, None) if tensordict is not None else None
         rows = None if reset is None or previous is None else reset.reshape(-1).nonzero().squeeze(-1)
+        draws = self._draws(flat_est.shape[0], estimate.dtype, estimate.device)
         if rows is not None:
-            flat_est, flat_std = flat_est.index_select(0, rows), flat_std.index_select(0, rows)
-        states, weights = self.filter.initial(flat_est, flat_std, self._rng(estimate.device))
+            flat_est, flat_std, draws = flat_est.index_select(0, rows), flat_std.index_select(0, rows), draws.rows(rows)
+        states, weights = self.filter.initial(flat_est, flat_std, draws)
         ess = torch.full_like(weights[:, 0], float(n))
         recovered = torch.zeros_like(weights[:, 0], dtype=torch.bool)
         if rows is not None:
@@ -397,12 +417,12 @@ class ParticleBelief(Transform):
         return tensordict_reset
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Re-filters recorded steps [..., T] (see refilter) with a generator fresh from `seed`, as a new env stack would."""
-        running, self._generator = self._generator, None
+        """Re-filters recorded steps [..., T] (see refilter) with generators fresh from `seed`, as a new env stack would."""
+        running, self._generators = self._generators, None
         try:
             return refilter(self, tensordict)
         finally:
-            self._generator = running
+            self._generators = running
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         states = tensordict.get(self.states_key)
@@ -420,7 +440,7 @@ class ParticleBelief(Transform):
             next_tensordict.get("contact").reshape(-1),
             estimate.reshape(-1, 6).to(states.dtype),
             std.reshape(-1, 5).to(states.dtype),
-            self._rng(states.device),
+            self._draws(gripper.shape[0], states.dtype, states.device),
         )
         self._write(next_tensordict, batch, *out)
         return next_tensordict

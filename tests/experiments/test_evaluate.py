@@ -1,6 +1,8 @@
 """Evaluation: Wilson intervals, every episode counted once, seeded initial states, metrics.json, billiard."""
 
+import dataclasses
 import json
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -13,12 +15,14 @@ from beacon_rl.experiments.evaluate import (
     DOOR_METRICS,
     ENV_STREAM,
     FILTER_STREAM,
+    NOISE_STREAM,
     STALK_METRICS,
     eval_env_factory,
+    evaluate_policy,
     run_first_episodes,
     stalk_metrics,
 )
-from beacon_rl.experiments.rollouts import first_episodes
+from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
 from beacon_rl.experiments.stats import rate_with_interval, running_mean_std, wilson_interval
 from beacon_rl.experts.billiard import BilliardSearch
 from beacon_rl.seeding import derive_seed
@@ -111,8 +115,8 @@ def test_every_episode_counts_once_whatever_its_length():
     lengths = [1, 3, 7, 21]  # env 0 finishes 21 episodes before env 3 finishes one
     envs = []
 
-    def make_env(size, env_seed, filter_seed):
-        envs.append(LengthsEnv(lengths[:size]))
+    def make_env(env_seeds, filter_seeds, noise_seeds):
+        envs.append(LengthsEnv(lengths[: len(env_seeds)]))
         return envs[-1]
 
     def make_policy(seed):
@@ -146,9 +150,9 @@ def test_every_episode_counts_once_whatever_its_length():
 def test_more_episodes_than_envs_run_in_seeded_batches():
     sizes = []
 
-    def make_env(size, env_seed, filter_seed):
-        sizes.append(size)
-        return LengthsEnv([2] * size)
+    def make_env(env_seeds, filter_seeds, noise_seeds):
+        sizes.append(len(env_seeds))
+        return LengthsEnv([2] * len(env_seeds))
 
     episodes = run_first_episodes(
         make_env,
@@ -167,7 +171,8 @@ def test_more_episodes_than_envs_run_in_seeded_batches():
 def _initial(row_name, seed):
     shapes = SimpleNamespace(config=SimpleNamespace(obs_horizon=2, pred_horizon=4, action_dim=4))
     make_env = eval_env_factory(ROWS[row_name], shapes, env_config("stalk", 1.0), particles=32)
-    td = make_env(3, derive_seed(seed, 0, ENV_STREAM), derive_seed(seed, 0, FILTER_STREAM)).reset()
+    seeds = [[derive_seed(seed, i, stream) for i in range(3)] for stream in (ENV_STREAM, FILTER_STREAM, NOISE_STREAM)]
+    td = make_env(*seeds).reset()
     return td.select("gripper", ("truth", "state"), ("prior", "estimate"), ("particles", "states"))
 
 
@@ -273,15 +278,15 @@ def test_beacon_eval_writes_the_listed_metrics(tmp_path):
         main(["eval", "--checkpoint", str(tmp_path / "missing.pt"), "--out", str(out)])
 
 
-def _door_env(size, env_seed, filter_seed):
+def _door_env(env_seeds, filter_seeds, noise_seeds):
     from beacon_rl.envs.latched_door import LatchedDoorConfig
 
-    return make_recording_env("door", size, LatchedDoorConfig(), env_seed)
+    return make_recording_env("door", len(env_seeds), LatchedDoorConfig(), env_seeds)
 
 
 @pytest.mark.slow
 def test_worker_processes_give_the_episodes_of_their_seeded_envs():
-    """--workers: W processes of B / W envs each; every env's first episode, seeded as batch i * W + w.
+    """--workers: W processes of B / W envs each; every env's first episode, episode i seeded from (seed, i).
 
     The policy holds a torch.Generator, which crashed spawned workers under torch's default sharing
     strategy when the policy was sent as an object; the strategy stays the default throughout."""
@@ -300,13 +305,38 @@ def test_worker_processes_give_the_episodes_of_their_seeded_envs():
     thresholds = [ep["truth", "thresholds"][0] for ep in episodes]
     alone = [
         ep["truth", "thresholds"][0]
-        for w in range(2)
         for ep in first_episodes(
-            _door_env(2, derive_seed(1, w, ENV_STREAM), derive_seed(1, w, FILTER_STREAM)),
+            _door_env([derive_seed(1, i, ENV_STREAM) for i in range(3)], None, None),
             make_policy(0),
             next_keys=("done",),
         )
     ]
-    assert all(torch.equal(a, b) for a, b in zip(thresholds, alone[:3]))
+    assert all(torch.equal(a, b) for a, b in zip(thresholds, alone))
     with pytest.raises(ValueError, match="divide"):
         run_first_episodes(_door_env, make_policy, 3, 4, seed=1, workers=3)
+
+
+def _per_episode(evaluation) -> list:
+    """Each episode's actions and final door metrics."""
+    finals = episode_outcomes(evaluation.episodes).get("metrics")
+    return [(ep["action"], finals[i].to_dict()) for i, ep in enumerate(evaluation.episodes)]
+
+
+@pytest.mark.slow
+def test_the_same_episodes_whatever_the_batch_layout():
+    """Episode i depends on (seed, i) only: its scene, its events and the policy's noise, for any B and W."""
+    from beacon_rl.trainers.checkpoint import load_policy
+
+    row = ROWS["PTHB"]
+    policy = load_policy(Path("beacon_rl/pretrained/PTHB_door.pt"), sampler="ddim", num_inference_steps=5)
+    config = dataclasses.replace(env_config("door"), max_steps=40)
+    runs = [
+        _per_episode(evaluate_policy(row, policy, 3, 5, config=config, num_envs=envs, progress=False, workers=workers))
+        for envs, workers in ((2, 1), (4, 1), (4, 2))
+    ]
+    reference = runs[0]
+    assert len({float(ep[1]["dtheta_L"]) for ep in reference}) == 3  # three different episodes
+    for run in runs[1:]:
+        for (actions, metrics), (ref_actions, ref_metrics) in zip(run, reference):
+            assert torch.equal(actions, ref_actions)
+            assert all(torch.equal(metrics[k], ref_metrics[k]) for k in ref_metrics)

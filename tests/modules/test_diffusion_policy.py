@@ -10,6 +10,8 @@ from beacon_rl.data.synthetic import synthetic_row_dataset
 from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from beacon_rl.modules.noise_schedules import DDIMSchedule, DDPMSchedule, squaredcos_cap_v2_betas
 from beacon_rl.modules.normalizer import MinMaxNormalizer
+from beacon_rl.seeding import env_keys
+from beacon_rl.transforms.noise_keys import NOISE_KEY, NOISE_STEP_KEY
 
 TINY = dict(down_dims=(16, 32), kernel_size=3, n_groups=4, step_embed_dim=16)
 
@@ -137,6 +139,21 @@ def test_writes_chunk_and_first_action_deterministically_per_seed():
     assert torch.equal(a["action"], a["action_chunk"][:, 0])
     assert torch.equal(a["action_chunk"], b["action_chunk"])
     assert not torch.equal(a["action_chunk"], c["action_chunk"])
+
+
+@pytest.mark.parametrize("sampler", ["ddpm", "ddim"])
+def test_keyed_noise_gives_a_row_the_same_chunk_in_any_query(sampler):
+    # rows carrying noise keys: a row's chunk depends on its key and step only, not on the rows queried with it
+    ds = synthetic_row_dataset(episodes=4, steps_per_episode=10)
+    policy = _policy(ds, sampler=sampler, num_inference_steps=5, num_train_steps=20)
+    obs = ds[torch.arange(40)].select("observation")
+    obs.set(NOISE_KEY, env_keys(3, 40)[:, None]).set(NOISE_STEP_KEY, torch.arange(40)[:, None] % 7)
+    whole = policy(obs.clone())["action_chunk"]
+    for rows in (torch.tensor([5]), torch.tensor([31, 2, 17]), torch.arange(20, 40)):
+        assert torch.equal(policy(obs[rows].clone())["action_chunk"], whole[rows])
+    later = obs.clone().set(NOISE_STEP_KEY, obs[NOISE_STEP_KEY] + 1)
+    assert not torch.equal(policy(later)["action_chunk"], whole)  # a new step, new noise
+    assert not torch.equal(policy.set_seed(0)(obs.exclude(NOISE_KEY, NOISE_STEP_KEY))["action_chunk"], whole)
 
 
 def test_fast_path_gives_the_reference_loss_gradients_and_actions():

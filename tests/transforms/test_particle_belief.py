@@ -16,6 +16,7 @@ from beacon_rl.envs.geometry import (
     stalk_params,
     stalk_state,
 )
+from beacon_rl.seeding import env_generators
 from beacon_rl.transforms import ParticleBelief, ParticleFilter, contact_log_likelihood
 from beacon_rl.transforms.particle_belief import FilterDraws, effective_sample_size, systematic_resample
 from beacon_rl.transforms.resampling import systematic_draw
@@ -72,10 +73,14 @@ def test_likelihood_is_batched_per_env_and_handles_epsilon_zero():
     assert not torch.isnan(log_lik).any()
 
 
+def _draws(seed: int, rows: int) -> FilterDraws:
+    return FilterDraws(env_generators(seed, rows), torch.float32, None)
+
+
 def test_systematic_resampling_counts():
     weights = torch.tensor([[0.5, 0.25, 0.25, 0.0], [0.0, 0.0, 0.0, 1.0]])
     for seed in range(5):
-        idx = systematic_resample(weights, 4, FilterDraws(torch.Generator().manual_seed(seed), weights.dtype, None))
+        idx = systematic_resample(weights, 4, _draws(seed, 2))
         assert idx[0].tolist() == [0, 0, 1, 2]  # one offset per row: exactly N w_i copies when N w_i is whole
         assert idx[1].tolist() == [3, 3, 3, 3]
     assert torch.allclose(effective_sample_size(weights), torch.tensor([1 / 0.375, 1.0]))
@@ -122,7 +127,7 @@ def _touch_sequence():
 
 def test_filter_converges_on_a_known_stalk_and_keeps_the_truth():
     pf = ParticleFilter(400, gripper=GEO)
-    gen = torch.Generator().manual_seed(0)
+    gen = _draws(0, 1)
     truth = _truth()[None]
     std = torch.tensor([[1.5, 1.5, 0.5, math.radians(20.0), 0.25]])
     estimate = stalk_state(stalk_params(truth) + torch.tensor([[1.2, -1.0, 0.4, 0.2, 0.15]]))
@@ -148,7 +153,7 @@ def test_filter_converges_on_a_known_stalk_and_keeps_the_truth():
 
 def test_manifold_particles_touch_the_segment_and_keep_the_filter_fed():
     pf = ParticleFilter(200, manifold_fraction=0.25, resample_below=0.0, gripper=GEO)
-    gen = torch.Generator().manual_seed(1)
+    gen = _draws(1, 1)
     estimate = _capsule(6.0, 0.0, 2.0, math.radians(90.0), 1.0)[None]  # belief centred 6 cm ahead of the palm
     std = torch.tensor([[0.3, 0.3, 0.1, 0.05, 0.05]])
     states, weights = pf.initial(estimate, std, gen)
@@ -166,7 +171,7 @@ def test_manifold_particles_touch_the_segment_and_keep_the_filter_fed():
 
 def test_adversarial_contact_recovers_with_finite_normalised_weights():
     pf = ParticleFilter(100, manifold_fraction=0.0, gripper=GEO)
-    gen = torch.Generator().manual_seed(2)
+    gen = _draws(2, 2)
     estimate = _capsule(20.0, 20.0, 4.0, 0.0, 2.0)[None].expand(2, 6)  # every particle ~25 cm away
     std = torch.full((2, 5), 0.1)
     states, weights = pf.initial(estimate, std, gen)
@@ -209,7 +214,7 @@ def test_a_collapsed_cloud_is_detected_and_recovered_though_its_ess_is_full():
     states = _collapsed_cloud(200, four, 1e-4, gen)
     weights = torch.full((1, 200), 1 / 200)
     far, none = _gripper(-30.0, 0.0, 0.0), torch.tensor([-1])
-    new, new_w, ess, recovered = pf.update(states, weights, far, none, truth[None], PRIOR_STD, gen)
+    new, new_w, ess, recovered = pf.update(states, weights, far, none, truth[None], PRIOR_STD, _draws(0, 1))
     assert ess.item() == pytest.approx(200, rel=1e-4)
     assert recovered.item()
     spread = (new_w[..., None] * (new - (new_w[..., None] * new).sum(1, keepdim=True)).square()).sum(1).sqrt()
@@ -219,14 +224,14 @@ def test_a_collapsed_cloud_is_detected_and_recovered_though_its_ess_is_full():
 def test_a_narrow_cloud_is_roughened_at_the_floor():
     # copies of two states 0.6 floor apart in c_x (so not collapsed), all mass on 20 of them (ESS 20):
     # resampling jitters every coordinate by 0.1 floor, even those in which the cloud has no spread at all
-    pf, gen = ParticleFilter(400, gripper=GEO), torch.Generator().manual_seed(1)
+    pf = ParticleFilter(400, gripper=GEO)
     floor = pf.spread_floor(PRIOR_STD)[0]
     truth = _truth()
     pair = torch.stack((truth, truth + torch.tensor([0.6 * floor[0].item(), 0, 0, 0, 0, 0])))
     states = pair.repeat(200, 1)[None]
     weights = torch.zeros(1, 400).index_fill_(1, torch.arange(20), 1 / 20)
     far, none = _gripper(-30.0, 0.0, 0.0), torch.tensor([-1])
-    new, _, ess, recovered = pf.update(states, weights, far, none, truth[None], PRIOR_STD, gen)
+    new, _, ess, recovered = pf.update(states, weights, far, none, truth[None], PRIOR_STD, _draws(1, 1))
     assert ess.item() == pytest.approx(20, rel=1e-4) and not recovered.item()
     jitter = new.std(1)[0, [1, 2, 5]]  # c_y, d, r: every resampled particle sits at one of the two states
     torch.testing.assert_close(jitter, 0.1 * floor[[1, 2, 5]], rtol=0.15, atol=0)
@@ -336,3 +341,21 @@ def test_transform_writes_declared_keys_each_step():
     w = td.get(("next", "particles", "weights"))
     assert torch.allclose(w.sum(-1), torch.ones(3, 15), atol=1e-4)
     assert td.get(("next", "contact")).ge(0).any()  # the probe touched the stalk at least once
+
+
+def test_a_filter_rows_draws_do_not_depend_on_its_batch():
+    from beacon_rl.tasks import env_config, make_recording_env
+
+    config, seeds, filter_seeds = env_config("stalk", 1.0), [3, 4, 5], [30, 40, 50]
+    batch = make_recording_env("stalk", 3, config, seeds, filter_seed=filter_seeds, particles=64)
+    alone = make_recording_env("stalk", 1, config, seeds[1:2], filter_seed=filter_seeds[1:2], particles=64)
+    forward = torch.tensor([[1.0, 0.0, 0.0, 0.0]])
+    runs = [
+        env.rollout(12, lambda td: td.set("action", forward.expand(*td.batch_size, 4)), break_when_any_done=False)
+        for env in (batch, alone)
+    ]
+    cloud = ("next", "particles")
+    for key in ("states", "weights"):  # at every step
+        assert torch.equal(runs[0][1][cloud][key], runs[1][0][cloud][key])
+    assert (runs[1][0]["next", "contact"] >= 0).any()  # the palm touched: manifold draws ran
+    assert not torch.equal(runs[0][0][cloud]["states"], runs[0][1][cloud]["states"])
