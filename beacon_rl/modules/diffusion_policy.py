@@ -18,7 +18,9 @@ from beacon_rl.seeding import counter_normal, fold_in
 from beacon_rl.transforms.noise_keys import NOISE_KEY, NOISE_STEP_KEY
 
 SAMPLERS = ("ddpm", "ddim")
-KEYED_BLOCK = 16  # rows per denoiser call when sampling with noise keys (see sample_chunk)
+KEYED_BLOCK = (
+    64  # rows per denoiser call when sampling with noise keys (see sample_chunk): the default B = 50 in one call
+)
 
 
 @dataclass
