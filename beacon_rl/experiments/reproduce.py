@@ -165,10 +165,13 @@ def _config(domain: str, preset: Preset, k: str | None = None):
 
 
 def _recording_env_factory(domain: str, config, particles: int):
-    """make_env(size, env_seed, filter_seed) of the recording stack: the initial states of the eval stack."""
+    """make_env(env_seeds, filter_seeds, noise_seeds) of the recording stack (run_first_episodes): the
+    initial states of the eval stack; a scripted policy draws no policy noise."""
 
-    def make_env(size, env_seed, filter_seed):
-        return make_recording_env(domain, size, config, env_seed, filter_seed=filter_seed, particles=particles)
+    def make_env(env_seeds, filter_seeds, _noise_seeds):
+        return make_recording_env(
+            domain, len(env_seeds), config, env_seeds, filter_seed=filter_seeds, particles=particles
+        )
 
     return make_env
 

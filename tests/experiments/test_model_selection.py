@@ -19,12 +19,12 @@ TEST_SEED = 0
 
 @pytest.fixture
 def seeds_used(monkeypatch):
-    """Every (env seed, filter seed) an eval stack is built with."""
+    """Every eval stack's env and filter seeds (one per env each), as one tuple per stack built."""
     used = []
     build = eval_stack.make_recording_env
 
     def spy(domain, num_envs, config, seed, filter_seed=0, particles=1000):
-        used.append((seed, filter_seed))
+        used.append(tuple(v for seeds in (seed, filter_seed) for v in ([seeds] if isinstance(seeds, int) else seeds)))
         return build(domain, num_envs, config, seed, filter_seed=filter_seed, particles=particles)
 
     monkeypatch.setattr(eval_stack, "make_recording_env", spy)
@@ -41,7 +41,7 @@ def test_selection_evaluates_candidates_on_validation_seeds_only(tmp_path, seeds
     best = max(c["success_rate"] for c in log["candidates"])
     assert log["selected_step"] == max(c["step"] for c in log["candidates"] if c["success_rate"] == best)
     assert read_checkpoint(chosen)["step"] == log["selected_step"]
-    test_seeds = {derive_seed(TEST_SEED, b, s) for b in range(1000) for s in (ENV_STREAM, FILTER_STREAM)}
+    test_seeds = {derive_seed(TEST_SEED, i, s) for i in range(1000) for s in (ENV_STREAM, FILTER_STREAM)}
     assert len(seeds_used) == 2 * 2  # 2 candidates x 2 batches of validation episodes
     assert not test_seeds & {seed for pair in seeds_used for seed in pair}
     assert validation_seed(TEST_SEED) != TEST_SEED
