@@ -24,7 +24,7 @@ from beacon_rl.experiments import collect as collect_module
 from beacon_rl.files import to_json, write_json
 from beacon_rl.tasks import RowSpec
 
-PRETRAINED = Path(cli.__file__).resolve().parents[1] / "pretrained" / "beacon_stalk.pt"  # a DDPM policy
+PRETRAINED = Path(cli.__file__).resolve().parents[1] / "pretrained" / "beacon_world_stalk.pt"  # a DDPM policy
 COLLECT = ["collect", "--domain", "stalk", "--demonstrator", "privileged", "--episodes", "2", "--envs", "2"]
 COLLECT += ["--particles", "16"]
 
