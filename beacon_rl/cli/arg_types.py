@@ -24,36 +24,23 @@ def _number(kind, text: str):
     return value
 
 
-def positive_int(text: str) -> int:
-    """An integer >= 1 (counts: episodes, envs, particles, steps, ...)."""
-    value = _number(int, text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
+def _bounded(kind, low, strict: bool, doc: str):
+    """An argparse type: a number of `kind` >= low (> low if strict)."""
+
+    def check(text: str):
+        value = _number(kind, text)
+        if value < low or (strict and value == low):
+            raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {low}, got {value:g}")
+        return value
+
+    check.__doc__ = doc
+    return check
 
 
-def non_negative_int(text: str) -> int:
-    """An integer >= 0 (seeds, numpy's and torch's range; periods that may be 0)."""
-    value = _number(int, text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
-def positive_float(text: str) -> float:
-    """A finite number > 0 (learning rates, scales)."""
-    value = _number(float, text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value:g}")
-    return value
-
-
-def non_negative_float(text: str) -> float:
-    """A finite number >= 0 (noise levels)."""
-    value = _number(float, text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value:g}")
-    return value
+positive_int = _bounded(int, 1, False, "An integer >= 1 (counts: episodes, envs, particles, steps, ...).")
+non_negative_int = _bounded(int, 0, False, "An integer >= 0 (seeds, numpy's and torch's range; periods that may be 0).")
+positive_float = _bounded(float, 0, True, "A finite number > 0 (learning rates, scales).")
+non_negative_float = _bounded(float, 0, False, "A finite number >= 0 (noise levels).")
 
 
 def k_spec(text: str) -> str:
