@@ -2,7 +2,11 @@
 
 import pytest
 
+from beacon_rl.cli import train as train_cli
+from beacon_rl.data import row_dataset
+from beacon_rl.data.synthetic import synthetic_row_dataset
 from beacon_rl.experiments.collect import collect
+from beacon_rl.tasks import RowSpec
 
 PARTICLES = 16  # the stalk filter's N in test datasets: enough for the stacks, cheap to record
 
@@ -19,3 +23,13 @@ def stalk_dataset(tmp_path_factory):
     """(folder, manifest) of 4 stalk demonstrations (privileged demonstrator, k in [0, 1], seed 0)."""
     path = tmp_path_factory.mktemp("stalk") / "demos"
     return path, collect("stalk", "privileged", 4, 0, path, k="0:1", envs=2, particles=PARTICLES, progress=False)
+
+
+@pytest.fixture
+def synthetic_row(monkeypatch):
+    """`beacon train --row synthetic` trains on a small synthetic dataset (4 episodes x 8 steps), whatever --data."""
+    ds = synthetic_row_dataset(episodes=4, steps_per_episode=8)
+    monkeypatch.setattr(row_dataset, "load_row_dataset", lambda data_dir, row, **horizons: ds)
+    synthetic = RowSpec("synthetic", "stalk", ("observation",), "none", "a synthetic row")
+    monkeypatch.setattr(train_cli, "get_row", lambda name: synthetic)
+    return ds

@@ -16,13 +16,9 @@ from tensordict import TensorDict
 
 from beacon_rl import cli
 from beacon_rl.cli import eval as eval_cli
-from beacon_rl.cli import train as train_cli
-from beacon_rl.data import row_dataset
 from beacon_rl.data.dataset_store import load_dataset, write_dataset
-from beacon_rl.data.synthetic import synthetic_row_dataset
 from beacon_rl.experiments import collect as collect_module
 from beacon_rl.files import to_json, write_json
-from beacon_rl.tasks import RowSpec
 
 PRETRAINED = Path(cli.__file__).resolve().parents[1] / "pretrained" / "beacon_world_stalk.pt"  # a DDPM policy
 COLLECT = ["collect", "--domain", "stalk", "--demonstrator", "privileged", "--episodes", "2", "--envs", "2"]
@@ -211,11 +207,7 @@ def test_eval_refuses_a_read_only_folder_before_evaluating(tmp_path, capsys, no_
 
 
 @pytest.fixture
-def synthetic_train(tmp_path, monkeypatch):
-    ds = synthetic_row_dataset(episodes=4, steps_per_episode=8)
-    monkeypatch.setattr(row_dataset, "load_row_dataset", lambda data_dir, row, **horizons: ds)
-    synthetic = RowSpec("synthetic", "stalk", ("observation",), "none", "a synthetic row")
-    monkeypatch.setattr(train_cli, "get_row", lambda name: synthetic)
+def synthetic_train(tmp_path, synthetic_row):
     out = tmp_path / "run"
     argv = ["train", "--data", str(tmp_path), "--row", "synthetic", "--out", str(out), "--batch-size", "8"]
     return out, argv + ["--down-dims", "16", "32", "--logger", "none", "--no-progress"]

@@ -6,11 +6,8 @@ import pytest
 import torch
 
 from beacon_rl import cli
-from beacon_rl.cli import train as train_cli
-from beacon_rl.data import row_dataset
 from beacon_rl.data.synthetic import synthetic_row_dataset
 from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
-from beacon_rl.tasks import RowSpec
 from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 from beacon_rl.trainers.diffusion_trainer import (
     DiffusionTrainer,
@@ -162,11 +159,7 @@ def test_mismatched_row_or_config_is_a_clear_error(tmp_path):
         load_policy(tmp_path / "junk.pt")
 
 
-def test_beacon_train_cli_writes_checkpoints_logs_and_resumes(tmp_path, monkeypatch):
-    ds = synthetic_row_dataset(episodes=4, steps_per_episode=8)
-    monkeypatch.setattr(row_dataset, "load_row_dataset", lambda data_dir, row, **horizons: ds)
-    synthetic = RowSpec("synthetic", "stalk", ("observation",), "none", "a synthetic row")
-    monkeypatch.setattr(train_cli, "get_row", lambda name: synthetic)
+def test_beacon_train_cli_writes_checkpoints_logs_and_resumes(tmp_path, synthetic_row):
     out = tmp_path / "run"
     argv = [
         "train",
