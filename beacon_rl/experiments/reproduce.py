@@ -50,6 +50,7 @@ from beacon_rl.experts import make_demonstrator, make_scripted_policy
 from beacon_rl.files import write_json
 from beacon_rl.tasks import DEMO_SETS, DOMAIN_ROWS, ROWS, env_config, make_recording_env, parse_k, record_next_keys
 from beacon_rl.trainers.loggers import finish, log_run, make_logger
+from beacon_rl.transforms.noise_keys import NoiseKeys
 
 ABLATION_K = ("0.1", "0.5", "1.0")
 STALK_BELIEF_DEMONSTRATORS = ("belief", "belief_markov")  # the phase machine, the Markovian one
@@ -166,12 +167,13 @@ def _config(domain: str, preset: Preset, k: str | None = None):
 
 def _recording_env_factory(domain: str, config, particles: int):
     """make_env(env_seeds, filter_seeds, noise_seeds) of the recording stack (run_first_episodes): the
-    initial states of the eval stack; a scripted policy draws no policy noise."""
+    initial states of the eval stack, and the episode keys of a scripted policy's draws (NoiseKeys)."""
 
-    def make_env(env_seeds, filter_seeds, _noise_seeds):
-        return make_recording_env(
+    def make_env(env_seeds, filter_seeds, noise_seeds):
+        env = make_recording_env(
             domain, len(env_seeds), config, env_seeds, filter_seed=filter_seeds, particles=particles
         )
+        return env.append_transform(NoiseKeys(noise_seeds))
 
     return make_env
 

@@ -54,8 +54,8 @@ class BilliardSearch(PolicyState, TensorDictModuleBase):
         self.speed, self.deflect, self.search_radius = speed, math.radians(deflect_deg), search_radius
         self.generator = torch.Generator().manual_seed(seed)
 
-    def _deflection(self, n: int, like: torch.Tensor) -> torch.Tensor:
-        u = torch.rand(n, generator=self.generator).to(like)
+    def _deflection(self, tensordict: TensorDictBase, like: torch.Tensor) -> torch.Tensor:
+        u = self.draw_uniform(tensordict, 1, stream=0)[:, 0].to(like)
         return (2 * u - 1) * self.deflect
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -71,7 +71,7 @@ class BilliardSearch(PolicyState, TensorDictModuleBase):
         heading = torch.where(in_contact[:, None], -previous, previous)
         heading = torch.where((is_init | outside)[:, None], to_centre, heading)
         turned = is_init | outside | in_contact
-        heading = torch.where(turned[:, None], _turn(heading, self._deflection(b, xy)), heading)
+        heading = torch.where(turned[:, None], _turn(heading, self._deflection(tensordict, xy)), heading)
         self.write_state(tensordict, {"heading": heading})
         # world heading -> the gripper frame of the action (no rotation, never deploys)
         local = torch.stack((cos * heading[:, 0] + sin * heading[:, 1], -sin * heading[:, 0] + cos * heading[:, 1]), -1)

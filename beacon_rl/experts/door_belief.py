@@ -79,7 +79,7 @@ class BeliefDoorExpert(PolicyState, TensorDictModuleBase):
         self.register_buffer("outer_edges", torch.linspace(c.threshold_min, c.threshold_max, self.half + 1)[1:])
         self.register_buffer("latch_xy", torch.tensor(c.latch_pos))
         self.register_buffer("handle_xy", torch.tensor(c.handle_pos))
-        self._generator = torch.Generator().manual_seed(seed)
+        self.generator = torch.Generator().manual_seed(seed)
 
     # ---------------------------------------------------------------- belief reading
     def _commit(self, current: torch.Tensor, p_ccw: torch.Tensor) -> torch.Tensor:
@@ -99,7 +99,7 @@ class BeliefDoorExpert(PolicyState, TensorDictModuleBase):
         where an episode starts; a handle attempt clears the try."""
         is_init = tensordict.get("is_init").reshape(-1)
         state = self.read_state(tensordict, is_init)
-        coins = torch.rand(3, is_init.shape[0], generator=self._generator).to(is_init.device)
+        coins = self.draw_uniform(tensordict, 3, stream=0).T.to(is_init.device)
         latch_dir = torch.where(is_init, torch.where(coins[0] < 0.5, 1.0, -1.0), state["latch_dir"])
         handle_dir = torch.where(is_init, torch.where(coins[1] < 0.5, 1.0, -1.0), state["handle_dir"])
         try_handle = torch.where(is_init, coins[2] < self.handle_first, state["try_handle"] > 0.5)

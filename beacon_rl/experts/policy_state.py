@@ -7,6 +7,10 @@ declares those keys, so the env carries them from step to step and a partial res
 only the reset envs' entries; the policy then re-initialises the rows where "is_init" is set.
 The state is thus visible in recorded steps, survives worker processes, and one policy
 object can drive any number of envs.
+
+A policy's random choices come from `draw_uniform`: keyed per episode and step where the env carries
+the evaluation stack's noise keys (transforms.NoiseKeys), so an evaluated episode does not depend on
+its batch; from the policy's own generator otherwise (a recording batch, seeded per batch).
 """
 
 from __future__ import annotations
@@ -16,13 +20,21 @@ from tensordict import TensorDictBase
 from torchrl.data import TensorSpec
 from torchrl.envs import TensorDictPrimer
 
+from beacon_rl.seeding import counter_uniform, fold_in
+from beacon_rl.transforms.noise_keys import NOISE_KEY, NOISE_STEP_KEY
+
 STATE = "expert"
+# sub-stream of an episode step's key for a scripted policy's draws (the diffusion policy's noise uses
+# counters 0..K of the same key; the two never drive one env)
+_SCRIPTED_STREAM = -1
 
 
 class PolicyState:
-    """Mixin of a stateful policy: `state_spec` maps each state name to its per-env spec (no batch dims)."""
+    """Mixin of a stateful policy: `state_spec` maps each state name to its per-env spec (no batch dims);
+    `generator` is the policy's own stream (draw_uniform)."""
 
     state_spec: dict[str, TensorSpec]
+    generator: torch.Generator
 
     @property
     def state_keys(self) -> list[tuple[str, str]]:
@@ -59,3 +71,13 @@ class PolicyState:
         """Store the state for t + 1 under ("next", "expert", name), where the env picks it up."""
         for name, value in state.items():
             tensordict.set(("next", STATE, name), value.reshape(*tensordict.batch_size, *self.state_spec[name].shape))
+
+    def draw_uniform(self, tensordict: TensorDictBase, n: int, stream: int) -> torch.Tensor:
+        """[B, n] uniforms in (0, 1) for this step, draw `stream` of the step (one per random choice of the
+        policy). With NOISE_KEY and NOISE_STEP_KEY in the TensorDict, env b's are a hash of (its episode
+        key, its step, stream); otherwise the next ones of `generator`."""
+        key, step = tensordict.get(NOISE_KEY, None), tensordict.get(NOISE_STEP_KEY, None)
+        if key is None or step is None:
+            return torch.rand(tensordict.batch_size.numel(), n, generator=self.generator)
+        step_key = fold_in(fold_in(key.reshape(-1), step.reshape(-1)), _SCRIPTED_STREAM)
+        return counter_uniform(step_key, stream, n)

@@ -130,7 +130,7 @@ class BeliefStalkExpert(PolicyState, TensorDictModuleBase):
         self.tip_offset, self.tilt = tip_offset, math.radians(tilt_deg)
         self.in_keys = ["gripper", "contact", "is_init", STATES_KEY, WEIGHTS_KEY, *self.state_keys]
         self.out_keys = ["action", *self.next_state_keys]
-        self._rng = torch.Generator().manual_seed(seed)
+        self.generator = torch.Generator().manual_seed(seed)
 
     # ------------------------------------------------------------- state
     state_spec = {
@@ -145,11 +145,12 @@ class BeliefStalkExpert(PolicyState, TensorDictModuleBase):
 
     def _restart(self, tensordict: TensorDictBase, starts: torch.Tensor) -> dict[str, torch.Tensor]:
         """The state at t, re-initialised on the rows that start: zeros, a drawn slide side and first angle probe."""
-        B, device = starts.shape[0], starts.device
+        device = starts.device
         state = self.read_state(tensordict, starts)
         # drawn for every row, so the stream does not depend on which rows start
-        side = torch.where(torch.rand(B, generator=self._rng) < 0.5, -1.0, 1.0).to(device)
-        first = torch.randint(len(ANGLE_PROBES), (B,), generator=self._rng).to(device)
+        u = self.draw_uniform(tensordict, 2, stream=0).to(device)
+        side = torch.where(u[:, 0] < 0.5, -1.0, 1.0)
+        first = (u[:, 1] * len(ANGLE_PROBES)).long().clamp(max=len(ANGLE_PROBES) - 1)
         fresh = {name: torch.zeros_like(value) for name, value in state.items()}
         fresh["side"], fresh["dir"], fresh["count"] = side, side, first
         return {k: torch.where(starts.view(-1, *[1] * (v.dim() - 1)), fresh[k], v) for k, v in state.items()}
@@ -162,9 +163,12 @@ class BeliefStalkExpert(PolicyState, TensorDictModuleBase):
         phi_first = m["std_phi"] / self.max_std_phi >= m["std_along"] / self.max_std_along
         return torch.where(phi_first, ANGLE_PROBES.to(count.device)[count % len(ANGLE_PROBES)], PALM_SLIDE)
 
-    def _draw_particle(self, states: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        """One particle [B, 6] per env drawn by weight (for every row, so the random stream is fixed)."""
-        index = torch.multinomial(weights.cpu().float().clamp_min(0) + 1e-30, 1, generator=self._rng).to(states.device)
+    def _draw_particle(self, tensordict: TensorDictBase, states: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """One particle [B, 6] per env drawn by weight (for every row, so the random stream is fixed), by
+        inverting the weights' cumulative sum at a uniform draw."""
+        cdf = (weights.double().clamp_min(0) + 1e-30).cumsum(-1)
+        u = self.draw_uniform(tensordict, 1, stream=1).to(cdf) * cdf[:, -1:]
+        index = torch.searchsorted(cdf, u).clamp(max=states.shape[1] - 1)
         return states.gather(1, index[..., None].expand(-1, -1, 6))[:, 0]
 
     def _probe_frame(self, kind, u, axis):
@@ -199,7 +203,9 @@ class BeliefStalkExpert(PolicyState, TensorDictModuleBase):
         committed = s["committed"] | confident
         if self.commit_after is not None:
             committed = committed | (s["steps"] >= self.commit_after)
-        drawn = self._draw_particle(states, tensordict.get(WEIGHTS_KEY).reshape(states.shape[:2]).to(pose.dtype))
+        drawn = self._draw_particle(
+            tensordict, states, tensordict.get(WEIGHTS_KEY).reshape(states.shape[:2]).to(pose.dtype)
+        )
         aim = torch.where(starts[:, None], drawn, s["aim"])
         u, axis = facing_frame(aim[:, :2], stalk_angle(aim), pose)
         heading = torch.stack((torch.cos(pose[:, 2]), torch.sin(pose[:, 2])), -1)

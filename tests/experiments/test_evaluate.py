@@ -340,3 +340,33 @@ def test_the_same_episodes_whatever_the_batch_layout():
         for (actions, metrics), (ref_actions, ref_metrics) in zip(run, reference):
             assert torch.equal(actions, ref_actions)
             assert all(torch.equal(metrics[k], ref_metrics[k]) for k in ref_metrics)
+
+
+@pytest.mark.parametrize(
+    "domain, policy, max_steps",
+    [("stalk", "billiard", 25), ("door", "belief", 40)],
+)
+def test_scripted_policies_give_the_same_episodes_whatever_the_batch_layout(domain, policy, max_steps):
+    """The billiard search and the demonstrators draw their random choices from the episode keys of the
+    recording stack reproduce runs them on, so episode i depends on (seed, i) only, for any B."""
+    from beacon_rl.experiments.reproduce import _recording_env_factory
+    from beacon_rl.experts import DEMONSTRATORS, make_demonstrator, make_scripted_policy
+
+    config = env_config(domain, 0.3 if domain == "stalk" else None)  # the belief demonstrator commits early at k 0.3
+    config = config if max_steps is None else dataclasses.replace(config, max_steps=max_steps)
+    make = make_demonstrator if (domain, policy) in DEMONSTRATORS else make_scripted_policy
+    runs = [
+        run_first_episodes(
+            _recording_env_factory(domain, config, particles=32),
+            lambda s: make(domain, policy, config, s),
+            3,
+            envs,
+            seed=2,
+            progress=False,
+        )
+        for envs in (1, 2, 4)
+    ]
+    reference = [ep["action"] for ep in runs[0]]
+    assert not torch.equal(reference[0][:5], reference[1][:5])  # different episodes
+    for run in runs[1:]:
+        assert all(torch.equal(ep["action"], ref) for ep, ref in zip(run, reference))
