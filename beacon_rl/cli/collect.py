@@ -6,17 +6,22 @@ import argparse
 
 from beacon_rl.cli.arg_types import k_spec, non_negative_float, non_negative_int, positive_int
 from beacon_rl.experiments.collect import collect
+from beacon_rl.experts import DEMONSTRATORS
 from beacon_rl.files import UserError
 from beacon_rl.tasks import DOMAINS
 
 HELP = "record scripted demonstrations (one domain, one demonstrator) into a dataset folder"
 
 
+def _demonstrators_help() -> str:
+    """The registered demonstrators by domain, e.g. 'belief | privileged (stalk); belief | oracle (door)'."""
+    by_domain = {d: " | ".join(sorted(n for dom, n in DEMONSTRATORS if dom == d)) for d in DOMAINS}
+    return "; ".join(f"{names} ({domain})" for domain, names in by_domain.items())
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--domain", choices=DOMAINS, required=True)
-    parser.add_argument(
-        "--demonstrator", required=True, help="belief | belief_markov | privileged (stalk), belief (door)"
-    )
+    parser.add_argument("--demonstrator", required=True, help=_demonstrators_help())
     parser.add_argument("--episodes", type=positive_int, required=True, help="N episodes to store")
     parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument(

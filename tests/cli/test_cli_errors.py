@@ -265,3 +265,13 @@ def test_ctrl_c_while_saving_a_checkpoint_keeps_the_last_good_one(synthetic_trai
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("beacon train: interrupted")
     assert {name: (out / name).read_bytes() for name in before} == before
+
+
+def test_collect_help_lists_every_registered_demonstrator(capsys):
+    from beacon_rl.experts import DEMONSTRATORS
+
+    with pytest.raises(SystemExit):
+        cli.main(["collect", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert all(name in text for _, name in DEMONSTRATORS)
+    assert "belief | oracle (door)" in text
