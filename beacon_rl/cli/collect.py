@@ -8,7 +8,7 @@ from beacon_rl.cli.arg_types import k_spec, non_negative_float, non_negative_int
 from beacon_rl.experiments.collect import collect
 from beacon_rl.experts import DEMONSTRATORS
 from beacon_rl.files import UserError
-from beacon_rl.tasks import DOMAINS
+from beacon_rl.tasks import DOMAINS, task
 
 HELP = "record scripted demonstrations (one domain, one demonstrator) into a dataset folder"
 
@@ -40,9 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--action-noise",
         type=non_negative_float,
-        default=0.0,
+        default=None,
         metavar="SIGMA",
-        help="execute the demonstrator's motion + N(0, (SIGMA * max step)^2) and store its clean action as the label",
+        help="execute the demonstrator's motion + N(0, (SIGMA * max step)^2) and store its clean action as the label "
+        f"(default: {', '.join(f'{d} {task(d).ACTION_NOISE:g}' for d in DOMAINS)})",
     )
     parser.add_argument("--overwrite", action="store_true", help="replace the dataset in --out (only a dataset)")
 

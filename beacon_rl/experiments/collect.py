@@ -29,6 +29,7 @@ from beacon_rl.tasks import (
     parse_k,
     record_keys,
     record_next_keys,
+    task,
 )
 
 NOISE_STREAM = 7  # derive_seed stream of the action noise (0-2 here, 3-6 evaluation)
@@ -52,17 +53,19 @@ def collect(
     particles: int = 1000,
     overwrite: bool = False,
     progress: bool = True,
-    action_noise: float = 0.0,
+    action_noise: float | None = None,
 ) -> dict:
     """Record the episodes, write the dataset and return its manifest (with the run statistics).
 
     Every setting and `out` are checked before the first episode runs (UserError): `out` must be
-    new, empty or (with `overwrite`) a dataset; `particles` is the stalk filter's (the door has none)."""
+    new, empty or (with `overwrite`) a dataset; `particles` is the stalk filter's (the door has none);
+    `action_noise` None: the domain's default (tasks: ACTION_NOISE)."""
     if domain not in DOMAINS:
         raise UserError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAINS)}")
     if episodes < 1 or envs < 1 or particles < 1:
         raise UserError(f"--episodes, --envs and --particles must be >= 1, got {episodes}, {envs}, {particles}")
     out = check_dataset_output(out, replace=overwrite)
+    action_noise = task(domain).ACTION_NOISE if action_noise is None else action_noise
     if not action_noise >= 0:
         raise UserError(f"--action-noise must be >= 0, got {action_noise}")
     k_value = parse_k(k, domain)

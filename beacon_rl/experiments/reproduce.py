@@ -65,7 +65,7 @@ class Preset:
     which belief-reading stalk demonstrator records the belief sets (STALK_BELIEF_DEMONSTRATORS);
     seeds: training seeds per row; selection_episodes: validation episodes per candidate checkpoint
     (0: evaluate the last checkpoint), selection_candidates: how many; action_noise: the DART sigma of
-    the demonstrations (collect.collect)."""
+    the demonstrations (collect.collect; None: the domain's default)."""
 
     demos: int
     episodes: int
@@ -80,7 +80,7 @@ class Preset:
     seeds: int = 1
     selection_episodes: int = 0
     selection_candidates: int = 3
-    action_noise: float = 0.0
+    action_noise: float | None = None
 
     def training_overrides(self, row, seed: int) -> dict:
         """The row's training settings under this preset."""
@@ -93,8 +93,8 @@ class Preset:
 PRESETS = {
     # the paper: 50 demos per setting; >= 100 eval episodes per row (ablation: 100 per k). Evaluation samples
     # with DDIM-10 (the paper: DDPM-100, 10x the network calls; `beacon eval --sampler ddpm` runs it)
-    # 3 training seeds; the checkpoint with the best success on 20 validation episodes of 3 candidates; clean
-    # demonstrations (action noise 0.3 cost insertions at a medium budget: docs/imitation_levers.md)
+    # 3 training seeds; the checkpoint with the best success on 20 validation episodes of 3 candidates; the
+    # domains' default demonstration noise (tasks: ACTION_NOISE)
     "full": Preset(
         demos=50,
         episodes=100,

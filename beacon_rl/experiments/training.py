@@ -1,7 +1,7 @@
 """One config path for every training: `beacon train`, `beacon reproduce` and the tests.
 
 A policy's and a trainer's settings are their dataclasses' defaults (DiffusionPolicyConfig,
-TrainerConfig), then the row's (its condition encoder and encoder settings), then the
+TrainerConfig), then the row's (its condition encoder, encoder settings and policy defaults), then the
 caller's overrides: a preset is a set of overrides, and so are the `beacon train` flags.
 The warm-up, validation and checkpoint periods follow a short run's length unless set.
 
@@ -73,7 +73,7 @@ def build_configs(row: RowSpec, dataset, overrides: dict | None = None) -> tuple
     unknown = sorted(set(overrides) - set(POLICY_FIELDS) - set(TRAINER_FIELDS))
     if unknown:
         raise ValueError(f"unknown training setting(s) {unknown}; known: {', '.join(POLICY_FIELDS + TRAINER_FIELDS)}")
-    policy = {"condition": row.condition, "condition_kwargs": dict(row.condition_kwargs)}
+    policy = {**row.policy_defaults, "condition": row.condition, "condition_kwargs": dict(row.condition_kwargs)}
     policy.update({k: v for k, v in overrides.items() if k in POLICY_FIELDS})
     trainer = {k: v for k, v in overrides.items() if k in TRAINER_FIELDS}
     steps = trainer.get("steps", TrainerConfig.steps)

@@ -1,20 +1,22 @@
 """The latched door task (Table 2): its rows, demonstration set and env stack.
 
 Recording stack: LatchedDoorEnv + InitTracker + DoorTactile + DoorAttemptHistory +
-CategoricalBelief + DoorEvents ("replan_event", which a policy that re-plans on events reads). Feature groups (key, size with the defaults n_bins = 12, window = 4):
-  P  "proprio"                 4   end-effector x, y (cm), wrist angle (deg), gripper closed
-  T  "tactile"                 6   o_H, o_D, attempt_H, attempt_D, holds latch, holds handle
-  H  "attempt_history"  6 window   last attempts and outcomes with latch/handle angles
-  B  "belief"           2 n_bins   latch then handle histogram (CategoricalBelief)
-  O  ("truth","thresholds")    2   the hidden signed thresholds (deg): the oracle
-  S  "latch_angle"             1   task progress: the angle the latch was set to (deg)
-A row is named by its groups: P 4, PTH 34, PTHB 58 (BEACON), PTHBO 60, PTHO 36 numbers.
+CategoricalBelief + DoorEvents ("replan_event", which a policy that re-plans on events reads). Feature groups (keys, size with the defaults n_bins = 12, window = 4):
+  P  "proprio"                        4   end-effector x, y (cm), wrist angle (deg), gripper closed
+  T  "tactile"                        6   o_H, o_D, attempt_H, attempt_D, holds latch, holds handle
+  H  "attempt_history"     6 window + 1   last attempts and outcomes with latch/handle angles,
+     "latch_angle"                         then the angle the latch was last set to (deg)
+  B  "belief"                  2 n_bins   latch then handle histogram (CategoricalBelief)
+  O  ("truth","thresholds")           2   the hidden signed thresholds (deg): the oracle
+A row is named by its groups: P 4, PTH 35, PTHB 59 (BEACON), PTHBO 61, PTHO 37 numbers.
 
-S is observable task progress, not hidden state: the latch holds the angle the robot set, so
-a camera (or the robot's own record of its last latch turn) sees it. It tells "go to the
-latch" from "go to the handle" before any handle attempt, which no other group does; the
-handle needs no such entry, since it springs back to 0 when released and its tries are in H.
-P stays the paper's proprioception-only baseline: S is a group of its own, e.g. "PTHBS".
+The history holds the latch's set angle besides the attempts: the latch keeps the angle the robot
+turned it to, so it is the robot's own record of the interaction, not hidden state. Without it,
+"go to the latch" and "go to the handle" look the same to every row until the first handle attempt
+(the attempts record the latch angle only when the handle is tried); the handle needs no such entry,
+since it springs back to 0 when released. P stays the paper's proprioception-only baseline.
+Door rows re-plan on events (a grasp change, an attempt outcome: DoorEvents), so a chunk never
+carries an attempt on past the outcome that the belief has already taken in (docs/door_levers.md).
 """
 
 from __future__ import annotations
@@ -26,14 +28,16 @@ from beacon_rl.tasks.row_spec import DemoSet, RowSpec
 from beacon_rl.transforms.categorical_belief import CategoricalBelief
 from beacon_rl.transforms.door_features import EVENT_SIZE, DoorAttemptHistory, DoorEvents, DoorTactile
 
-FEATURE_KEYS = {
-    "P": "proprio",
-    "T": "tactile",
-    "H": "attempt_history",
-    "B": "belief",
-    "O": ("truth", "thresholds"),
-    "S": "latch_angle",
+# the keys of each feature group, in the order they enter the observation
+GROUP_KEYS = {
+    "P": ("proprio",),
+    "T": ("tactile",),
+    "H": ("attempt_history", "latch_angle"),
+    "B": ("belief",),
+    "O": (("truth", "thresholds"),),
 }
+# the door rows' policy settings over DiffusionPolicyConfig's defaults
+POLICY_DEFAULTS = {"replan_on_events": True}
 
 # the oracle rows (O) learn from a demonstrator that reads the thresholds, the others from the belief reader
 DEMO_SETS = {"door_belief": DemoSet("door", "belief", None), "door_oracle": DemoSet("door", "oracle", None)}
@@ -48,12 +52,13 @@ _PAPER = {
 
 
 def make_row(name: str, label: str = "", paper: dict | None = None) -> RowSpec:
-    """The row whose inputs are the groups its name spells (e.g. "PTHBS"); rows with O learn from the oracle."""
-    unknown = sorted(set(name) - set(FEATURE_KEYS))
+    """The row whose inputs are the groups its name spells (e.g. "PTHB"); rows with O learn from the oracle."""
+    unknown = sorted(set(name) - set(GROUP_KEYS))
     if unknown:
-        raise ValueError(f"door row {name!r}: unknown feature groups {unknown}; known: {''.join(FEATURE_KEYS)}")
+        raise ValueError(f"door row {name!r}: unknown feature groups {unknown}; known: {''.join(GROUP_KEYS)}")
     demos = "door_oracle" if "O" in name else "door_belief"
-    return RowSpec(name, "door", tuple(FEATURE_KEYS[g] for g in name), demos, label, paper or {})
+    keys = tuple(key for group in name for key in GROUP_KEYS[group])
+    return RowSpec(name, "door", keys, demos, label, paper or {}, policy_defaults=POLICY_DEFAULTS)
 
 
 ROWS = tuple(make_row(name, label, paper) for name, (label, paper) in _PAPER.items())
@@ -61,11 +66,13 @@ ROWS = tuple(make_row(name, label, paper) for name, (label, paper) in _PAPER.ite
 REPLAN_EVENT_KEY = "replan_event"
 EXTRA_KEYS = ("grasp", "latch_angle", "handle_angle", ("belief_info", "entropy"))
 EXTRA_NEXT_KEYS = ()
+# the DART sigma of the demonstrations by default (docs/door_levers.md: 0.1 helped every PTHB row measured)
+ACTION_NOISE = 0.1
 
 
 def observation_size(row: str, n_bins: int = 12, window: int = 4) -> int:
     """Length of the row's "observation" vector."""
-    sizes = {"P": 4, "T": 6, "H": EVENT_SIZE * window, "B": 2 * n_bins, "O": 2, "S": 1}
+    sizes = {"P": 4, "T": 6, "H": EVENT_SIZE * window + 1, "B": 2 * n_bins, "O": 2}
     return sum(sizes[group] for group in row)
 
 

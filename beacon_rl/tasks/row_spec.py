@@ -24,6 +24,7 @@ class RowSpec:
     condition: str = "observation_window"  # the policy's condition encoder (CONDITION_ENCODERS)
     condition_kwargs: dict = field(default_factory=dict)  # the encoder's settings
     trained_as: str | None = None  # a row whose trained policy this row evaluates instead of training its own
+    policy_defaults: dict = field(default_factory=dict)  # the row's policy settings over the config's defaults
 
     @property
     def observation_keys_at_eval(self) -> tuple:

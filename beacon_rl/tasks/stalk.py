@@ -62,6 +62,8 @@ EXTRA_KEYS = (
     ("belief_info", "ess"),
 )
 EXTRA_NEXT_KEYS = ("contacts",)
+# the DART sigma of the demonstrations by default: noise at 0.3 cost the policies insertions (docs/imitation_levers.md)
+ACTION_NOISE = 0.0
 
 
 def parse_k(k: str | float | None) -> float | tuple[float, float]:

@@ -42,3 +42,10 @@ def test_short_runs_scale_their_periods_and_unknown_settings_fail():
     assert pinned.warmup_steps == 50
     with pytest.raises(ValueError, match="unknown training setting.*'stpes'"):
         build_configs(ROWS["beacon"], ds, {"stpes": 1})
+
+
+def test_door_rows_replan_on_events_and_stalk_rows_do_not():
+    ds = synthetic_row_dataset(episodes=3, steps_per_episode=4)
+    assert build_configs(ROWS["PTHB"], ds, {})[0].replan_on_events
+    assert not build_configs(ROWS["PTHB"], ds, {"replan_on_events": False})[0].replan_on_events
+    assert not build_configs(ROWS["beacon"], ds, {})[0].replan_on_events

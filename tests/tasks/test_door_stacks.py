@@ -9,7 +9,7 @@ from beacon_rl.tasks import DOOR_ROWS, door, get_row
 from beacon_rl.tasks.eval_stack import make_row_env
 from beacon_rl.transforms.door_features import DoorAttemptHistory
 
-DOCUMENTED = {"P": 4, "PTH": 34, "PTHB": 58, "PTHBO": 60, "PTHO": 36}
+DOCUMENTED = {"P": 4, "PTH": 35, "PTHB": 59, "PTHBO": 61, "PTHO": 37}
 CONFIG = LatchedDoorConfig()
 
 
@@ -28,7 +28,7 @@ def test_row_passes_specs_with_documented_size(row, batch):
 
 
 def test_sizes_follow_bins_and_window():
-    assert door.observation_size("PTHB", n_bins=8, window=2) == 4 + 6 + 12 + 16
+    assert door.observation_size("PTHB", n_bins=8, window=2) == 4 + 6 + (12 + 1) + 16
     td = door.make_recording_env(2, CONFIG, 0, n_bins=8, window=2).reset()
     assert td["belief"].shape == (2, 16) and td["attempt_history"].shape == (2, 12)
 
@@ -40,8 +40,9 @@ def test_observation_layout_is_the_row_order():
     torch.testing.assert_close(obs[..., :4], td["proprio"])
     torch.testing.assert_close(obs[..., 4:10], td["tactile"])
     torch.testing.assert_close(obs[..., 10:34], td["attempt_history"])
-    torch.testing.assert_close(obs[..., 34:58], td["belief"])
-    torch.testing.assert_close(obs[..., 58:], td["truth", "thresholds"])
+    torch.testing.assert_close(obs[..., 34:35], td["latch_angle"])
+    torch.testing.assert_close(obs[..., 35:59], td["belief"])
+    torch.testing.assert_close(obs[..., 59:], td["truth", "thresholds"])
     p_only = make_door_row_env("P", 3, seed=0).reset()
     assert torch.equal(p_only["observation"], p_only["proprio"])
 
@@ -98,14 +99,9 @@ def test_replan_event_marks_grasp_changes_and_attempts():
     assert events == [[True, False], [False, False], [True, False], [True, False], [True, False]]
 
 
-def test_progress_group_is_the_set_latch_angle_and_p_stays_proprioception():
-    row = door.make_row("PTHBS")
-    assert row.train_keys[-1] == "latch_angle" and row.demos == "door_belief"
+def test_history_ends_with_the_set_latch_angle_and_p_stays_proprioception():
+    assert door.make_row("PTH").train_keys == ("proprio", "tactile", "attempt_history", "latch_angle")
     assert door.make_row("PTHO").demos == "door_oracle" and get_row("P").train_keys == ("proprio",)
-    env = make_row_env(row, 2, CONFIG, 0)
-    check_env_specs(env, seed=0)
-    td = env.rollout(3)["next"]
-    assert td["observation"].shape[-1] == door.observation_size("PTHBS") == 59
-    torch.testing.assert_close(td["observation"][..., -1:], td["latch_angle"])
+    assert get_row("PTHB").demos == "door_belief"
     with pytest.raises(ValueError, match="unknown feature groups"):
         door.make_row("PTHX")
