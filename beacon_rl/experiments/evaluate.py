@@ -30,6 +30,7 @@ from tqdm.auto import tqdm
 
 from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
 from beacon_rl.experiments.stats import rate_with_interval, running_mean_std
+from beacon_rl.files import UserError
 from beacon_rl.seeding import derive_seed
 from beacon_rl.tasks import RowSpec, env_config, record_next_keys
 from beacon_rl.tasks.eval_stack import eval_policy, make_eval_env
@@ -164,8 +165,10 @@ METRICS = {"stalk": stalk_metrics, "door": door_metrics}
 
 
 def _make_row_env(row: RowSpec, config, particles: int, policy_config, env_seeds, filter_seeds, noise_seeds):
+    """The row's eval stack for a policy of `policy_config`; a policy whose observation size is not the
+    row's (trained on an earlier version of its inputs) is refused before any episode runs."""
     c = policy_config
-    return make_eval_env(
+    env = make_eval_env(
         row,
         len(env_seeds),
         config,
@@ -177,6 +180,14 @@ def _make_row_env(row: RowSpec, config, particles: int, policy_config, env_seeds
         filter_seed=filter_seeds,
         noise_seed=noise_seeds,
     )
+    size = env.observation_spec["observation"].shape[-1]
+    if size != c.obs_dim:
+        env.close()
+        raise UserError(
+            f"the policy reads {c.obs_dim} observation numbers per step, row {row.name!r} gives {size}: "
+            "it was trained on another version of the row's inputs; retrain it on this version"
+        )
+    return env
 
 
 def eval_env_factory(row: RowSpec, policy, config, particles: int = 1000) -> Callable:

@@ -275,3 +275,14 @@ def test_collect_help_lists_every_registered_demonstrator(capsys):
     text = " ".join(capsys.readouterr().out.split())
     assert all(name in text for _, name in DEMONSTRATORS)
     assert "belief | oracle (door)" in text
+
+
+def test_eval_refuses_a_policy_trained_on_another_version_of_the_rows_inputs(tmp_path, capsys):
+    from beacon_rl.trainers.checkpoint import read_checkpoint, save_checkpoint
+
+    state = read_checkpoint(PRETRAINED)  # 27 belief + gripper numbers; init_estimate reads fewer
+    state["row"] = "init_estimate"
+    save_checkpoint(tmp_path / "renamed.pt", state)
+    argv = ["eval", "--checkpoint", str(tmp_path / "renamed.pt"), "--episodes", "2", "--envs", "2", "--particles", "16"]
+    assert cli.main([*argv, "--out", str(tmp_path / "e"), "--logger", "none", "--no-progress"]) == 2
+    assert "row 'init_estimate' gives" in _one_line_error(capsys, "eval")
