@@ -91,12 +91,13 @@ class Preset:
 
 
 PRESETS = {
-    # the paper: 50 demos per setting; >= 100 eval episodes per row (ablation: 100 per k). Evaluation samples
+    # 200 demos per set (the paper: 50, with which even the privileged row reached 26-34%: docs/results.md);
+    # >= 100 eval episodes per row (ablation: 100 per k). Evaluation samples
     # with DDIM-10 (the paper: DDPM-100, 10x the network calls; `beacon eval --sampler ddpm` runs it)
     # 3 training seeds; the checkpoint with the best success on 20 validation episodes of 3 candidates; the
     # domains' default demonstration noise (tasks: ACTION_NOISE)
     "full": Preset(
-        demos=50,
+        demos=200,
         episodes=100,
         envs=50,
         particles=1000,
