@@ -18,7 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--domain", choices=sorted(DOMAIN_ROWS), required=True)
     parser.add_argument("--quick", action="store_true", help="the quick preset (< 15 min on 2 cores); see README")
     parser.add_argument("--out", required=True, help="reproduction folder: new, empty, or a reproduction to continue")
-    parser.add_argument("--demos", type=positive_int, default=None, help="demonstrations per set (full: 200, the paper: 50)")
+    parser.add_argument(
+        "--demos", type=positive_int, default=None, help="demonstrations per set (full: 200, the paper: 50)"
+    )
     parser.add_argument("--episodes", type=positive_int, default=None, help="evaluation episodes per row (full: 100)")
     parser.add_argument("--steps", type=positive_int, default=None, help="training steps per row (full: 3000)")
     parser.add_argument("--envs", type=positive_int, default=None, help="batch size B of the eval env")
