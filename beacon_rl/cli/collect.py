@@ -46,6 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"(default: {', '.join(f'{d} {task(d).ACTION_NOISE:g}' for d in DOMAINS)})",
     )
     parser.add_argument("--overwrite", action="store_true", help="replace the dataset in --out (only a dataset)")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -63,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
         particles=1000 if args.particles is None else args.particles,
         overwrite=args.overwrite,
         action_noise=args.action_noise,
+        progress=not args.no_progress,
     )
     s = manifest["expert"]
     extra = "".join(

@@ -138,12 +138,15 @@ def test_cli_prints_the_expert_statistics(tmp_path, capsys):
                 "3",
                 "--out",
                 str(out),
+                "--no-progress",
             ]
         )
         == 0
     )
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
     assert "door/belief: success 100.0% over 2 episodes" in printed and "mean n_grasp" in printed
+    assert "ep/s" not in captured.err  # --no-progress: no bar
     assert json.loads((out / "manifest.json").read_text())["episodes"] == 2
 
 
