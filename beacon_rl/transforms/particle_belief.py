@@ -394,27 +394,51 @@ class ParticleBelief(Transform):
         return FilterDraws(self._generators, dtype, device)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        """A fresh set around the prior on the rows in "_reset" (all rows without it); the other rows keep theirs."""
+        """A fresh set around the prior on the rows in "_reset" (all rows without it), drawn from those rows'
+        generators only, so a batch-mate's reset leaves a row's stream alone; the other rows keep theirs.
+
+        TorchRL's auto-reset (step_and_maybe_reset) passes "_reset" without the beliefs and keeps the
+        other rows' values itself: those rows are then written blank (EnvBase drops them).
+        """
         estimate = tensordict_reset.get(ESTIMATE_KEY)
         std = tensordict_reset.get(PRIOR_STD_KEY).to(estimate.dtype)
         batch, n = estimate.shape[:-1], self.filter.num_particles
         flat_est, flat_std = estimate.reshape(-1, 6), std.reshape(-1, 5)
         reset = tensordict.get("_reset", None) if tensordict is not None else None
-        previous = tensordict.get(self.states_key, None) if tensordict is not None else None
-        rows = None if reset is None or previous is None else reset.reshape(-1).nonzero().squeeze(-1)
+        rows = None if reset is None else reset.reshape(-1).nonzero().squeeze(-1)
         draws = self._draws(flat_est.shape[0], estimate.dtype, estimate.device)
         if rows is not None:
             flat_est, flat_std, draws = flat_est.index_select(0, rows), flat_std.index_select(0, rows), draws.rows(rows)
         states, weights = self.filter.initial(flat_est, flat_std, draws)
-        ess = torch.full_like(weights[:, 0], float(n))
-        recovered = torch.zeros_like(weights[:, 0], dtype=torch.bool)
+        fresh = (
+            states,
+            weights,
+            torch.full_like(weights[:, 0], float(n)),
+            torch.zeros_like(weights[:, 0], dtype=torch.bool),
+        )
         if rows is not None:
-            states = columns_first(previous.reshape(-1, n, 6).index_copy(0, rows, states))
-            weights = tensordict.get(self.weights_key).reshape(-1, n).index_copy(0, rows, weights)
-            ess = tensordict.get(ESS_KEY).reshape(-1).index_copy(0, rows, ess)
-            recovered = tensordict.get(RECOVERED_KEY).reshape(-1).index_copy(0, rows, recovered)
-        self._write(tensordict_reset, batch, states, weights, ess, recovered)
+            kept = self._kept_beliefs(tensordict, estimate.shape[:-1].numel(), weights)
+            fresh = tuple(old.index_copy(0, rows, new) for old, new in zip(kept, fresh))
+        self._write(tensordict_reset, batch, columns_first(fresh[0]), *fresh[1:])
         return tensordict_reset
+
+    def _kept_beliefs(self, tensordict: TensorDictBase, rows: int, like: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """(states [rows, N, 6], weights [rows, N], ess [rows], recovered [rows]) of the tensordict, or blank
+        ones (zeros, uniform weights) where it holds none."""
+        n = self.filter.num_particles
+        if tensordict.get(self.states_key, None) is None:
+            return (
+                like.new_zeros(rows, n, 6),
+                like.new_full((rows, n), 1.0 / n),
+                like.new_full((rows,), float(n)),
+                torch.zeros(rows, dtype=torch.bool, device=like.device),
+            )
+        return (
+            tensordict.get(self.states_key).reshape(rows, n, 6),
+            tensordict.get(self.weights_key).reshape(rows, n),
+            tensordict.get(ESS_KEY).reshape(rows),
+            tensordict.get(RECOVERED_KEY).reshape(rows),
+        )
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Re-filters recorded steps [..., T] (see refilter) with generators fresh from `seed`, as a new env stack would."""

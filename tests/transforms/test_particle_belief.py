@@ -359,3 +359,25 @@ def test_a_filter_rows_draws_do_not_depend_on_its_batch():
         assert torch.equal(runs[0][1][cloud][key], runs[1][0][cloud][key])
     assert (runs[1][0]["next", "contact"] >= 0).any()  # the palm touched: manifold draws ran
     assert not torch.equal(runs[0][0][cloud]["states"], runs[0][1][cloud]["states"])
+
+
+def test_a_batch_mates_auto_reset_leaves_a_rows_filter_alone():
+    # TorchRL's auto-reset hands the transform "_reset" alone (no beliefs): only the reset row may draw,
+    # or the row beside it gets another stream from then on. The batch-mate deploys at once (it ends and
+    # resets after step 0); the shared episode must get bit-identical particles at every step.
+    def run(batch):
+        base = StalkAlignEnv(StalkAlignConfig(), num_envs=batch, seed=[3, 4][:batch])
+        env = TransformedEnv(base, ParticleBelief(32, gripper=base.config.gripper, seed=[21, 22][:batch]))
+        td, clouds = env.reset(), []
+        for t, action in enumerate(_probe_actions(8, batch)):
+            action = action.clone()
+            action[1:, 3] = float(t == 0)  # row 1 deploys at step 0
+            td.set("action", action)
+            stepped, td = env.step_and_maybe_reset(td)
+            clouds.append(stepped.get("next").select("particles", "contact")[0])
+        return torch.stack(clouds)
+
+    alone, beside = run(1), run(2)
+    for key in ("states", "weights"):
+        assert torch.equal(alone.get(("particles", key)), beside.get(("particles", key)))
+    assert (alone.get("contact") >= 0).any()  # the shared episode touched: its manifold draws ran
