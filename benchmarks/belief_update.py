@@ -28,7 +28,9 @@ from timing import cpu_model, median_seconds  # benchmarks/timing.py (run as scr
 
 from beacon_rl.envs import StalkAlignConfig
 from beacon_rl.envs.geometry import capsule_touching_segment, gripper_segments, stalk_params, stalk_state
+from beacon_rl.seeding import env_generators
 from beacon_rl.transforms import ParticleFilter
+from beacon_rl.transforms.particle_belief import FilterDraws
 
 
 def make_scene(batch: int, n: int, seed: int = 0):
@@ -50,7 +52,7 @@ def make_scene(batch: int, n: int, seed: int = 0):
     std = torch.tensor(config.prior_std).expand(batch, 5)
     estimate = stalk_state(stalk_params(truth) + std * torch.randn(batch, 5, generator=g))
     pf = ParticleFilter(n, gripper=config.gripper)
-    states, weights = pf.initial(estimate, std, g)
+    states, weights = pf.initial(estimate, std, filter_draws(batch, seed))
     # gripper facing the stalk along its normal, palm centre on the surface
     phi = stalk_params(truth)[:, 3]
     normal = torch.stack((torch.sin(phi), -torch.cos(phi)), -1)
@@ -59,6 +61,11 @@ def make_scene(batch: int, n: int, seed: int = 0):
     gripper = torch.stack((xy[:, 0], xy[:, 1], torch.cos(theta), torch.sin(theta)), -1)
     contact = torch.ones(batch, dtype=torch.long)
     return states, weights, gripper, contact, estimate, std, config.gripper
+
+
+def filter_draws(batch: int, seed: int) -> FilterDraws:
+    """The filter's random numbers for `batch` envs: one generator per env, as ParticleBelief gives them."""
+    return FilterDraws(env_generators(seed, batch), torch.float32, torch.device("cpu"))
 
 
 # ---------------------------------------------------------------- the NumPy reference
@@ -220,7 +227,7 @@ def scaling_table(geometry) -> None:
         for n in sizes_n:
             *scene, _ = make_scene(b, n)
             pf = ParticleFilter(n, resample_below=1.0, gripper=geometry)
-            update = functools.partial(pf.update, *scene, torch.Generator().manual_seed(1))
+            update = functools.partial(pf.update, *scene, filter_draws(b, 1))
             t = median_seconds(update, max(1, min(20, 2_000_000 // (b * n))))
             row.append(t * 1e6 / (b * n))
         print(f"  {b:6d} " + "".join(f"{v:10.4f}" for v in row))
@@ -243,7 +250,7 @@ def main(argv=None) -> None:
     )
     states, weights, gripper, contact, estimate, std, geometry = make_scene(args.envs, args.particles)
     pf = ParticleFilter(args.particles, resample_below=1.0, gripper=geometry)
-    gen = torch.Generator().manual_seed(1)
+    gen = filter_draws(args.envs, 1)
 
     def update():
         return pf.update(states, weights, gripper, contact, estimate, std, gen)

@@ -218,47 +218,50 @@ def capsule_gripper_sq_distances(
     segment's two corners and the segment's line separates the axis ends). Only
     arithmetic, min/max and sqrt: boolean masks and transcendental functions cost several
     times more per element on CPU.
+    Temporaries are overwritten in place and dropped as soon as they are used up: a fresh
+    (cold) buffer for each of ~100 intermediates of [B, N] cost more than their arithmetic
+    (1.4x on B x N = 64 x 1000, the same numbers bit for bit).
     """
     w, length = geometry.palm_width / 2, geometry.finger_length
     ct, st = gripper[..., 2], gripper[..., 3]
     cphi, sphi = axis_direction(state)
     dx, dy = state[..., 0] - gripper[..., 0], state[..., 1] - gripper[..., 1]
-    cx, cy = ct * dx + st * dy, ct * dy - st * dx  # capsule centre in the gripper frame
-    ux, uy = ct * cphi + st * sphi, ct * sphi - st * cphi  # unit axis direction
-    half = 0.5 * state[..., 2].clamp_min(0.0)
+    cx, cy = (ct * dx).add_(st * dy), (ct * dy).sub_(st * dx)  # capsule centre in the gripper frame
+    ux, uy = (ct * cphi).add_(st * sphi), (ct * sphi).sub_(st * cphi)  # unit axis direction
+    del cphi, sphi, dx, dy
+    half = state[..., 2].clamp_min(0.0).mul_(0.5)
     hx, hy = half * ux, half * uy
-    a0x, a0y, a1x, a1y = cx - hx, cy - hy, cx + hx, cy + hy
-
-    def ends_sq(px, py):  # squared distances of an axis end to (left, palm, right)
-        along = (px - px.clamp(0.0, length)).square()
-        return (
-            along + (py - w).square(),
-            px.square() + (py.abs() - w).clamp_min(0.0).square(),
-            along + (py + w).square(),
-        )
+    a0x, a0y, a1x, a1y = cx - hx, cy - hy, hx.add_(cx), hy.add_(cy)
 
     # corner q: coordinate along the axis from a0, t = q.u - a0.u, and across it, e = q.n - c.n
-    a0u = cx * ux + cy * uy - half
-    cn = cy * ux - cx * uy
+    a0u = (cx * ux).add_(cy * uy).sub_(half)
+    cn = (cy * ux).sub_(cx * uy)
+    del cx, cy
+    length_2 = half.mul_(2)  # the axis length
     wu, wn, lu, ln = w * uy, w * ux, length * ux, -length * uy
+    del ux, uy
+    e_pl, e_pr, e_fl, e_fr = wn - cn, (-wn).sub_(cn), (ln + wn).sub_(cn), (ln - wn).sub_(cn)
+    del wn, ln, cn
 
-    def corner_sq(along, across):
-        t = along - a0u
-        return (t - torch.minimum(t.clamp_min(0.0), 2 * half)).square() + across.square()
+    def corner_sq(along, across):  # (along and across are temporaries, overwritten)
+        t = along.sub_(a0u)
+        return t.sub_(torch.minimum(t.clamp_min(0.0), length_2)).square_().add_(across.square())
 
-    e_pl, e_pr, e_fl, e_fr = wn - cn, -wn - cn, ln + wn - cn, ln - wn - cn
-    c_pl, c_pr = corner_sq(wu, e_pl), corner_sq(-wu, e_pr)
-    c_fl, c_fr = corner_sq(lu + wu, e_fl), corner_sq(lu - wu, e_fr)
+    def ends_sq(segment, px, py):  # squared distance of an axis end to the segment (0 left, 1 palm, 2 right)
+        if segment == 1:
+            return (py.abs().sub_(w).clamp_min_(0.0).square_()).add_(px.square())
+        return (py - w if segment == 0 else py + w).square_().add_((px - px.clamp(0.0, length)).square_())
 
-    def apart(p, q):  # 1 where the segment's corners and the axis ends both lie strictly on opposite sides
-        return torch.maximum(p, q).neg().sign().relu()
+    def apart(p, q):  # 1 - (1 where the segment's corners and the axis ends both lie strictly on opposite sides)
+        return torch.maximum(p, q).neg_().sign_().relu_().neg_().add_(1)
 
-    left0, palm0, right0 = ends_sq(a0x, a0y)
-    left1, palm1, right1 = ends_sq(a1x, a1y)
-    left = torch.minimum(torch.minimum(left0, left1), torch.minimum(c_pl, c_fl))
-    palm = torch.minimum(torch.minimum(palm0, palm1), torch.minimum(c_pl, c_pr))
-    right = torch.minimum(torch.minimum(right0, right1), torch.minimum(c_pr, c_fr))
-    left = left * (1 - apart(e_pl * e_fl, (a0y - w) * (a1y - w)))
-    palm = palm * (1 - apart(e_pl * e_pr, a0x * a1x))
-    right = right * (1 - apart(e_pr * e_fr, (a0y + w) * (a1y + w)))
+    def segment_sq(segment, corners, crossing):
+        out = torch.minimum(ends_sq(segment, a0x, a0y), ends_sq(segment, a1x, a1y))
+        return torch.minimum(out, corners, out=out).mul_(apart(*crossing))
+
+    c_pl, c_pr = corner_sq(wu.clone(), e_pl), corner_sq(-wu, e_pr)
+    c_fl, c_fr = corner_sq(lu + wu, e_fl), corner_sq(lu.sub_(wu), e_fr)
+    left = segment_sq(0, torch.minimum(c_pl, c_fl), (e_pl * e_fl, (a0y - w).mul_(a1y - w)))
+    right = segment_sq(2, torch.minimum(c_pr, c_fr), (e_pr * e_fr, (a0y + w).mul_(a1y + w)))
+    palm = segment_sq(1, torch.minimum(c_pl, c_pr), (e_pl.mul_(e_pr), a0x * a1x))
     return left, palm, right
