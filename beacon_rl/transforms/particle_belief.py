@@ -83,15 +83,15 @@ def contact_log_likelihood(
     """
     left, palm, right = capsule_gripper_sq_distances(states, gripper[:, None], geometry)
     sq_min = torch.minimum(torch.minimum(left, palm), right)
-    x = (states[..., 5] - sq_min.sqrt()) / sigma_c
+    x = (states[..., 5] - sq_min.sqrt()).div_(sigma_c)
     log_alpha = F.logsigmoid(x)
     z = contact.long()[:, None]
     touching = (z >= 0).to(states.dtype)
-    sq_z = left * (z == 0) + palm * (z == 1) + right * (z == 2)  # 0 on rows without contact
-    mismatch = torch.sign(sq_z - sq_min)  # 0 where segment z is the nearest, else 1 (on contact rows)
-    log_mismatch = mismatch * math.log(epsilon) if epsilon > 0 else torch.log1p(-mismatch)
+    sq_z = left.mul_(z == 0).add_(palm.mul_(z == 1)).add_(right.mul_(z == 2))  # 0 on rows without contact
+    mismatch = sq_z.sub_(sq_min).sign_()  # 0 where segment z is the nearest, else 1 (on contact rows)
+    log_mismatch = mismatch.mul_(math.log(epsilon)) if epsilon > 0 else mismatch.neg_().log1p_()
     # none: log(1 - alpha) = log(alpha) - x; contact: log(alpha) (+ log epsilon on a mismatch)
-    return log_alpha - (1 - touching) * x + touching * log_mismatch
+    return log_alpha.sub_(x.mul_(1 - touching)).add_(log_mismatch.mul_(touching))
 
 
 @functools.cache
@@ -118,14 +118,18 @@ class FilterDraws:
         return FilterDraws([self.generators[i] for i in index.tolist()], self.dtype, self.device)
 
     def uniform(self, *shape: int, dim: int = 0) -> torch.Tensor:
-        """U(0, 1) draws, `shape` per row, rows stacked along `dim`."""
-        kw = dict(device=self.device, dtype=self.dtype)
-        return torch.stack([torch.rand(shape, generator=g, **kw) for g in self.generators], dim)
+        """U(0, 1) draws, `shape` per row, rows along `dim` (a view: each row's draws are contiguous)."""
+        return self._per_row(torch.rand, shape, dim)
 
     def normal(self, *shape: int, dim: int = 0) -> torch.Tensor:
-        """N(0, 1) draws, `shape` per row, rows stacked along `dim`."""
-        kw = dict(device=self.device, dtype=self.dtype)
-        return torch.stack([torch.randn(shape, generator=g, **kw) for g in self.generators], dim)
+        """N(0, 1) draws, `shape` per row, rows along `dim` (a view: each row's draws are contiguous)."""
+        return self._per_row(torch.randn, shape, dim)
+
+    def _per_row(self, draw, shape: tuple[int, ...], dim: int) -> torch.Tensor:
+        out = torch.empty((len(self.generators), *shape), dtype=self.dtype, device=self.device)
+        for row, generator in zip(out, self.generators):
+            draw(shape, generator=generator, out=row)
+        return out.movedim(0, dim)
 
 
 def systematic_resample(weights: torch.Tensor, num: int, draws: FilterDraws) -> torch.Tensor:
@@ -153,7 +157,7 @@ def weighted_std(states: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """Weighted std [B, 6] of each coordinate of particles states [B, N, 6] with normalised weights [B, N]."""
     by_coordinate = columns_first(states).permute(2, 0, 1)
     mean = (by_coordinate * weights).sum(-1, keepdim=True)
-    return ((by_coordinate - mean).square_() * weights).sum(-1).sqrt_().T
+    return (by_coordinate - mean).square_().mul_(weights).sum(-1).sqrt_().T
 
 
 def _gather_particles(states: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -269,8 +273,9 @@ class ParticleFilter:
                 rows, self._add_manifold, (states, log_prior, log_lik), weights, gripper, contact, draws
             )
         log_post = log_prior + log_lik
-        recovered = recovered | ~torch.isfinite(torch.logsumexp(log_post, -1))
-        weights = _normalise_log(log_post).exp()
+        log_norm = torch.logsumexp(log_post, -1, keepdim=True)
+        recovered = recovered | ~torch.isfinite(log_norm[:, 0])
+        weights = log_post.sub_(log_norm).exp_()
         spread, floor = weighted_std(states, weights), self.spread_floor(std)
         recovered = recovered | (spread < self.collapse_below * floor).all(-1)
 
@@ -297,7 +302,7 @@ class ParticleFilter:
         replace = torch.topk(log_prior + log_lik, m, dim=-1, largest=False, sorted=False).indices
         kept_mass = (1.0 - weights.gather(1, replace).sum(-1, keepdim=True)).clamp_min(1e-30)
         f = m / n
-        log_mix = log_prior - kept_mass.log() + (math.log1p(-f) if f < 1 else -math.inf)
+        log_mix = (log_prior - kept_mass.log()).add_(math.log1p(-f) if f < 1 else -math.inf)
         log_mix = log_mix.scatter_(1, replace, math.log(f / m))
         by_coordinate = states.permute(2, 0, 1).scatter(2, replace.expand(6, -1, -1), on_manifold.permute(2, 0, 1))
         log_lik = log_lik.scatter(1, replace, self.log_likelihood(on_manifold, gripper, contact))
@@ -321,7 +326,7 @@ class ParticleFilter:
         by_coordinate = columns_first(states).permute(2, 0, 1)  # [6, rows, n], contiguous
         flat = systematic_resample(weights, n, draws) + torch.arange(0, rows * n, n, device=weights.device)[:, None]
         moved = by_coordinate.reshape(6, rows * n).index_select(1, flat.view(-1)).view(6, rows, n)
-        moved = torch.addcmul(moved, self.roughening * scale.T[..., None], draws.normal(6, n, dim=1))
+        moved.addcmul_(self.roughening * scale.T[..., None], draws.normal(6, n, dim=1))
         moved[2].clamp_(min=0.0)
         moved[5].clamp_(min=0.0)
         moved[3:5] *= (moved[3].square() + moved[4].square()).clamp_min_(1e-18).rsqrt_()
