@@ -127,7 +127,7 @@ class FilterDraws:
 
     def _per_row(self, draw, shape: tuple[int, ...], dim: int) -> torch.Tensor:
         out = torch.empty((len(self.generators), *shape), dtype=self.dtype, device=self.device)
-        for row, generator in zip(out, self.generators):
+        for row, generator in zip(out.unbind(0), self.generators):
             draw(shape, generator=generator, out=row)
         return out.movedim(0, dim)
 
