@@ -68,9 +68,9 @@ def axis_direction(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     sin 2phi; square roots instead of atan2, cos and sin (several times cheaper on CPU).
     """
     cos2 = state[..., 3]
-    cos = ((1 + cos2) * 0.5).clamp_min(0.0).sqrt()
-    sin = torch.copysign(((1 - cos2) * 0.5).clamp_min(0.0).sqrt(), state[..., 4])
-    return cos, sin
+    cos = (1 + cos2).mul_(0.5).clamp_min_(0.0).sqrt_()
+    sin = (1 - cos2).mul_(0.5).clamp_min_(0.0).sqrt_()
+    return cos, torch.copysign(sin, state[..., 4], out=sin)
 
 
 def capsule_axis(state: torch.Tensor, half_angle: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
@@ -226,42 +226,46 @@ def capsule_gripper_sq_distances(
     ct, st = gripper[..., 2], gripper[..., 3]
     cphi, sphi = axis_direction(state)
     dx, dy = state[..., 0] - gripper[..., 0], state[..., 1] - gripper[..., 1]
-    cx, cy = (ct * dx).add_(st * dy), (ct * dy).sub_(st * dx)  # capsule centre in the gripper frame
-    ux, uy = (ct * cphi).add_(st * sphi), (ct * sphi).sub_(st * cphi)  # unit axis direction
-    del cphi, sphi, dx, dy
+    # capsule centre in the gripper frame, then the unit axis direction (the second of each pair in place)
+    cx, cy = (ct * dx).add_(st * dy), dy.mul_(ct).sub_(dx.mul_(st))
+    ux, uy = (ct * cphi).add_(st * sphi), sphi.mul_(ct).sub_(cphi.mul_(st))
     half = state[..., 2].clamp_min(0.0).mul_(0.5)
     hx, hy = half * ux, half * uy
     a0x, a0y, a1x, a1y = cx - hx, cy - hy, hx.add_(cx), hy.add_(cy)
 
     # corner q: coordinate along the axis from a0, t = q.u - a0.u, and across it, e = q.n - c.n
     a0u = (cx * ux).add_(cy * uy).sub_(half)
-    cn = (cy * ux).sub_(cx * uy)
+    cn = cy.mul_(ux).sub_(cx.mul_(uy))
     del cx, cy
     length_2 = half.mul_(2)  # the axis length
-    wu, wn, lu, ln = w * uy, w * ux, length * ux, -length * uy
+    wu, wn = w * uy, w * ux
+    lu, ln = ux.mul_(length), uy.mul_(-length)
     del ux, uy
-    e_pl, e_pr, e_fl, e_fr = wn - cn, (-wn).sub_(cn), (ln + wn).sub_(cn), (ln - wn).sub_(cn)
+    e_pl, e_pr, e_fl, e_fr = wn - cn, (-wn).sub_(cn), (ln + wn).sub_(cn), ln.sub_(wn).sub_(cn)
     del wn, ln, cn
 
-    def corner_sq(along, across):  # (along and across are temporaries, overwritten)
+    def corner_sq(along, across):  # (along is a temporary, overwritten)
         t = along.sub_(a0u)
-        return t.sub_(torch.minimum(t.clamp_min(0.0), length_2)).square_().add_(across.square())
+        clamped = t.clamp_min(0.0)
+        return t.sub_(torch.minimum(clamped, length_2, out=clamped)).square_().add_(across.square())
 
     def ends_sq(segment, px, py):  # squared distance of an axis end to the segment (0 left, 1 palm, 2 right)
         if segment == 1:
             return (py.abs().sub_(w).clamp_min_(0.0).square_()).add_(px.square())
-        return (py - w if segment == 0 else py + w).square_().add_((px - px.clamp(0.0, length)).square_())
+        clamped = px.clamp(0.0, length)
+        return (py - w if segment == 0 else py + w).square_().add_(torch.sub(px, clamped, out=clamped).square_())
 
     def apart(p, q):  # 1 - (1 where the segment's corners and the axis ends both lie strictly on opposite sides)
-        return torch.maximum(p, q).neg_().sign_().relu_().neg_().add_(1)
+        return torch.maximum(p, q, out=p).neg_().sign_().relu_().neg_().add_(1)
 
     def segment_sq(segment, corners, crossing):
-        out = torch.minimum(ends_sq(segment, a0x, a0y), ends_sq(segment, a1x, a1y))
+        out = ends_sq(segment, a0x, a0y)
+        out = torch.minimum(out, ends_sq(segment, a1x, a1y), out=out)
         return torch.minimum(out, corners, out=out).mul_(apart(*crossing))
 
     c_pl, c_pr = corner_sq(wu.clone(), e_pl), corner_sq(-wu, e_pr)
     c_fl, c_fr = corner_sq(lu + wu, e_fl), corner_sq(lu.sub_(wu), e_fr)
-    left = segment_sq(0, torch.minimum(c_pl, c_fl), (e_pl * e_fl, (a0y - w).mul_(a1y - w)))
-    right = segment_sq(2, torch.minimum(c_pr, c_fr), (e_pr * e_fr, (a0y + w).mul_(a1y + w)))
-    palm = segment_sq(1, torch.minimum(c_pl, c_pr), (e_pl.mul_(e_pr), a0x * a1x))
+    left = segment_sq(0, torch.minimum(c_fl, c_pl, out=c_fl), (e_pl * e_fl, (a0y - w).mul_(a1y - w)))
+    right = segment_sq(2, torch.minimum(c_fr, c_pr, out=c_fr), (e_pr * e_fr, (a0y + w).mul_(a1y + w)))
+    palm = segment_sq(1, torch.minimum(c_pl, c_pr, out=c_pl), (e_pl.mul_(e_pr), a0x * a1x))
     return left, palm, right

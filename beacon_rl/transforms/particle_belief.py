@@ -82,8 +82,10 @@ def contact_log_likelihood(
     of the axis distances, and a particle equidistant to two segments counts as a match.
     """
     left, palm, right = capsule_gripper_sq_distances(states, gripper[:, None], geometry)
-    sq_min = torch.minimum(torch.minimum(left, palm), right)
-    x = (states[..., 5] - sq_min.sqrt()).div_(sigma_c)
+    sq_min = torch.minimum(left, palm)
+    sq_min = torch.minimum(sq_min, right, out=sq_min)
+    d_min = sq_min.sqrt()
+    x = torch.sub(states[..., 5], d_min, out=d_min).div_(sigma_c)
     log_alpha = F.logsigmoid(x)
     z = contact.long()[:, None]
     touching = (z >= 0).to(states.dtype)
