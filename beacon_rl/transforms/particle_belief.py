@@ -158,8 +158,9 @@ def columns_first(states: torch.Tensor) -> torch.Tensor:
 def weighted_std(states: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """Weighted std [B, 6] of each coordinate of particles states [B, N, 6] with normalised weights [B, N]."""
     by_coordinate = columns_first(states).permute(2, 0, 1)
-    mean = (by_coordinate * weights).sum(-1, keepdim=True)
-    return (by_coordinate - mean).square_().mul_(weights).sum(-1).sqrt_().T
+    weighted = by_coordinate * weights
+    mean = weighted.sum(-1, keepdim=True)
+    return torch.sub(by_coordinate, mean, out=weighted).square_().mul_(weights).sum(-1).sqrt_().T
 
 
 def _gather_particles(states: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -266,7 +267,8 @@ class ParticleFilter:
         contact = contact.long()
         log_prior = weights.log()
         log_lik = self.log_likelihood(states, gripper, contact)
-        log_evidence = torch.logsumexp(log_prior + log_lik, dim=-1)
+        log_post = log_prior + log_lik
+        log_evidence = torch.logsumexp(log_post, dim=-1)
         recovered = ~(log_evidence >= math.log(max(self.min_evidence, 1e-300)))
 
         rows = (contact >= 0).nonzero().squeeze(-1)
@@ -274,7 +276,7 @@ class ParticleFilter:
             states, log_prior, log_lik = _on_rows(
                 rows, self._add_manifold, (states, log_prior, log_lik), weights, gripper, contact, draws
             )
-        log_post = log_prior + log_lik
+            log_post = log_prior.add_(log_lik)
         log_norm = torch.logsumexp(log_post, -1, keepdim=True)
         recovered = recovered | ~torch.isfinite(log_norm[:, 0])
         weights = log_post.sub_(log_norm).exp_()
@@ -296,7 +298,10 @@ class ParticleFilter:
         return columns_first(states), weights, ess, recovered
 
     def _add_manifold(self, states, log_prior, log_lik, weights, gripper, contact, draws):
-        """Replace the M lowest-posterior particles by belief samples moved onto segment z's contact manifold."""
+        """Replace the M lowest-posterior particles by belief samples moved onto segment z's contact manifold.
+
+        Gives back (states, log prior, log likelihood) of the new set; log_prior and log_lik are overwritten.
+        """
         m, n = self.num_manifold, self.num_particles
         segment = gripper_segments(_pose(gripper), self.gripper)[torch.arange(contact.shape[0]), contact]
         ancestors = systematic_resample(weights, m, draws)
@@ -304,10 +309,10 @@ class ParticleFilter:
         replace = torch.topk(log_prior + log_lik, m, dim=-1, largest=False, sorted=False).indices
         kept_mass = (1.0 - weights.gather(1, replace).sum(-1, keepdim=True)).clamp_min(1e-30)
         f = m / n
-        log_mix = (log_prior - kept_mass.log()).add_(math.log1p(-f) if f < 1 else -math.inf)
+        log_mix = log_prior.sub_(kept_mass.log()).add_(math.log1p(-f) if f < 1 else -math.inf)
         log_mix = log_mix.scatter_(1, replace, math.log(f / m))
         by_coordinate = states.permute(2, 0, 1).scatter(2, replace.expand(6, -1, -1), on_manifold.permute(2, 0, 1))
-        log_lik = log_lik.scatter(1, replace, self.log_likelihood(on_manifold, gripper, contact))
+        log_lik = log_lik.scatter_(1, replace, self.log_likelihood(on_manifold, gripper, contact))
         return by_coordinate.permute(1, 2, 0), log_mix, log_lik
 
     def _reseed(self, _states, _weights, _spread, estimate, std, gripper, contact, draws):

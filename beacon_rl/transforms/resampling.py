@@ -17,8 +17,8 @@ def systematic_draw(weights: torch.Tensor, num: int, offset: torch.Tensor) -> to
     """
     cdf = weights.cumsum(-1)
     total = cdf[..., -1:]
-    below = (cdf * (num / total) - offset[..., None]).ceil_().clamp_(0, num).long()
+    below = (cdf * (num / total)).sub_(offset[..., None]).ceil_().clamp_(0, num).long()
     hist = torch.zeros((*weights.shape[:-1], num + 1), dtype=torch.long, device=weights.device)
-    index = hist.scatter_add_(-1, below, torch.ones_like(below))[..., :num].cumsum(-1)
+    index = hist.scatter_add_(-1, below, hist.new_ones(()).expand_as(below))[..., :num].cumsum(-1)
     # rounding can put the last position at sum(w): take the particle where the cdf reaches sum(w)
     return torch.minimum(index, (cdf < total).sum(-1, keepdim=True))
