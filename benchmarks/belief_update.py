@@ -8,7 +8,7 @@ straightforwardly: Python loops over envs and particles, math/NumPy scalar code.
 on a subset of the envs and its time is scaled to B (it is linear in B), as printed.
 The default path (eager) is timed, and with --compile also ParticleFilter(compile=True);
 the last lines are the default path's median and its speedup over the reference in the
-same run. --profile adds the per-stage profile of one update, and a scaling table over
+same run (wall time), after the same two in CPU time, which other jobs on the machine disturb less. --profile adds the per-stage profile of one update, and a scaling table over
 B x N follows (--no-scaling skips it).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/belief_update.py [--profile] [--compile]
@@ -20,6 +20,7 @@ import argparse
 import functools
 import math
 import os
+import statistics
 import time
 
 import numpy as np
@@ -61,6 +62,18 @@ def make_scene(batch: int, n: int, seed: int = 0):
     gripper = torch.stack((xy[:, 0], xy[:, 1], torch.cos(theta), torch.sin(theta)), -1)
     contact = torch.ones(batch, dtype=torch.long)
     return states, weights, gripper, contact, estimate, std, config.gripper
+
+
+def median_cpu_seconds(fn, reps: int) -> float:
+    """Median CPU time (time.process_time) of `reps` calls of fn after one warm-up: unlike wall time, it does
+    not count the time other jobs hold the core, so it varies less on a shared machine."""
+    fn()
+    times = []
+    for _ in range(reps):
+        t0 = time.process_time()
+        fn()
+        times.append(time.process_time() - t0)
+    return statistics.median(times)
 
 
 def filter_draws(batch: int, seed: int) -> FilterDraws:
@@ -256,6 +269,7 @@ def main(argv=None) -> None:
         return pf.update(states, weights, gripper, contact, estimate, std, gen)
 
     t_default = median_seconds(update, args.repeats)
+    cpu_default = median_cpu_seconds(update, args.repeats)
     if args.profile:
         profile_stages(pf, update, args.repeats)
 
@@ -272,6 +286,7 @@ def main(argv=None) -> None:
             reference_update(s_np[b], w_np[b], segments[b], int(contact[b]), floor[b], pf, rng)
 
     t_ref = median_seconds(reference, 3) * args.envs / sub
+    cpu_ref = median_cpu_seconds(reference, 3) * args.envs / sub
 
     # same numbers: eq. 1-2 from both on env 0
     lik_torch = pf.log_likelihood(states[:1], gripper[:1], contact[:1]).exp()[0].double()
@@ -304,6 +319,10 @@ def main(argv=None) -> None:
     )
     if not args.no_scaling:
         scaling_table(geometry)
+    print(
+        f"CPU time (process_time): default path median {cpu_default * 1e3:.2f} ms, NumPy reference "
+        f"{cpu_ref * 1e3:.0f} ms (scaled as above): {cpu_ref / cpu_default:.0f}x"
+    )
     print(f"batched torch, default path (eager): median {t_default * 1e3:.2f} ms ({args.repeats} runs)")
     print(f"update_ms: {t_default * 1e3:.2f}")
     print(f"speedup: {t_ref / t_default:.0f}x")  # the default path vs the NumPy loop, same run
