@@ -82,16 +82,18 @@ def contact_log_likelihood(
     of the axis distances, and a particle equidistant to two segments counts as a match.
     """
     left, palm, right = capsule_gripper_sq_distances(states, gripper[:, None], geometry)
-    sq_min = torch.minimum(torch.minimum(left, palm), right)
-    x = (states[..., 5] - sq_min.sqrt()) / sigma_c
+    sq_min = torch.minimum(left, palm)
+    sq_min = torch.minimum(sq_min, right, out=sq_min)
+    d_min = sq_min.sqrt()
+    x = torch.sub(states[..., 5], d_min, out=d_min).div_(sigma_c)
     log_alpha = F.logsigmoid(x)
     z = contact.long()[:, None]
     touching = (z >= 0).to(states.dtype)
-    sq_z = left * (z == 0) + palm * (z == 1) + right * (z == 2)  # 0 on rows without contact
-    mismatch = torch.sign(sq_z - sq_min)  # 0 where segment z is the nearest, else 1 (on contact rows)
-    log_mismatch = mismatch * math.log(epsilon) if epsilon > 0 else torch.log1p(-mismatch)
+    sq_z = left.mul_(z == 0).add_(palm.mul_(z == 1)).add_(right.mul_(z == 2))  # 0 on rows without contact
+    mismatch = sq_z.sub_(sq_min).sign_()  # 0 where segment z is the nearest, else 1 (on contact rows)
+    log_mismatch = mismatch.mul_(math.log(epsilon)) if epsilon > 0 else mismatch.neg_().log1p_()
     # none: log(1 - alpha) = log(alpha) - x; contact: log(alpha) (+ log epsilon on a mismatch)
-    return log_alpha - (1 - touching) * x + touching * log_mismatch
+    return log_alpha.sub_(x.mul_(1 - touching)).add_(log_mismatch.mul_(touching))
 
 
 @functools.cache
@@ -118,14 +120,18 @@ class FilterDraws:
         return FilterDraws([self.generators[i] for i in index.tolist()], self.dtype, self.device)
 
     def uniform(self, *shape: int, dim: int = 0) -> torch.Tensor:
-        """U(0, 1) draws, `shape` per row, rows stacked along `dim`."""
-        kw = dict(device=self.device, dtype=self.dtype)
-        return torch.stack([torch.rand(shape, generator=g, **kw) for g in self.generators], dim)
+        """U(0, 1) draws, `shape` per row, rows along `dim` (a view: each row's draws are contiguous)."""
+        return self._per_row(torch.rand, shape, dim)
 
     def normal(self, *shape: int, dim: int = 0) -> torch.Tensor:
-        """N(0, 1) draws, `shape` per row, rows stacked along `dim`."""
-        kw = dict(device=self.device, dtype=self.dtype)
-        return torch.stack([torch.randn(shape, generator=g, **kw) for g in self.generators], dim)
+        """N(0, 1) draws, `shape` per row, rows along `dim` (a view: each row's draws are contiguous)."""
+        return self._per_row(torch.randn, shape, dim)
+
+    def _per_row(self, draw, shape: tuple[int, ...], dim: int) -> torch.Tensor:
+        out = torch.empty((len(self.generators), *shape), dtype=self.dtype, device=self.device)
+        for row, generator in zip(out.unbind(0), self.generators):
+            draw(shape, generator=generator, out=row)
+        return out.movedim(0, dim)
 
 
 def systematic_resample(weights: torch.Tensor, num: int, draws: FilterDraws) -> torch.Tensor:
@@ -152,8 +158,9 @@ def columns_first(states: torch.Tensor) -> torch.Tensor:
 def weighted_std(states: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """Weighted std [B, 6] of each coordinate of particles states [B, N, 6] with normalised weights [B, N]."""
     by_coordinate = columns_first(states).permute(2, 0, 1)
-    mean = (by_coordinate * weights).sum(-1, keepdim=True)
-    return ((by_coordinate - mean).square_() * weights).sum(-1).sqrt_().T
+    weighted = by_coordinate * weights
+    mean = weighted.sum(-1, keepdim=True)
+    return torch.sub(by_coordinate, mean, out=weighted).square_().mul_(weights).sum(-1).sqrt_().T
 
 
 def _gather_particles(states: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -260,7 +267,8 @@ class ParticleFilter:
         contact = contact.long()
         log_prior = weights.log()
         log_lik = self.log_likelihood(states, gripper, contact)
-        log_evidence = torch.logsumexp(log_prior + log_lik, dim=-1)
+        log_post = log_prior + log_lik
+        log_evidence = torch.logsumexp(log_post, dim=-1)
         recovered = ~(log_evidence >= math.log(max(self.min_evidence, 1e-300)))
 
         rows = (contact >= 0).nonzero().squeeze(-1)
@@ -268,9 +276,10 @@ class ParticleFilter:
             states, log_prior, log_lik = _on_rows(
                 rows, self._add_manifold, (states, log_prior, log_lik), weights, gripper, contact, draws
             )
-        log_post = log_prior + log_lik
-        recovered = recovered | ~torch.isfinite(torch.logsumexp(log_post, -1))
-        weights = _normalise_log(log_post).exp()
+            log_post = log_prior.add_(log_lik)
+        log_norm = torch.logsumexp(log_post, -1, keepdim=True)
+        recovered = recovered | ~torch.isfinite(log_norm[:, 0])
+        weights = log_post.sub_(log_norm).exp_()
         spread, floor = weighted_std(states, weights), self.spread_floor(std)
         recovered = recovered | (spread < self.collapse_below * floor).all(-1)
 
@@ -289,7 +298,10 @@ class ParticleFilter:
         return columns_first(states), weights, ess, recovered
 
     def _add_manifold(self, states, log_prior, log_lik, weights, gripper, contact, draws):
-        """Replace the M lowest-posterior particles by belief samples moved onto segment z's contact manifold."""
+        """Replace the M lowest-posterior particles by belief samples moved onto segment z's contact manifold.
+
+        Gives back (states, log prior, log likelihood) of the new set; log_prior and log_lik are overwritten.
+        """
         m, n = self.num_manifold, self.num_particles
         segment = gripper_segments(_pose(gripper), self.gripper)[torch.arange(contact.shape[0]), contact]
         ancestors = systematic_resample(weights, m, draws)
@@ -297,10 +309,10 @@ class ParticleFilter:
         replace = torch.topk(log_prior + log_lik, m, dim=-1, largest=False, sorted=False).indices
         kept_mass = (1.0 - weights.gather(1, replace).sum(-1, keepdim=True)).clamp_min(1e-30)
         f = m / n
-        log_mix = log_prior - kept_mass.log() + (math.log1p(-f) if f < 1 else -math.inf)
+        log_mix = log_prior.sub_(kept_mass.log()).add_(math.log1p(-f) if f < 1 else -math.inf)
         log_mix = log_mix.scatter_(1, replace, math.log(f / m))
         by_coordinate = states.permute(2, 0, 1).scatter(2, replace.expand(6, -1, -1), on_manifold.permute(2, 0, 1))
-        log_lik = log_lik.scatter(1, replace, self.log_likelihood(on_manifold, gripper, contact))
+        log_lik = log_lik.scatter_(1, replace, self.log_likelihood(on_manifold, gripper, contact))
         return by_coordinate.permute(1, 2, 0), log_mix, log_lik
 
     def _reseed(self, _states, _weights, _spread, estimate, std, gripper, contact, draws):
@@ -321,7 +333,7 @@ class ParticleFilter:
         by_coordinate = columns_first(states).permute(2, 0, 1)  # [6, rows, n], contiguous
         flat = systematic_resample(weights, n, draws) + torch.arange(0, rows * n, n, device=weights.device)[:, None]
         moved = by_coordinate.reshape(6, rows * n).index_select(1, flat.view(-1)).view(6, rows, n)
-        moved = torch.addcmul(moved, self.roughening * scale.T[..., None], draws.normal(6, n, dim=1))
+        moved.addcmul_(self.roughening * scale.T[..., None], draws.normal(6, n, dim=1))
         moved[2].clamp_(min=0.0)
         moved[5].clamp_(min=0.0)
         moved[3:5] *= (moved[3].square() + moved[4].square()).clamp_min_(1e-18).rsqrt_()
@@ -394,27 +406,51 @@ class ParticleBelief(Transform):
         return FilterDraws(self._generators, dtype, device)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        """A fresh set around the prior on the rows in "_reset" (all rows without it); the other rows keep theirs."""
+        """A fresh set around the prior on the rows in "_reset" (all rows without it), drawn from those rows'
+        generators only, so a batch-mate's reset leaves a row's stream alone; the other rows keep theirs.
+
+        TorchRL's auto-reset (step_and_maybe_reset) passes "_reset" without the beliefs and keeps the
+        other rows' values itself: those rows are then written blank (EnvBase drops them).
+        """
         estimate = tensordict_reset.get(ESTIMATE_KEY)
         std = tensordict_reset.get(PRIOR_STD_KEY).to(estimate.dtype)
         batch, n = estimate.shape[:-1], self.filter.num_particles
         flat_est, flat_std = estimate.reshape(-1, 6), std.reshape(-1, 5)
         reset = tensordict.get("_reset", None) if tensordict is not None else None
-        previous = tensordict.get(self.states_key, None) if tensordict is not None else None
-        rows = None if reset is None or previous is None else reset.reshape(-1).nonzero().squeeze(-1)
+        rows = None if reset is None else reset.reshape(-1).nonzero().squeeze(-1)
         draws = self._draws(flat_est.shape[0], estimate.dtype, estimate.device)
         if rows is not None:
             flat_est, flat_std, draws = flat_est.index_select(0, rows), flat_std.index_select(0, rows), draws.rows(rows)
         states, weights = self.filter.initial(flat_est, flat_std, draws)
-        ess = torch.full_like(weights[:, 0], float(n))
-        recovered = torch.zeros_like(weights[:, 0], dtype=torch.bool)
+        fresh = (
+            states,
+            weights,
+            torch.full_like(weights[:, 0], float(n)),
+            torch.zeros_like(weights[:, 0], dtype=torch.bool),
+        )
         if rows is not None:
-            states = columns_first(previous.reshape(-1, n, 6).index_copy(0, rows, states))
-            weights = tensordict.get(self.weights_key).reshape(-1, n).index_copy(0, rows, weights)
-            ess = tensordict.get(ESS_KEY).reshape(-1).index_copy(0, rows, ess)
-            recovered = tensordict.get(RECOVERED_KEY).reshape(-1).index_copy(0, rows, recovered)
-        self._write(tensordict_reset, batch, states, weights, ess, recovered)
+            kept = self._kept_beliefs(tensordict, estimate.shape[:-1].numel(), weights)
+            fresh = tuple(old.index_copy(0, rows, new) for old, new in zip(kept, fresh))
+        self._write(tensordict_reset, batch, columns_first(fresh[0]), *fresh[1:])
         return tensordict_reset
+
+    def _kept_beliefs(self, tensordict: TensorDictBase, rows: int, like: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """(states [rows, N, 6], weights [rows, N], ess [rows], recovered [rows]) of the tensordict, or blank
+        ones (zeros, uniform weights) where it holds none."""
+        n = self.filter.num_particles
+        if tensordict.get(self.states_key, None) is None:
+            return (
+                like.new_zeros(rows, n, 6),
+                like.new_full((rows, n), 1.0 / n),
+                like.new_full((rows,), float(n)),
+                torch.zeros(rows, dtype=torch.bool, device=like.device),
+            )
+        return (
+            tensordict.get(self.states_key).reshape(rows, n, 6),
+            tensordict.get(self.weights_key).reshape(rows, n),
+            tensordict.get(ESS_KEY).reshape(rows),
+            tensordict.get(RECOVERED_KEY).reshape(rows),
+        )
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Re-filters recorded steps [..., T] (see refilter) with generators fresh from `seed`, as a new env stack would."""
