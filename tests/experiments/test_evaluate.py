@@ -344,7 +344,7 @@ def test_the_same_episodes_whatever_the_batch_layout():
 
 @pytest.mark.parametrize(
     "domain, policy, max_steps",
-    [("stalk", "billiard", 25), ("door", "belief", 40)],
+    [("stalk", "billiard", 25), ("stalk", "belief", None), ("door", "belief", 40)],
 )
 def test_scripted_policies_give_the_same_episodes_whatever_the_batch_layout(domain, policy, max_steps):
     """The billiard search and the demonstrators draw their random choices from the episode keys of the
@@ -364,7 +364,7 @@ def test_scripted_policies_give_the_same_episodes_whatever_the_batch_layout(doma
             seed=2,
             progress=False,
         )
-        for envs in (1, 2, 4)
+        for envs in (1, 3)
     ]
     reference = [ep["action"] for ep in runs[0]]
     assert not torch.equal(reference[0][:5], reference[1][:5])  # different episodes
