@@ -62,7 +62,7 @@ def query_stages(policy, obs, stages: Stages) -> torch.Tensor:
             films = stages.run("step embeddings (all timesteps)", net.step_film, plan, torch.tensor(timesteps))
         for i, t in enumerate(timesteps):
             if policy.fast:
-                eps = stages.run("denoiser x10", net.denoise, plan, x, films[i : i + 1])
+                eps = stages.run("denoiser x10", net.denoise, plan, x, plan.films(films[i : i + 1]))
             else:
                 eps = stages.run("denoiser x10", net, x, torch.full((1,), t), cond)
             x = stages.run("scheduler step x10", schedule.step, eps, t, x)

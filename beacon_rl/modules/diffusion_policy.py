@@ -162,8 +162,8 @@ class DiffusionPolicy(TensorDictModuleBase):
         k = torch.randint(self.config.num_train_steps, (b,), generator=generator, device=x0.device)
         x_k = self.train_schedule.add_noise(x0, noise, k)
         if self.fast:
-            plan = self.noise_net.prepare(cond)
-            eps = self.noise_net.denoise(plan, x_k, self.noise_net.step_film(plan, k))
+            net = self.noise_net
+            eps = net.denoise(net.dense_weights(repeated_film=False), x_k, net.row_films(k, cond))
         else:
             eps = self.noise_net(x_k, k, cond)
         return torch.nn.functional.mse_loss(eps, noise)
@@ -205,7 +205,7 @@ class DiffusionPolicy(TensorDictModuleBase):
             step_films = self.noise_net.step_film(plan, torch.tensor(timesteps, device=cond.device))
         for i, t in enumerate(timesteps):
             if self.fast:
-                eps = self.noise_net.denoise(plan, x, step_films[i : i + 1])
+                eps = self.noise_net.denoise(plan, x, plan.films(step_films[i : i + 1]))
             else:
                 eps = self.noise_net(x, torch.full((1,), t, device=cond.device, dtype=torch.long), cond)
             x = self.sample_schedule.step(eps, t, x, generator, None if keys is None else keyed(i + 1))

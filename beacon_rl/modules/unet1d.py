@@ -221,20 +221,25 @@ class DenoiserPlan:
     Activations are flat [b, C * L] (channel-major). cond_film [b, F]: every FiLM block's linear on
     the condition columns plus its bias, with each output repeated over the block's L positions and
     the blocks side by side (F = sum of 2 C L, `film_sizes`); step_weight [F, step_embed_dim],
-    cond_weight [F, cond_dim] and film_bias [F]: the FiLM linears' columns and bias, rows likewise; blocks: each FiLM block's `dense()`; down /
-    up: the resampling convs as `dense_conv` pairs (None where a level keeps its length); final: the
-    output head's conv block and its 1x1 conv.
+    cond_weight [F, cond_dim] and film_bias [F]: the FiLM linears' columns and bias, rows likewise
+    (None in a training step's plan, `dense_weights(repeated_film=False)`); blocks: each FiLM block's
+    `dense()`; down / up: the resampling convs as `dense_conv` pairs (None where a level keeps its
+    length); final: the output head's conv block and its 1x1 conv.
     """
 
-    cond_film: torch.Tensor
-    step_weight: torch.Tensor
-    cond_weight: torch.Tensor
-    film_bias: torch.Tensor
+    cond_film: torch.Tensor | None
+    step_weight: torch.Tensor | None
+    cond_weight: torch.Tensor | None
+    film_bias: torch.Tensor | None
     film_sizes: list[int]
     blocks: list[tuple[DenseConvBlock, DenseConvBlock]]
     down: list[tuple[torch.Tensor, torch.Tensor] | None]
     up: list[tuple[torch.Tensor, torch.Tensor] | None]
     final: tuple[DenseConvBlock, tuple[torch.Tensor, torch.Tensor]]
+
+    def films(self, step_film: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Each FiLM block's flat output [b, 2 C L] (scale, bias) for `step_film` ([b, F] or [1, F])."""
+        return (self.cond_film + step_film).split(self.film_sizes, dim=1)
 
 
 class ConditionalUnet1D(nn.Module):
@@ -316,30 +321,36 @@ class ConditionalUnet1D(nn.Module):
         down = [block for level in self.down for block in level[:2]]
         return [*down, *self.mid, *(block for level in self.up for block in level[1:])]
 
-    def dense_weights(self) -> DenoiserPlan:
-        """The condition-independent part of `prepare` (cond_film left empty). Without autograd it is
-        cached until a parameter changes (in place, as an optimizer step, an EMA update or
-        load_state_dict do, or is replaced): at batch 1 building it costs as much as the denoising."""
+    def dense_weights(self, repeated_film: bool = True) -> DenoiserPlan:
+        """The condition-independent part of `prepare` (cond_film left empty; the FiLM fields None
+        when not `repeated_film`: a training step computes its FiLM outputs with `row_films`).
+        Without autograd it is cached until a parameter changes (in place, as an optimizer step, an
+        EMA update or load_state_dict do, or is replaced): at batch 1 building it costs as much as
+        the denoising."""
         params = list(self.parameters())
-        cacheable = not (torch.is_grad_enabled() and any(p.requires_grad for p in params))
+        cacheable = repeated_film and not (torch.is_grad_enabled() and any(p.requires_grad for p in params))
         key = tuple((p.data_ptr(), p._version) for p in params)
         if cacheable and self._dense_cache is not None and self._dense_cache[0] == key:
             return self._dense_cache[1]
         blocks = self.film_blocks()
-        device = params[0].device
-        # each FiLM output (scale or bias of channel c) repeated over the L positions of its block
-        repeats = torch.tensor([block.length for block in blocks for _ in range(2 * block.out_channels)], device=device)
-        weight = torch.cat([block.film[1].weight for block in blocks]).repeat_interleave(repeats, 0)
+        weight = bias = None
+        if repeated_film:
+            # each FiLM output (scale or bias of channel c) repeated over the L positions of its block
+            repeats = torch.tensor(
+                [block.length for block in blocks for _ in range(2 * block.out_channels)], device=params[0].device
+            )
+            weight = torch.cat([block.film[1].weight for block in blocks]).repeat_interleave(repeats, 0)
+            bias = torch.cat([block.film[1].bias for block in blocks]).repeat_interleave(repeats)
 
         def resample(conv: nn.Module, length: int):
             return dense_conv(conv, length) if isinstance(conv, (nn.Conv1d, nn.ConvTranspose1d)) else None
 
         head, out = self.final
         plan = DenoiserPlan(
-            cond_film=weight.new_empty(0),
-            step_weight=weight[:, : self.step_embed_dim],
-            cond_weight=weight[:, self.step_embed_dim :],
-            film_bias=torch.cat([block.film[1].bias for block in blocks]).repeat_interleave(repeats),
+            cond_film=None,
+            step_weight=None if weight is None else weight[:, : self.step_embed_dim],
+            cond_weight=None if weight is None else weight[:, self.step_embed_dim :],
+            film_bias=bias,
             film_sizes=[2 * block.out_channels * block.length for block in blocks],
             blocks=[block.dense() for block in blocks],
             down=[resample(level[2], length) for level, length in zip(self.down, self.lengths)],
@@ -362,11 +373,28 @@ class ConditionalUnet1D(nn.Module):
         """The step embedding's share [n, F] of every FiLM output, for steps k [n]."""
         return fast_mish(self.step_embedding(k)) @ plan.step_weight.t()
 
-    def denoise(self, plan: DenoiserPlan, x: torch.Tensor, step_film: torch.Tensor) -> torch.Tensor:
-        """epsilon_theta on x [b, T_p, act_dim] with `step_film(plan, k)` ([b, F], or [1, F] for one k): == forward."""
+    def row_films(self, k: torch.Tensor, cond: torch.Tensor) -> list[torch.Tensor]:
+        """Each FiLM block's flat output [b, 2 C L] for per-row steps k [b] and conditions cond [b, cond_dim],
+        as a training step needs them (every row its own k, each FiLM output used once): one GEMM of
+        Mish([step embedding, cond]) with the blocks' FiLM linears stacked at their own width 2 C,
+        then each output repeated over its block's L positions. The repeated weights of `prepare`
+        would cost L = 2-4 times the FLOPs, forward and backward."""
+        blocks = self.film_blocks()
+        weight = torch.cat([block.film[1].weight for block in blocks])
+        bias = torch.cat([block.film[1].bias for block in blocks])
+        film = torch.addmm(bias, fast_mish(torch.cat([self.step_embedding(k), cond], dim=1)), weight.t())
+        outputs = film.split([2 * block.out_channels for block in blocks], dim=1)
+        return [
+            out.unsqueeze(-1).expand(-1, -1, block.length).reshape(out.shape[0], -1)
+            for out, block in zip(outputs, blocks)
+        ]
+
+    def denoise(self, plan: DenoiserPlan, x: torch.Tensor, films) -> torch.Tensor:
+        """epsilon_theta on x [b, T_p, act_dim] == forward, with each FiLM block's flat output [b, 2 C L] or
+        [1, 2 C L] in `films` (`plan.films(step_film(plan, k))` in a query, `row_films(k, cond)` in training)."""
         if x.shape[-2] != self.horizon:
             raise ValueError(f"ConditionalUnet1D built for horizon {self.horizon}, got input shape {tuple(x.shape)}")
-        films = iter((plan.cond_film + step_film).split(plan.film_sizes, dim=1))
+        films = iter(films)
         blocks = iter(zip(self.film_blocks(), plan.blocks))
 
         def run_block(h):

@@ -124,22 +124,33 @@ def test_fast_path_equals_the_plain_forward_on_the_same_weights(horizon):
     x, k, c = torch.randn(5, horizon, 3), torch.randint(100, (5,)), torch.randn(5, 6)
     with torch.no_grad():
         plan = net.prepare(c)
-        torch.testing.assert_close(net.denoise(plan, x, net.step_film(plan, k)), net(x, k, c), atol=1e-5, rtol=0)
+        reference = net(x, k, c)
+        torch.testing.assert_close(
+            net.denoise(plan, x, plan.films(net.step_film(plan, k))), reference, atol=1e-5, rtol=0
+        )
+        # a training step's FiLM outputs (`row_films`: unrepeated linears, then repeated over L)
+        training = net.denoise(net.dense_weights(repeated_film=False), x, net.row_films(k, c))
+        torch.testing.assert_close(training, reference, atol=1e-5, rtol=0)
         # one k for the whole batch (a sampling step): a [1, F] step share broadcasts
         same_k = torch.full((5,), 40)
-        fast = net.denoise(plan, x, net.step_film(plan, same_k[:1]))
+        fast = net.denoise(plan, x, plan.films(net.step_film(plan, same_k[:1])))
         torch.testing.assert_close(fast, net(x, same_k, c), atol=1e-5, rtol=0)
 
 
-def test_fast_path_gradients_equal_the_plain_forward_gradients():
+@pytest.mark.parametrize("training_films", [False, True])
+def test_fast_path_gradients_equal_the_plain_forward_gradients(training_films):
     torch.manual_seed(0)
     net = ConditionalUnet1D(action_dim=2, cond_dim=4, horizon=4, **TINY)
     x, k, c = torch.randn(8, 4, 2), torch.randint(100, (8,)), torch.randn(8, 4)
     net(x, k, c).square().mean().backward()
     reference = [p.grad.clone() for p in net.parameters()]
     net.zero_grad()
-    plan = net.prepare(c)
-    net.denoise(plan, x, net.step_film(plan, k)).square().mean().backward()
+    if training_films:  # what DiffusionPolicy.loss runs
+        eps = net.denoise(net.dense_weights(repeated_film=False), x, net.row_films(k, c))
+    else:
+        plan = net.prepare(c)
+        eps = net.denoise(plan, x, plan.films(net.step_film(plan, k)))
+    eps.square().mean().backward()
     for (name, p), g in zip(net.named_parameters(), reference):
         torch.testing.assert_close(p.grad, g, atol=1e-5, rtol=1e-4, msg=name)
 
@@ -152,7 +163,7 @@ def test_cached_dense_weights_follow_in_place_weight_changes():
 
     def fast():
         plan = net.prepare(c)
-        return net.denoise(plan, x, net.step_film(plan, k))
+        return net.denoise(plan, x, plan.films(net.step_film(plan, k)))
 
     with torch.no_grad():
         assert net.dense_weights() is net.dense_weights()  # unchanged weights: the cached plan
