@@ -369,9 +369,14 @@ class ConditionalUnet1D(nn.Module):
         cond_film = torch.addmm(plan.film_bias, fast_mish(cond), plan.cond_weight.t())
         return dataclasses.replace(plan, cond_film=cond_film)
 
+    def embed_steps(self, k: torch.Tensor) -> torch.Tensor:
+        """self.step_embedding(k) [n, step_embed_dim] with its Mish as `fast_mish`."""
+        sinusoid, first, _, second = self.step_embedding
+        return second(fast_mish(first(sinusoid(k))))
+
     def step_film(self, plan: DenoiserPlan, k: torch.Tensor) -> torch.Tensor:
         """The step embedding's share [n, F] of every FiLM output, for steps k [n]."""
-        return fast_mish(self.step_embedding(k)) @ plan.step_weight.t()
+        return fast_mish(self.embed_steps(k)) @ plan.step_weight.t()
 
     def row_films(self, k: torch.Tensor, cond: torch.Tensor) -> list[torch.Tensor]:
         """Each FiLM block's flat output [b, 2 C L] for per-row steps k [b] and conditions cond [b, cond_dim],
@@ -382,7 +387,7 @@ class ConditionalUnet1D(nn.Module):
         blocks = self.film_blocks()
         weight = torch.cat([block.film[1].weight for block in blocks])
         bias = torch.cat([block.film[1].bias for block in blocks])
-        film = torch.addmm(bias, fast_mish(torch.cat([self.step_embedding(k), cond], dim=1)), weight.t())
+        film = torch.addmm(bias, fast_mish(torch.cat([self.embed_steps(k), cond], dim=1)), weight.t())
         outputs = film.split([2 * block.out_channels for block in blocks], dim=1)
         return [
             out.unsqueeze(-1).expand(-1, -1, block.length).reshape(out.shape[0], -1)

@@ -22,6 +22,7 @@ from beacon_rl.files import UserError
 from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from beacon_rl.trainers.checkpoint import check_checkpoint_matches, read_checkpoint, save_checkpoint
 from beacon_rl.trainers.ema import EMA
+from beacon_rl.trainers.flat_parameters import flatten_parameters
 
 
 @dataclass
@@ -88,8 +89,9 @@ class DiffusionTrainer:
     """Trains a `DiffusionPolicy` on a row dataset, writing latest.pt / best.pt into `out_dir`.
 
     `fast` (default True): the policy's fast loss path (`DiffusionPolicy.fast`), a fused AdamW (one
-    kernel over all parameters, ~4x faster on CPU than the per-parameter loop) and multi-tensor
-    gradient clipping and EMA. False runs the plain per-module, per-parameter reference the tests and
+    kernel over all parameters, ~4x faster on CPU than the per-parameter loop), and the parameters
+    and gradients in flat buffers (`flatten_parameters`), so that gradient clipping and the EMA are
+    a few ops over all of them. False runs the plain per-module, per-parameter reference the tests and
     benchmarks/policy_latency.py compare it with; both give the same steps to float rounding.
     """
 
@@ -110,6 +112,7 @@ class DiffusionTrainer:
         self.policy = DiffusionPolicy(policy_config)
         self.policy.fast = fast
         self.policy.fit_normalizers(dataset[self.train_idx])
+        self.flat_grads = flatten_parameters(self.policy)[1] if fast else None
         self.optimizer = torch.optim.AdamW(
             self.policy.parameters(),
             lr=config.lr,
@@ -120,7 +123,7 @@ class DiffusionTrainer:
         self.lr_scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lambda s: warmup_cosine(s, config.warmup_steps, config.steps)
         )
-        self.ema = EMA(self.policy, power=config.ema_power, max_decay=config.ema_max_decay, foreach=fast)
+        self.ema = EMA(self.policy, power=config.ema_power, max_decay=config.ema_max_decay, flat=fast)
         self.generator = torch.Generator().manual_seed(config.seed)
         self.step = 0
         self.best_val_loss = math.inf
@@ -180,9 +183,15 @@ class DiffusionTrainer:
         pick = torch.randint(self.train_idx.numel(), (self.config.batch_size,), generator=self.generator)
         batch = self.dataset[self.train_idx[pick]]
         loss = self.policy.loss(batch, self.generator)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.config.grad_clip, foreach=self.fast)
+        if self.flat_grads is None:
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.config.grad_clip)
+        else:  # the same clipping (clip_grad_norm_'s formula) over the one gradient buffer
+            self.flat_grads.zero_()
+            loss.backward()
+            norm = torch.linalg.vector_norm(self.flat_grads)
+            self.flat_grads.mul_((self.config.grad_clip / (norm + 1e-6)).clamp_(max=1.0))
         self.optimizer.step()
         self.lr_scheduler.step()
         self.ema.update(self.policy)

@@ -1,5 +1,6 @@
 """Trainer: split by episode, lr and EMA schedules, checkpoints, exact resume, mismatch errors, `beacon train`."""
 
+import copy
 import math
 
 import pytest
@@ -16,6 +17,7 @@ from beacon_rl.trainers.diffusion_trainer import (
     warmup_cosine,
 )
 from beacon_rl.trainers.ema import EMA
+from beacon_rl.trainers.flat_parameters import flat_view, flatten_parameters
 from beacon_rl.trainers.loggers import wandb_offline
 
 TINY = dict(down_dims=(16, 32), kernel_size=3, n_groups=4, step_embed_dim=16)
@@ -62,18 +64,43 @@ def test_ema_decay_hand_values_and_update():
     assert math.isclose(ema.model.weight.item(), 2.0 * (1 - 2**-0.75), rel_tol=1e-6)
 
 
-def test_ema_foreach_update_is_bit_identical_to_the_loop():
+def test_flat_ema_update_is_bit_identical_to_the_loop():
     torch.manual_seed(0)
     model = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.Linear(4, 2))
-    loop, foreach = EMA(model), EMA(model, foreach=True)
+    loop, flat = EMA(model), EMA(model, flat=True)
+    flat_model = copy.deepcopy(model)
+    values = flatten_parameters(flat_model)[0]
+    assert flat._pairs(flat_model) == [(flat.values, flat._model_values)]  # one pair: the two flat buffers
+    assert flat._model_values.data_ptr() == values.data_ptr()
     for _ in range(3):
         with torch.no_grad():
-            for p in model.parameters():
+            for p, q in zip(model.parameters(), flat_model.parameters()):
                 p.add_(torch.randn_like(p))
+                q.copy_(p)
         loop.update(model)
-        foreach.update(model)
-    for x, y in zip(loop.model.parameters(), foreach.model.parameters()):
+        flat.update(flat_model)
+    for x, y in zip(loop.model.parameters(), flat.model.parameters()):
         assert torch.equal(x, y)
+
+
+def test_flatten_parameters_keeps_values_and_backward_accumulates_into_the_flat_gradients():
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.Linear(4, 2))
+    before = {name: p.detach().clone() for name, p in model.named_parameters()}
+    x = torch.randn(5, 3)
+    model(x).square().sum().backward()
+    expected = [p.grad.clone() for p in model.parameters()]
+    for p in model.parameters():
+        p.grad = None
+    values, grads = flatten_parameters(model)
+    assert values.numel() == grads.numel() == 4 * 3 + 4 + 2 * 4 + 2
+    for name, p in model.named_parameters():
+        assert torch.equal(p, before[name])
+    assert flat_view(list(model.parameters())).data_ptr() == values.data_ptr()
+    assert flat_view([model[1].weight, model[0].weight]) is None  # not consecutive
+    model(x).square().sum().backward()
+    torch.testing.assert_close(grads, torch.cat([g.reshape(-1) for g in expected]))
+    assert all(p.grad.data_ptr() == g.data_ptr() for p, g in zip(model.parameters(), grads.split([12, 4, 8, 2])))
 
 
 def test_fast_trainer_steps_like_the_reference_trainer(tmp_path):
