@@ -18,9 +18,16 @@ from beacon_rl.seeding import counter_normal, fold_in
 from beacon_rl.transforms.noise_keys import NOISE_KEY, NOISE_STEP_KEY
 
 SAMPLERS = ("ddpm", "ddim")
-KEYED_BLOCK = (
-    64  # rows per denoiser call when sampling with noise keys (see sample_chunk): the default B = 50 in one call
-)
+# rows per denoiser call when sampling with noise keys (see sample_chunk): a query of m rows runs in
+# blocks of the largest size, the rest padded up to the next size (the default B = 50 in one call of 64)
+KEYED_BLOCKS = (16, 32, 64)
+
+
+def keyed_blocks(rows: int) -> list[int]:
+    """The block sizes, each in KEYED_BLOCKS, that `sample_chunk` splits `rows` keyed rows into."""
+    largest = KEYED_BLOCKS[-1]
+    full, rest = divmod(rows, largest)
+    return [largest] * full + ([min(size for size in KEYED_BLOCKS if size >= rest)] if rest else [])
 
 
 @dataclass
@@ -172,10 +179,12 @@ class DiffusionPolicy(TensorDictModuleBase):
     def sample_chunk(self, td: TensorDictBase, generator: torch.Generator | None = None) -> torch.Tensor:
         """Denoise pure Gaussian noise into an unnormalized action chunk [*batch, T_p, act_dim].
 
-        With noise keys (see the class docstring) the rows run in blocks of exactly KEYED_BLOCK (the
-        last one padded with copies of its last row): CPU BLAS and oneDNN kernels pick their summation
-        order by batch size, so a row's floats, and then its episode, would depend on how many envs
-        are queried with it.
+        With noise keys (see the class docstring) the rows run in blocks of one of the few sizes of
+        KEYED_BLOCKS (`keyed_blocks`; the last one padded with copies of its last row): CPU BLAS and
+        oneDNN kernels pick their summation order by batch size, so a row's floats, and then its
+        episode, would depend on how many envs are queried with it. A block of any of these sizes
+        gives a row the same floats (tests/modules/test_diffusion_policy.py checks it on the shipped
+        policies); a fixed 64 made the door's small event re-plans pay for 64 rows.
         """
         batch = td.batch_size
         flat = td.reshape(-1)
@@ -183,10 +192,12 @@ class DiffusionPolicy(TensorDictModuleBase):
         if key is None or step is None:
             action = self._denoise(flat, generator if generator is not None else self.generator, None)
         else:
-            rows, block = flat.shape[0], KEYED_BLOCK
-            padded = torch.cat((torch.arange(rows), torch.full(((-rows) % block,), rows - 1))).to(key.device)
+            rows, blocks = flat.shape[0], keyed_blocks(flat.shape[0])
+            padded = torch.cat((torch.arange(rows), torch.full((sum(blocks) - rows,), rows - 1))).to(key.device)
             query = fold_in(key.reshape(-1), step.reshape(-1))
-            action = torch.cat([self._denoise(flat[index], None, query[index]) for index in padded.split(block)])[:rows]
+            action = torch.cat([self._denoise(flat[index], None, query[index]) for index in padded.split(blocks)])[
+                :rows
+            ]
         return action.reshape(*batch, *action.shape[1:])
 
     def _denoise(self, flat: TensorDictBase, generator: torch.Generator | None, keys: torch.Tensor | None):

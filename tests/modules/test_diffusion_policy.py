@@ -1,16 +1,19 @@
 """Noise schedules against their closed forms, the normalizer, and the diffusion policy's sampling."""
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
 from tensordict import TensorDict
 
+import beacon_rl
 from beacon_rl.data.synthetic import synthetic_row_dataset
-from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig, keyed_blocks
 from beacon_rl.modules.noise_schedules import DDIMSchedule, DDPMSchedule, squaredcos_cap_v2_betas
 from beacon_rl.modules.normalizer import MinMaxNormalizer
 from beacon_rl.seeding import env_keys
+from beacon_rl.trainers.checkpoint import load_policy
 from beacon_rl.transforms.noise_keys import NOISE_KEY, NOISE_STEP_KEY
 
 TINY = dict(down_dims=(16, 32), kernel_size=3, n_groups=4, step_embed_dim=16)
@@ -213,3 +216,38 @@ def test_ddpm_and_ddim_reproduce_both_modes_of_a_bimodal_action():
         between = (a.abs() < 0.5).float().mean()
         assert high > 0.25 and low > 0.25, (sampler, high, low)
         assert between < 0.1, (sampler, between)
+
+
+def test_keyed_blocks_hand_values():
+    assert [keyed_blocks(m) for m in (1, 16, 17, 33, 64, 100, 130)] == [
+        [16],
+        [16],
+        [32],
+        [64],
+        [64],
+        [64, 64],
+        [64, 64, 16],
+    ]
+
+
+@pytest.mark.parametrize("checkpoint", ["PTHB_door.pt", "beacon_world_stalk.pt"])
+@pytest.mark.parametrize("fast", [True, False])
+def test_a_row_gets_the_same_floats_in_queries_of_any_size_and_company(checkpoint, fast):
+    # the shipped networks, both paths: queries of 1, 3, 17, 64 and 100 rows run in blocks of 16, 32
+    # and 64 (and the 100-row query's 36-row rest padded to 64); row 0 sits among different companions
+    policy = load_policy(Path(beacon_rl.__file__).parent / "pretrained" / checkpoint)
+    policy.fast = fast
+    policy.sample_schedule = DDIMSchedule(policy.config.num_train_steps, 2, policy.config.clip_sample)
+    generator = torch.Generator().manual_seed(0)
+    pool = 160
+    obs = TensorDict(
+        observation=torch.randn(pool, policy.config.obs_horizon, policy.config.obs_dim, generator=generator),
+        batch_size=[pool],
+    )
+    obs.set(NOISE_KEY, env_keys(5, pool)[:, None]).set(NOISE_STEP_KEY, torch.arange(pool)[:, None] % 11)
+    alone = policy(obs[:1].clone())["action_chunk"][0]
+    for size, shift in ((3, 0), (17, 40), (64, 90), (100, 7), (17, 3)):
+        companions = (torch.randperm(pool - 1, generator=generator)[: size - 1] + 1).tolist()
+        rows = torch.tensor(companions[: shift % size] + [0] + companions[shift % size :])
+        chunks = policy(obs[rows].clone())["action_chunk"]
+        assert torch.equal(chunks[rows == 0][0], alone), (size, shift)
