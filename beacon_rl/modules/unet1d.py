@@ -71,6 +71,24 @@ def fast_mish(x: torch.Tensor) -> torch.Tensor:
     return x * _mish_terms(x)[2]
 
 
+class _RepeatColumns(torch.autograd.Function):
+    """x [b, n] -> [b, n L], each column repeated L times side by side. The backward adds the L
+    strided column slices: autograd's sum over a trailing axis of length 2 is ~9x slower on CPU."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, length: int) -> torch.Tensor:
+        ctx.length = length
+        return x.unsqueeze(-1).expand(-1, -1, length).reshape(x.shape[0], -1)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
+        length = ctx.length
+        total = grad[:, 0::length].clone() if length == 1 else grad[:, 0::length] + grad[:, 1::length]
+        for i in range(2, length):
+            total += grad[:, i::length]
+        return total, None
+
+
 @functools.lru_cache(maxsize=256)
 def _dense_conv_index(
     weight_shape: tuple[int, int, int], transposed: bool, stride: int, pad: int, length: int, device: torch.device
@@ -389,10 +407,7 @@ class ConditionalUnet1D(nn.Module):
         bias = torch.cat([block.film[1].bias for block in blocks])
         film = torch.addmm(bias, fast_mish(torch.cat([self.embed_steps(k), cond], dim=1)), weight.t())
         outputs = film.split([2 * block.out_channels for block in blocks], dim=1)
-        return [
-            out.unsqueeze(-1).expand(-1, -1, block.length).reshape(out.shape[0], -1)
-            for out, block in zip(outputs, blocks)
-        ]
+        return [_RepeatColumns.apply(out, block.length) for out, block in zip(outputs, blocks)]
 
     def denoise(self, plan: DenoiserPlan, x: torch.Tensor, films) -> torch.Tensor:
         """epsilon_theta on x [b, T_p, act_dim] == forward, with each FiLM block's flat output [b, 2 C L] or

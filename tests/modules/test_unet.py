@@ -7,7 +7,13 @@ import pytest
 import torch
 from torch import nn
 
-from beacon_rl.modules.unet1d import ConditionalUnet1D, SinusoidalStepEmbedding, dense_conv, fast_mish
+from beacon_rl.modules.unet1d import (
+    ConditionalUnet1D,
+    SinusoidalStepEmbedding,
+    _RepeatColumns,
+    dense_conv,
+    fast_mish,
+)
 
 TINY = dict(down_dims=(16, 32), kernel_size=3, n_groups=4, step_embed_dim=16)
 
@@ -173,3 +179,14 @@ def test_cached_dense_weights_follow_in_place_weight_changes():
     net.load_state_dict(other.state_dict())
     with torch.no_grad():
         torch.testing.assert_close(fast(), other(x, k, c), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("length", [1, 2, 4])
+def test_repeat_columns_hand_values_and_gradient(length):
+    x = torch.tensor([[1.0, 2.0], [3.0, 4.0]], requires_grad=True)
+    out = _RepeatColumns.apply(x, length)
+    assert out.tolist() == [[1.0] * length + [2.0] * length, [3.0] * length + [4.0] * length]
+    weights = torch.arange(2.0 * 2 * length).view(2, -1)
+    (out * weights).sum().backward()  # x[r, c]'s gradient: the sum of its L copies' weights
+    expected = weights.view(2, 2, length).sum(-1)
+    assert torch.equal(x.grad, expected)
