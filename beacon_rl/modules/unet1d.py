@@ -113,22 +113,48 @@ def _dense_conv_index(
     return flat.reshape(c_in * length, -1)
 
 
+def _conv_gather_index(
+    conv: nn.Conv1d | nn.ConvTranspose1d, length: int, offset: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices (matrix [C_in * L, C_out * L_out], bias [C_out * L_out]) of `dense_conv`'s pair into a flat
+    vector that holds the conv's weight at `offset` and its bias right after it; -1 marks a zero
+    (a tap that only reads padding, or a missing bias)."""
+    if conv.dilation[0] != 1 or conv.groups != 1 or (isinstance(conv, nn.ConvTranspose1d) and conv.output_padding[0]):
+        raise ValueError(f"dense_conv handles plain convolutions only, got {conv}")
+    weight, transposed = conv.weight, isinstance(conv, nn.ConvTranspose1d)
+    index = _dense_conv_index(tuple(weight.shape), transposed, conv.stride[0], conv.padding[0], length, weight.device)
+    matrix = torch.where(index == weight.numel(), -1, index + offset)
+    c_out = weight.shape[1] if transposed else weight.shape[0]
+    channel = torch.arange(c_out, device=weight.device).repeat_interleave(index.shape[1] // c_out)
+    bias = channel + offset + weight.numel() if conv.bias is not None else torch.full_like(channel, -1)
+    return matrix, bias
+
+
+def _conv_sources(conv: nn.Conv1d | nn.ConvTranspose1d) -> list[torch.Tensor]:
+    """The tensors `_conv_gather_index` indexes, in its order."""
+    return [conv.weight] if conv.bias is None else [conv.weight, conv.bias]
+
+
+def _zeros_last(index: torch.Tensor, sources: list[torch.Tensor]) -> torch.Tensor:
+    """`index` with its -1 entries pointing at the zero `_gather` appends after the sources."""
+    return torch.where(index < 0, sum(t.numel() for t in sources), index)
+
+
+def _gather(sources: list[torch.Tensor], index: torch.Tensor) -> torch.Tensor:
+    """flat(sources)[index] (`_zeros_last` index): one cat and one differentiable index_select."""
+    return torch.cat([t.reshape(-1) for t in sources] + [sources[0].new_zeros(1)]).index_select(0, index)
+
+
 def dense_conv(conv: nn.Conv1d | nn.ConvTranspose1d, length: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(matrix [C_in * L, C_out * L_out], bias [C_out * L_out]) such that
     x.flatten(1) @ matrix + bias == conv(x).flatten(1) for x [b, C_in, L]; differentiable in the
     conv's weights. One gather of the weights (a permute of a [.., L, L] layout, the obvious way to
-    build it, copies ~20x slower at L = 2 in both directions)."""
-    if conv.dilation[0] != 1 or conv.groups != 1 or (isinstance(conv, nn.ConvTranspose1d) and conv.output_padding[0]):
-        raise ValueError(f"dense_conv handles plain convolutions only, got {conv}")
-    transposed = isinstance(conv, nn.ConvTranspose1d)
-    index = _dense_conv_index(
-        tuple(conv.weight.shape), transposed, conv.stride[0], conv.padding[0], length, conv.weight.device
-    )
-    padded = torch.cat([conv.weight.flatten(), conv.weight.new_zeros(1)])
-    matrix = padded.index_select(0, index.flatten()).view(index.shape)
-    length_out = index.shape[1] // (conv.weight.shape[1] if transposed else conv.weight.shape[0])
-    bias = conv.bias.repeat_interleave(length_out) if conv.bias is not None else matrix.new_zeros(matrix.shape[1])
-    return matrix, bias
+    build it, copies ~20x slower at L = 2 in both directions); `ConditionalUnet1D.dense_weights`
+    gathers all its convs' pairs at once the same way."""
+    matrix, bias = _conv_gather_index(conv, length, 0)
+    sources = _conv_sources(conv)
+    values = _gather(sources, _zeros_last(torch.cat([matrix.flatten(), bias]), sources))
+    return values[: matrix.numel()].view(matrix.shape), values[matrix.numel() :]
 
 
 class DenseConvBlock(NamedTuple):
@@ -169,14 +195,8 @@ class Conv1dBlock(nn.Sequential):
             nn.Mish(),
         )
 
-    def dense(self, length: int) -> DenseConvBlock:
-        """The block at sequence length `length` in the fast path's flat layout."""
-        matrix, bias = dense_conv(self[0], length)
-        norm = self[1]
-        return DenseConvBlock(matrix, bias, norm.weight.repeat_interleave(length), norm.bias.repeat_interleave(length))
-
     def forward_dense(self, x: torch.Tensor, dense: DenseConvBlock) -> torch.Tensor:
-        """The block on flat x [b, C_in * L] -> [b, C_out * L] (`dense` from `self.dense(L)`)."""
+        """The block on flat x [b, C_in * L] -> [b, C_out * L] (`dense`: its entry of a `DenoiserPlan`)."""
         return self.norm_act(torch.addmm(dense.bias, x, dense.matrix), dense)
 
     def norm_act(self, h: torch.Tensor, dense: DenseConvBlock) -> torch.Tensor:
@@ -209,19 +229,11 @@ class FiLMResidualBlock(nn.Module):
         h = self.block1(x) * scale + bias
         return self.block2(h) + self.skip(x)
 
-    def dense(self) -> tuple[DenseConvBlock, DenseConvBlock]:
-        """Both conv blocks at the block's length; block1's matrix also holds the skip's 1x1 conv
-        (side by side: one GEMM reads x for both)."""
-        first, second = self.block1.dense(self.length), self.block2.dense(self.length)
-        if isinstance(self.skip, nn.Conv1d):
-            m_skip, b_skip = dense_conv(self.skip, self.length)
-            first = first._replace(matrix=torch.cat([first.matrix, m_skip], 1), bias=torch.cat([first.bias, b_skip]))
-        return first, second
-
     def forward_dense(
         self, x: torch.Tensor, film: torch.Tensor, dense: tuple[DenseConvBlock, DenseConvBlock]
     ) -> torch.Tensor:
-        """The block on flat x [b, C_in * L] with its flat FiLM output film [b, 2 C L] (scale, bias)."""
+        """The block on flat x [b, C_in * L] with its flat FiLM output film [b, 2 C L] (scale, bias);
+        block1's matrix in `dense` also holds the skip's 1x1 conv (side by side: one GEMM reads x for both)."""
         first, second = dense
         width = self.out_channels * self.length
         out = torch.addmm(first.bias, x, first.matrix)
@@ -279,6 +291,7 @@ class ConditionalUnet1D(nn.Module):
             raise ValueError("down_dims must name at least one level width")
         self.horizon, self.step_embed_dim = horizon, step_embed_dim
         self._dense_cache: tuple | None = None  # (parameter versions, DenoiserPlan) of `dense_weights`
+        self._gather_index: tuple | None = None  # (index, shapes) of `dense_weights`' one gather (shapes only)
         self.step_embedding = nn.Sequential(
             SinusoidalStepEmbedding(step_embed_dim),
             nn.Linear(step_embed_dim, 4 * step_embed_dim),
@@ -339,42 +352,103 @@ class ConditionalUnet1D(nn.Module):
         down = [block for level in self.down for block in level[:2]]
         return [*down, *self.mid, *(block for level in self.up for block in level[1:])]
 
+    def _dense_layout(self, with_index: bool) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """The parameters a plan's dense tensors are gathered from, in order, and (`with_index`) each
+        tensor's index into their concatenation (`_gather`), in plan order: per FiLM block its two
+        conv blocks' (matrix, bias, norm weight, norm bias), block1's matrix and bias side by side with
+        the skip's; each resampling conv's (matrix, bias); the head block's four, the output conv's two."""
+        sources, parts = [], []
+        size = 0
+
+        def add(tensors: list[torch.Tensor]) -> int:
+            nonlocal size
+            offset = size
+            sources.extend(tensors)
+            size += sum(t.numel() for t in tensors)
+            return offset
+
+        def conv(module: nn.Module, length: int, skip: nn.Module | None = None) -> None:
+            offset = add(_conv_sources(module))
+            if with_index:
+                matrix, bias = _conv_gather_index(module, length, offset)
+                if isinstance(skip, nn.Conv1d):
+                    m_skip, b_skip = _conv_gather_index(skip, length, size)
+                    matrix, bias = torch.cat([matrix, m_skip], 1), torch.cat([bias, b_skip])
+                parts.extend([matrix, bias])
+            if isinstance(skip, nn.Conv1d):
+                add(_conv_sources(skip))
+
+        def norm(module: nn.GroupNorm, length: int) -> None:
+            offset = add([module.weight, module.bias])
+            if with_index:
+                channel = torch.arange(module.num_channels, device=module.weight.device).repeat_interleave(length)
+                parts.extend([channel + offset, channel + offset + module.num_channels])
+
+        for block in self.film_blocks():
+            conv(block.block1[0], block.length, block.skip)
+            norm(block.block1[1], block.length)
+            conv(block.block2[0], block.length)
+            norm(block.block2[1], block.length)
+        for level, length in zip(self.down, self.lengths):
+            if isinstance(level[2], nn.Conv1d):
+                conv(level[2], length)
+        for level in self.up:  # an up level that resamples doubles the length back to its blocks' length
+            if isinstance(level[0], nn.ConvTranspose1d):
+                conv(level[0], level[1].length // 2)
+        head, out = self.final
+        conv(head[0], self.horizon)
+        norm(head[1], self.horizon)
+        conv(out, self.horizon)
+        return sources, parts
+
     def dense_weights(self, repeated_film: bool = True) -> DenoiserPlan:
         """The condition-independent part of `prepare` (cond_film left empty; the FiLM fields None
         when not `repeated_film`: a training step computes its FiLM outputs with `row_films`).
-        Without autograd it is cached until a parameter changes (in place, as an optimizer step, an
-        EMA update or load_state_dict do, or is replaced): at batch 1 building it costs as much as
-        the denoising."""
+        Every dense tensor comes out of one gather of the parameters (`_dense_layout`, its index
+        built once): 35 gathers, cats and their backward index_adds were ~10% of a training step.
+        Without autograd the plan is cached until a parameter changes (in place, as an optimizer
+        step, an EMA update or load_state_dict do, or is replaced): at batch 1 building it costs as
+        much as the denoising."""
         params = list(self.parameters())
         cacheable = repeated_film and not (torch.is_grad_enabled() and any(p.requires_grad for p in params))
         key = tuple((p.data_ptr(), p._version) for p in params)
         if cacheable and self._dense_cache is not None and self._dense_cache[0] == key:
             return self._dense_cache[1]
+        device = params[0].device
+        if self._gather_index is None or self._gather_index[0].device != device:
+            sources, parts = self._dense_layout(with_index=True)
+            index = _zeros_last(torch.cat([part.flatten() for part in parts]), sources)
+            self._gather_index = (index, [part.shape for part in parts])
+        index, shapes = self._gather_index
+        values = _gather(self._dense_layout(with_index=False)[0], index)
+        dense = iter([v.view(shape) for v, shape in zip(values.split([math.prod(sh) for sh in shapes]), shapes)])
+
+        def conv_block() -> DenseConvBlock:
+            return DenseConvBlock(next(dense), next(dense), next(dense), next(dense))
+
         blocks = self.film_blocks()
+        film_blocks = [(conv_block(), conv_block()) for _ in blocks]
+        down = [(next(dense), next(dense)) if isinstance(level[2], nn.Conv1d) else None for level in self.down]
+        up = [(next(dense), next(dense)) if isinstance(level[0], nn.ConvTranspose1d) else None for level in self.up]
+        final = (conv_block(), (next(dense), next(dense)))
         weight = bias = None
         if repeated_film:
             # each FiLM output (scale or bias of channel c) repeated over the L positions of its block
             repeats = torch.tensor(
-                [block.length for block in blocks for _ in range(2 * block.out_channels)], device=params[0].device
+                [block.length for block in blocks for _ in range(2 * block.out_channels)], device=device
             )
             weight = torch.cat([block.film[1].weight for block in blocks]).repeat_interleave(repeats, 0)
             bias = torch.cat([block.film[1].bias for block in blocks]).repeat_interleave(repeats)
-
-        def resample(conv: nn.Module, length: int):
-            return dense_conv(conv, length) if isinstance(conv, (nn.Conv1d, nn.ConvTranspose1d)) else None
-
-        head, out = self.final
         plan = DenoiserPlan(
             cond_film=None,
             step_weight=None if weight is None else weight[:, : self.step_embed_dim],
             cond_weight=None if weight is None else weight[:, self.step_embed_dim :],
             film_bias=bias,
             film_sizes=[2 * block.out_channels * block.length for block in blocks],
-            blocks=[block.dense() for block in blocks],
-            down=[resample(level[2], length) for level, length in zip(self.down, self.lengths)],
-            # an up level that resamples doubles the length back to its blocks' length
-            up=[resample(level[0], level[1].length // 2) for level in self.up],
-            final=(head.dense(self.horizon), dense_conv(out, self.horizon)),
+            blocks=film_blocks,
+            down=down,
+            up=up,
+            final=final,
         )
         if cacheable:
             self._dense_cache = (key, plan)
