@@ -75,17 +75,9 @@ def train_stages(trainer: DiffusionTrainer, stages: Stages) -> None:
     pick = torch.randint(trainer.train_idx.numel(), (config.batch_size,), generator=trainer.generator)
     batch = stages.run("batch gather", trainer.dataset.__getitem__, trainer.train_idx[pick])
     loss = stages.run("loss forward", policy.loss, batch, trainer.generator)
-    trainer.optimizer.zero_grad(set_to_none=True)
+    trainer.zero_grad()
     stages.run("backward", loss.backward)
-    stages.run(
-        "grad clip",
-        torch.nn.utils.clip_grad_norm_,
-        policy.parameters(),
-        config.grad_clip,
-        2.0,
-        False,
-        trainer.fast,
-    )
+    stages.run("grad clip", trainer.clip_gradients)
     stages.run("optimizer + lr", lambda: (trainer.optimizer.step(), trainer.lr_scheduler.step()))
     stages.run("EMA", trainer.ema.update, policy)
 

@@ -178,20 +178,29 @@ class DiffusionTrainer:
         self.best_val_loss = float(state["best_val_loss"])
 
     # ---- one step, validation ----------------------------------------------------------------
+    def zero_grad(self) -> None:
+        """Clear the gradients: the flat buffer in place (fast), else drop them."""
+        if self.flat_grads is None:
+            self.optimizer.zero_grad(set_to_none=True)
+        else:
+            self.flat_grads.zero_()
+
+    def clip_gradients(self) -> None:
+        """clip_grad_norm_ at `grad_clip`; over the one flat gradient buffer (fast) with its formula."""
+        if self.flat_grads is None:
+            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.config.grad_clip, foreach=False)
+        else:
+            norm = torch.linalg.vector_norm(self.flat_grads)
+            self.flat_grads.mul_((self.config.grad_clip / (norm + 1e-6)).clamp_(max=1.0))
+
     def train_step(self) -> float:
         self.policy.train()
         pick = torch.randint(self.train_idx.numel(), (self.config.batch_size,), generator=self.generator)
         batch = self.dataset[self.train_idx[pick]]
         loss = self.policy.loss(batch, self.generator)
-        if self.flat_grads is None:
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.config.grad_clip)
-        else:  # the same clipping (clip_grad_norm_'s formula) over the one gradient buffer
-            self.flat_grads.zero_()
-            loss.backward()
-            norm = torch.linalg.vector_norm(self.flat_grads)
-            self.flat_grads.mul_((self.config.grad_clip / (norm + 1e-6)).clamp_(max=1.0))
+        self.zero_grad()
+        loss.backward()
+        self.clip_gradients()
         self.optimizer.step()
         self.lr_scheduler.step()
         self.ema.update(self.policy)

@@ -110,6 +110,8 @@ def test_fast_trainer_steps_like_the_reference_trainer(tmp_path):
     assert fast.policy.fast and not reference.policy.fast
     for _ in range(5):
         assert math.isclose(fast.train_step(), reference.train_step(), rel_tol=1e-4)
+    # backward kept accumulating into the flat gradient buffer that clipping reads
+    assert flat_view([p.grad for p in fast.policy.parameters()]).data_ptr() == fast.flat_grads.data_ptr()
     for (name, x), y in zip(fast.ema.model.named_parameters(), reference.ema.model.parameters()):
         torch.testing.assert_close(x, y, atol=1e-5, rtol=1e-4, msg=name)
 
