@@ -19,7 +19,8 @@ Two ways to run the same weights. `forward` is the plain module path (the refere
 small dense matrix over the flattened [C, L] input (`dense_conv`; one GEMM, 3-5x faster on CPU than
 the convolution kernel and skipping the taps that only read padding); every block's FiLM linear
 is one concatenated linear split into its step and condition columns, so the condition part is
-computed once per query and the step part once per timestep; Mish is `fast_mish` and GroupNorm a
+computed once per query and the step part once per timestep (a training step, where every row has
+its own k, runs the FiLM linears unrepeated instead: `row_films`); Mish is `fast_mish` and GroupNorm a
 flat layer_norm. Without autograd the matrices are cached until a weight changes. A dense matrix
 grows as L^2, so for long horizons (T_p >= 16) the plain forward does fewer FLOPs. Both paths give
 the same outputs to float rounding (tests/test_unet.py).
