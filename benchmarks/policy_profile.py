@@ -62,7 +62,7 @@ def query_stages(policy, obs, stages: Stages) -> torch.Tensor:
             films = stages.run("step embeddings (all timesteps)", net.step_film, plan, torch.tensor(timesteps))
         for i, t in enumerate(timesteps):
             if policy.fast:
-                eps = stages.run("denoiser x10", net.denoise, plan, x, films[i : i + 1])
+                eps = stages.run("denoiser x10", net.denoise, plan, x, plan.films(films[i : i + 1]))
             else:
                 eps = stages.run("denoiser x10", net, x, torch.full((1,), t), cond)
             x = stages.run("scheduler step x10", schedule.step, eps, t, x)
@@ -75,17 +75,9 @@ def train_stages(trainer: DiffusionTrainer, stages: Stages) -> None:
     pick = torch.randint(trainer.train_idx.numel(), (config.batch_size,), generator=trainer.generator)
     batch = stages.run("batch gather", trainer.dataset.__getitem__, trainer.train_idx[pick])
     loss = stages.run("loss forward", policy.loss, batch, trainer.generator)
-    trainer.optimizer.zero_grad(set_to_none=True)
+    trainer.zero_grad()
     stages.run("backward", loss.backward)
-    stages.run(
-        "grad clip",
-        torch.nn.utils.clip_grad_norm_,
-        policy.parameters(),
-        config.grad_clip,
-        2.0,
-        False,
-        trainer.fast,
-    )
+    stages.run("grad clip", trainer.clip_gradients)
     stages.run("optimizer + lr", lambda: (trainer.optimizer.step(), trainer.lr_scheduler.step()))
     stages.run("EMA", trainer.ema.update, policy)
 
