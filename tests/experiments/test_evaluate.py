@@ -169,8 +169,12 @@ def test_more_episodes_than_envs_run_in_seeded_batches():
 
 
 def _initial(row_name, seed):
-    shapes = SimpleNamespace(config=SimpleNamespace(obs_horizon=2, pred_horizon=4, action_dim=4))
-    make_env = eval_env_factory(ROWS[row_name], shapes, env_config("stalk", 1.0), particles=32)
+    from beacon_rl.tasks.eval_stack import make_row_env
+
+    row, config = ROWS[row_name], env_config("stalk", 1.0)
+    obs_dim = make_row_env(row, 1, config, 0, particles=8).observation_spec["observation"].shape[-1]
+    shapes = SimpleNamespace(config=SimpleNamespace(obs_dim=obs_dim, obs_horizon=2, pred_horizon=4, action_dim=4))
+    make_env = eval_env_factory(row, shapes, config, particles=32)
     seeds = [[derive_seed(seed, i, stream) for i in range(3)] for stream in (ENV_STREAM, FILTER_STREAM, NOISE_STREAM)]
     td = make_env(*seeds).reset()
     return td.select("gripper", ("truth", "state"), ("prior", "estimate"), ("particles", "states"))
