@@ -1,6 +1,7 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+RAY_STAMP := $(VENV)/.installed-ray
 
 .PHONY: install demo test lint format bench
 
@@ -11,6 +12,11 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 install: $(STAMP)
+
+# the suite also tests `beacon reproduce --backend ray`: the test install adds the optional extra
+$(RAY_STAMP): $(STAMP)
+	$(PY) -m pip install -q -c constraints.txt -e ".[ray]"
+	touch $(RAY_STAMP)
 
 demo: $(STAMP)
 	$(VENV)/bin/beacon demo
@@ -23,7 +29,7 @@ format: $(STAMP)
 	$(VENV)/bin/ruff check --fix .
 	$(VENV)/bin/ruff format .
 
-test: lint
+test: lint $(RAY_STAMP)
 	$(PY) -m pytest
 
 bench: $(STAMP)

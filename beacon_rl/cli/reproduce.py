@@ -7,10 +7,11 @@ import dataclasses
 
 from beacon_rl.cli.arg_types import non_negative_int, positive_int
 from beacon_rl.experiments.reproduce import PRESETS, STALK_BELIEF_DEMONSTRATORS, Preset, reproduce
-from beacon_rl.files import check_output_folder, holds_json
+from beacon_rl.files import UserError, check_output_folder, holds_json
 from beacon_rl.tasks import DOMAIN_ROWS
 from beacon_rl.trainers.loggers import LOGGERS
 
+BACKENDS = ("local", "ray")
 HELP = "run a domain's whole experiment: collect demos, train and evaluate every row, write results.md/json and plots"
 
 
@@ -31,6 +32,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--logger", choices=LOGGERS, default="csv")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="local",
+        help="local: every stage in turn in this process; ray: the stages as Ray tasks (pip install 'beacon_rl[ray]')",
+    )
+    parser.add_argument(
+        "--address",
+        default=None,
+        help="ray: the cluster to join, auto or HOST:PORT (default: a new Ray instance on this machine)",
+    )
+    parser.add_argument(
+        "--cpus-per-task",
+        type=positive_int,
+        default=None,
+        help="ray: CPUs (and torch threads) of each task (default 1)",
+    )
 
 
 def preset_from_args(args: argparse.Namespace) -> tuple[str, Preset]:
@@ -41,8 +59,25 @@ def preset_from_args(args: argparse.Namespace) -> tuple[str, Preset]:
     return (name if not overrides else f"{name}+overrides"), dataclasses.replace(PRESETS[name], **overrides)
 
 
+def backend_from_args(args: argparse.Namespace):
+    """None (reproduce's local backend) or a RayBackend; Ray's options without --backend ray are an error."""
+    if args.backend == "local":
+        given = [
+            flag
+            for flag, value in (("--address", args.address), ("--cpus-per-task", args.cpus_per_task))
+            if value is not None
+        ]
+        if given:
+            raise UserError(f"{' and '.join(given)} only apply with --backend ray")
+        return None
+    from beacon_rl.experiments.ray_backend import RayBackend
+
+    return RayBackend(address=args.address, cpus_per_task=args.cpus_per_task or 1)
+
+
 def run(args: argparse.Namespace) -> int:
     name, preset = preset_from_args(args)
+    backend = backend_from_args(args)
     check_output_folder(args.out, holds_json("preset.json", "domain", "preset"), "reproduction")
     reproduce(
         args.domain,
@@ -52,5 +87,6 @@ def run(args: argparse.Namespace) -> int:
         logger=args.logger,
         preset_name=name,
         progress=not args.no_progress,
+        backend=backend,
     )
     return 0

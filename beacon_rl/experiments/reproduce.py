@@ -18,6 +18,14 @@ Stages (each skipped or resumed when its output is already there, so an interrup
    `demonstrator_success_rate`), DIR/*.png, one logger run per row and seed under DIR/logs (wandb:
    grouped by the reproduction, offline unless wandb is configured).
 
+The work is a list of `Stage`s (reproduction_stages: each demonstration set, each (row, seed) training
+and evaluation, each demonstrator, ablation and billiard run, each row's pooled entry), each naming the
+stages whose outputs it takes. A backend runs them: run_in_order, in turn in this process (the
+default), or ray_backend.RayBackend, as Ray tasks (`--backend ray`); both call these stage functions,
+so the files are the same. Every file a stage writes appears whole (datasets, checkpoints and JSON
+through a rename, GIFs and figures through `publish`), so a stage killed midway leaves nothing that
+looks finished, and its rerun resumes.
+
 Presets (`PRESETS`): "full" is the paper's protocol (50 demos per set, >= 100 eval episodes per
 row); "quick" is the short check (its run time: docs/benchmarks.md); "tiny" is the test's smoke run.
 """
@@ -25,7 +33,10 @@ row); "quick" is the short check (its run time: docs/benchmarks.md); "tiny" is t
 from __future__ import annotations
 
 import dataclasses
+import os
+import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -49,6 +60,7 @@ from beacon_rl.experiments.training import RolloutSelection, train_row
 from beacon_rl.experts import make_demonstrator, make_scripted_policy
 from beacon_rl.files import write_json
 from beacon_rl.tasks import DEMO_SETS, DOMAIN_ROWS, ROWS, env_config, make_recording_env, parse_k, record_next_keys
+from beacon_rl.trainers.checkpoint import load_policy
 from beacon_rl.trainers.loggers import finish, log_run, make_logger
 
 ABLATION_K = ("0.1", "0.5", "1.0")
@@ -131,32 +143,39 @@ PRESETS = {
 }
 
 
+def collect_demo_set(domain: str, out: Path, preset: Preset, seed: int, name: str, progress: bool) -> Path:
+    """One demonstration set of the domain into DIR/demos/NAME (kept if already written: the dataset
+    store writes a set whole, so a folder with a manifest is complete)."""
+    demo_set = DEMO_SETS[name]
+    folder = out / "demos" / name
+    demonstrator = demo_set.demonstrator
+    if (demo_set.domain, demonstrator) == ("stalk", "belief"):
+        demonstrator = preset.stalk_demonstrator
+    if not (folder / MANIFEST).exists():
+        collect(
+            domain,
+            demonstrator,
+            preset.demos,
+            seed + 1000 * list(DEMO_SETS).index(name),
+            folder,
+            k=demo_set.k,
+            envs=min(preset.demos, 50),
+            keep_failed=preset.keep_failed,
+            particles=preset.particles,
+            progress=progress,
+            action_noise=preset.action_noise,
+        )
+    return folder
+
+
+def domain_demo_sets(domain: str) -> list[str]:
+    """The names of the domain's demonstration sets, in DEMO_SETS order."""
+    return [name for name, demo_set in DEMO_SETS.items() if demo_set.domain == domain]
+
+
 def collect_demos(domain: str, out: Path, preset: Preset, seed: int, progress: bool) -> dict[str, Path]:
     """Every demonstration set of the domain (kept if already written), by name -> folder."""
-    folders = {}
-    for i, (name, demo_set) in enumerate(DEMO_SETS.items()):
-        set_domain, demonstrator, k = demo_set.domain, demo_set.demonstrator, demo_set.k
-        if set_domain != domain:
-            continue
-        folder = out / "demos" / name
-        if (set_domain, demonstrator) == ("stalk", "belief"):
-            demonstrator = preset.stalk_demonstrator
-        if not (folder / MANIFEST).exists():
-            collect(
-                domain,
-                demonstrator,
-                preset.demos,
-                seed + 1000 * i,
-                folder,
-                k=k,
-                envs=min(preset.demos, 50),
-                keep_failed=preset.keep_failed,
-                particles=preset.particles,
-                progress=progress,
-                action_noise=preset.action_noise,
-            )
-        folders[name] = folder
-    return folders
+    return {name: collect_demo_set(domain, out, preset, seed, name, progress) for name in domain_demo_sets(domain)}
 
 
 def _config(domain: str, preset: Preset, k: str | None = None):
@@ -307,107 +326,254 @@ def results_markdown(domain: str, results: dict, preset_name: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def reproduce(
-    domain: str,
-    out,
-    preset: Preset,
-    seed: int = 0,
-    logger: str = "csv",
-    preset_name: str = "custom",
-    progress: bool = True,
-) -> dict:
-    """Run the domain's whole experiment into `out`; returns results.json's content."""
-    from beacon_rl.experiments import plots
-    from beacon_rl.trainers.checkpoint import load_policy
+def run_name(name: str, training_seed: int) -> str:
+    """The logger run (and folder under DIR/logs) of a row's training seed."""
+    return f"{name}_seed{training_seed}"
 
-    if domain not in DOMAIN_ROWS:
-        raise ValueError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAIN_ROWS)}")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    group = f"reproduce_{domain}_{out.resolve().name}"
-    started = time.perf_counter()
-    write_json(
-        out / "preset.json", {"domain": domain, "seed": seed, "preset": preset_name, **dataclasses.asdict(preset)}
+
+_OPEN_RUNS: dict[tuple[Path, str], object] = {}  # (log_dir, run name) -> the logger this process opened
+
+
+@dataclass(frozen=True)
+class RunLoggers:
+    """The logger runs of one reproduction, under DIR/logs and in its group. A run is opened once per
+    process, so a (row, seed)'s training and evaluation log to one run when they run in one process;
+    `close_runs` ends what a process still holds (a Ray worker, which goes on to other tasks)."""
+
+    kind: str
+    log_dir: Path
+    group: str
+
+    def get(self, name: str):
+        key = (self.log_dir, name)
+        if key not in _OPEN_RUNS:
+            _OPEN_RUNS[key] = make_logger(self.kind, self.log_dir, name, group=self.group)
+        return _OPEN_RUNS[key]
+
+    def finish(self, name: str) -> None:
+        finish(_OPEN_RUNS.pop((self.log_dir, name), None))
+
+
+def close_runs() -> None:
+    """Finish every logger run this process opened and has not finished."""
+    while _OPEN_RUNS:
+        finish(_OPEN_RUNS.popitem()[1])
+
+
+def publish(path: Path, write: Callable[[Path], object]) -> Path:
+    """Write a file through a hidden name beside it, then rename it into place: a reader (or a rerun) never
+    sees half a file."""
+    partial = path.with_name(f".{path.stem}.partial{path.suffix}")
+    write(partial)
+    os.replace(partial, path)
+    return path
+
+
+def publish_videos(row, episodes: list, folder: Path, config) -> list[Path]:
+    """save_videos through a partial folder of the row's own, each GIF renamed into `folder` when written."""
+    partial = folder / f".{row.name}.partial"
+    shutil.rmtree(partial, ignore_errors=True)  # left by a killed attempt
+    paths = []
+    for written in save_videos(row, episodes, partial, config):
+        paths.append(folder / written.name)
+        os.replace(written, paths[-1])
+    shutil.rmtree(partial, ignore_errors=True)
+    return paths
+
+
+def training_seeds(preset: Preset, seed: int) -> list[int]:
+    return [seed + i for i in range(preset.seeds)]
+
+
+def train_stage(
+    out: Path, name: str, training_seed: int, demos: Path, preset: Preset, config, loggers: RunLoggers, progress: bool
+) -> Path:
+    """Train (or resume) row `name` with one training seed into DIR/rows/ROW/seedS/train; returns the
+    checkpoint to evaluate (train_row: a finished training is only read back)."""
+    row = ROWS[name]
+    run_logger = loggers.get(run_name(name, training_seed))
+    selection = None
+    if preset.selection_episodes:
+        selection = RolloutSelection(
+            preset.selection_episodes, training_seed, preset.selection_candidates, config, preset.envs
+        )
+    seed_dir = out / "rows" / name / f"seed{training_seed}"
+    overrides = preset.training_overrides(row, training_seed)
+    return train_row(row, demos, seed_dir / "train", overrides, run_logger, progress, selection)
+
+
+def evaluate_stage(
+    out: Path,
+    name: str,
+    training_seed: int,
+    checkpoint: Path,
+    preset: Preset,
+    config,
+    seed: int,
+    showcase: int,
+    loggers: RunLoggers,
+    progress: bool,
+) -> Evaluation:
+    """Evaluate a (row, training seed)'s checkpoint on the test episodes of `seed` (every row and training
+    seed meets the same): DIR/rows/ROW/seedS/metrics.json, GIFs of `showcase` episodes, its logger run."""
+    row = ROWS[name]
+    run_logger = loggers.get(run_name(name, training_seed))
+    policy = load_policy(checkpoint, row=row.trained_as or name)
+    ev = evaluate_policy(
+        row,
+        policy,
+        preset.episodes,
+        seed,
+        config,
+        num_envs=preset.envs,
+        particles=preset.particles,
+        showcase=showcase,
+        progress=progress,
     )
-    demos = collect_demos(domain, out, preset, seed, progress)
+    seed_dir = out / "rows" / name / f"seed{training_seed}"
+    seed_dir.mkdir(parents=True, exist_ok=True)
+    write_json(seed_dir / "metrics.json", ev.metrics)
+    videos = publish_videos(row, ev.showcase, out / "videos", config)
+    log_run(
+        run_logger,
+        {"row": name, "demos": row.demos, "seed": training_seed, **dataclasses.asdict(preset)},
+        ev.metrics,
+        {p.stem: p for p in videos},
+    )
+    loggers.finish(run_name(name, training_seed))
+    return ev
+
+
+def ablation_stage(checkpoint: Path, k: str, preset: Preset, seed: int, progress: bool) -> Evaluation:
+    """The stalk BEACON policy of one training seed on the test episodes at initial belief spread k."""
+    return evaluate_policy(
+        ROWS["beacon"],
+        load_policy(checkpoint, row="beacon"),
+        preset.episodes,
+        seed,
+        _config("stalk", preset, k),
+        num_envs=preset.envs,
+        particles=preset.particles,
+        progress=progress,
+    )
+
+
+def row_stage(out: Path, name: str, preset: Preset, seeds: list[int], evaluations: list, demonstrator: dict) -> dict:
+    """The row's entry of results.json, also written to DIR/rows/ROW/metrics.json: its seeds' episodes
+    pooled, its demonstrator's success on the same test episodes."""
+    row = ROWS[name]
+    result = {
+        **pooled_metrics(row.domain, list(zip(seeds, evaluations))),
+        "demonstrator": row_demonstrator(row, preset),
+    }
+    result.update(demonstrator)
+    write_json(out / "rows" / name / "metrics.json", result)
+    return result
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One unit of a reproduction: `fn(**kwargs, **inputs)`, where `inputs` maps an argument to the name of
+    the stage whose output it takes (a tuple of names: the list of their outputs). kind: its column in
+    progress lines; log: where a backend that runs it in another process keeps what it prints."""
+
+    name: str
+    kind: str
+    fn: Callable
+    kwargs: dict
+    log: Path
+    inputs: dict = dataclasses.field(default_factory=dict)
+
+    def needs(self) -> list[str]:
+        """The stages whose outputs this one takes, in the order `run` takes them."""
+        return [n for names in self.inputs.values() for n in ((names,) if isinstance(names, str) else names)]
+
+    def run(self, needed: list):
+        """Run the stage on the outputs of `needs()`, in that order."""
+        values, outputs = {}, iter(needed)
+        for argument, names in self.inputs.items():
+            values[argument] = next(outputs) if isinstance(names, str) else [next(outputs) for _ in names]
+        return self.fn(**self.kwargs, **values)
+
+
+def reproduction_stages(
+    domain: str, out: Path, preset: Preset, seed: int, loggers: RunLoggers, progress: bool
+) -> list[Stage]:
+    """The stages of the domain's experiment, each after those whose outputs it takes (the local backend's
+    order): the demonstration sets; per row, each training seed's training and evaluation, the row's
+    demonstrator (once per demonstrator) and the row's pooled entry; stalk: the ablation's evaluations and
+    the billiard search."""
     config = _config(domain, preset, "1.0" if domain == "stalk" else None)
-    results = {"domain": domain, "rows": {}}
-    seeds = [seed + i for i in range(preset.seeds)]
-    evaluations, checkpoints, demonstrators = {}, {}, {}
+    seeds = training_seeds(preset, seed)
+    logs = out / "logs"
+
+    def stage(stage_name, kind, fn, inputs=None, /, **kwargs):
+        return Stage(stage_name, kind, fn, kwargs, logs / f"{stage_name}.log", inputs or {})
+
+    stages = [
+        stage(f"demos_{name}", "demos", collect_demo_set, domain=domain, out=out, preset=preset, seed=seed,
+              name=name, progress=progress)
+        for name in domain_demo_sets(domain)
+    ]  # fmt: skip
+    common = dict(out=out, preset=preset, config=config, loggers=loggers, progress=progress)
+    demonstrator_stages = {}
     for name in DOMAIN_ROWS[domain]:
-        row, runs = ROWS[name], []
-        for training_seed in seeds:
-            seed_dir = out / "rows" / name / f"seed{training_seed}"
-            run_logger = make_logger(logger, out / "logs", f"{name}_seed{training_seed}", group=group)
+        row = ROWS[name]
+        for s in seeds:
             if row.trained_as is None:
-                selection = None
-                if preset.selection_episodes:
-                    selection = RolloutSelection(
-                        preset.selection_episodes, training_seed, preset.selection_candidates, config, preset.envs
-                    )
-                checkpoints[name, training_seed] = train_row(
-                    row,
-                    demos[row.demos],
-                    seed_dir / "train",
-                    preset.training_overrides(row, training_seed),
-                    run_logger,
-                    progress,
-                    selection,
-                )
-            else:  # the same training as another row (same data, keys and seed): evaluate that row's policy
-                checkpoints[name, training_seed] = checkpoints[row.trained_as, training_seed]
-            policy = load_policy(checkpoints[name, training_seed], row=row.trained_as or name)
-            ev = evaluate_policy(
-                row,
-                policy,
-                preset.episodes,
-                seed,  # every row and training seed meets the same test episodes
-                config,
-                num_envs=preset.envs,
-                particles=preset.particles,
-                showcase=preset.showcase if training_seed == seeds[0] else 0,
-                progress=progress,
-            )
-            seed_dir.mkdir(parents=True, exist_ok=True)
-            write_json(seed_dir / "metrics.json", ev.metrics)
-            videos = save_videos(row, ev.showcase, out / "videos", config)
-            log_run(
-                run_logger,
-                {"row": name, "demos": row.demos, "seed": training_seed, **dataclasses.asdict(preset)},
-                ev.metrics,
-                {p.stem: p for p in videos},
-            )
-            finish(run_logger)
-            runs.append((training_seed, ev))
-            evaluations[name, training_seed] = (policy, ev)
+                stages.append(
+                    stage(f"train_{name}_seed{s}", "train", train_stage, {"demos": f"demos_{row.demos}"},
+                          name=name, training_seed=s, **common)
+                )  # fmt: skip
+            stages.append(
+                stage(f"eval_{name}_seed{s}", "eval", evaluate_stage, {"checkpoint": f"train_{row.trained_as or name}_seed{s}"},
+                      name=name, training_seed=s, seed=seed, showcase=preset.showcase if s == seeds[0] else 0, **common)
+            )  # fmt: skip
         demonstrator = row_demonstrator(row, preset)
-        if demonstrator not in demonstrators:
-            demonstrators[demonstrator] = demonstrator_success(row, preset, config, seed, progress)
-        results["rows"][name] = {**pooled_metrics(domain, runs), "demonstrator": demonstrator}
-        results["rows"][name].update(demonstrators[demonstrator])
-        write_json(out / "rows" / name / "metrics.json", results["rows"][name])
+        if demonstrator not in demonstrator_stages:  # on the config of the first row it recorded
+            demonstrator_stages[demonstrator] = f"demonstrator_{demonstrator}"
+            stages.append(
+                stage(demonstrator_stages[demonstrator], "eval", demonstrator_success, row=row, preset=preset,
+                      config=config, seed=seed, progress=progress)
+            )  # fmt: skip
+        inputs = {
+            "evaluations": tuple(f"eval_{name}_seed{s}" for s in seeds),
+            "demonstrator": demonstrator_stages[demonstrator],
+        }
+        stages.append(stage(f"row_{name}", "rows", row_stage, inputs, out=out, name=name, preset=preset, seeds=seeds))
+    if domain == "stalk":
+        for k in ABLATION_K[:-1]:  # k = 1.0: the BEACON row's own evaluations
+            for s in seeds:
+                stages.append(
+                    stage(f"ablation_k{k}_seed{s}", "eval", ablation_stage, {"checkpoint": f"train_beacon_seed{s}"},
+                          k=k, preset=preset, seed=seed, progress=progress)
+                )  # fmt: skip
+        stages.append(stage("billiard", "eval", billiard_traces, preset=preset, seed=seed, progress=progress))
+    return stages
+
+
+def run_in_order(stages: list[Stage]) -> dict:
+    """The local backend: every stage in turn in this process; returns each stage's output by name."""
+    outputs = {}
+    for stage in stages:
+        outputs[stage.name] = stage.run([outputs[name] for name in stage.needs()])
+    return outputs
+
+
+def write_results(
+    domain: str, out: Path, preset: Preset, preset_name: str, seed: int, loggers: RunLoggers, outputs: dict
+) -> dict:
+    """results.json, results.md and the figures from the stages' outputs; returns results.json's content."""
+    from beacon_rl.experiments import plots
+
+    seeds = training_seeds(preset, seed)
+    results = {"domain": domain, "rows": {name: outputs[f"row_{name}"] for name in DOMAIN_ROWS[domain]}}
     figures = {}
     if domain == "stalk":
-        per_k, results["ablation"], beacon_traces = {}, {}, []
+        per_k, results["ablation"] = {}, {}
+        beacon = [outputs[f"eval_beacon_seed{s}"] for s in seeds]
         for k in ABLATION_K:
-            runs = []
-            for training_seed in seeds:
-                policy, beacon = evaluations["beacon", training_seed]
-                ev = (
-                    beacon
-                    if k == "1.0"
-                    else evaluate_policy(
-                        ROWS["beacon"],
-                        policy,
-                        preset.episodes,
-                        seed,
-                        _config("stalk", preset, k),
-                        num_envs=preset.envs,
-                        particles=preset.particles,
-                        progress=progress,
-                    )
-                )
-                runs.append((training_seed, ev))
+            runs = list(zip(seeds, beacon if k == "1.0" else [outputs[f"ablation_k{k}_seed{s}"] for s in seeds]))
             episodes = [ep for _, ev in runs for ep in ev.episodes]
             per_k[k] = {
                 "steps": torch.tensor([ep.shape[0] for ep in episodes]),
@@ -422,32 +588,61 @@ def reproduce(
                     for s, ev in runs
                 ],
             }
-        for training_seed in seeds:
-            beacon_traces += [entropy_trace(ep) for ep in evaluations["beacon", training_seed][1].episodes]
-        billiard = billiard_traces(preset, seed, progress)
+        beacon_traces = [entropy_trace(ep) for ev in beacon for ep in ev.episodes]
+        billiard = outputs["billiard"]
         results["entropy"] = {
             "beacon_final_mean": results["rows"]["beacon"]["entropy_final_mean"],
             "billiard_final_mean": float(torch.stack([t[-1] for t in billiard]).double().mean()),
         }
-        figures["ablation"] = plots.ablation_bars(per_k, out / "ablation.png")
-        figures["entropy"] = plots.entropy_curves(
-            {"BEACON": beacon_traces, "billiard search": billiard}, out / "entropy.png"
-        )
+        figures["ablation"] = publish(out / "ablation.png", lambda path: plots.ablation_bars(per_k, path))
+        curves = {"BEACON": beacon_traces, "billiard search": billiard}
+        figures["entropy"] = publish(out / "entropy.png", lambda path: plots.entropy_curves(curves, path))
     else:
         from beacon_rl.transforms.categorical_belief import CategoricalBelief
 
-        _, pthb = evaluations["PTHB", seeds[0]]
+        pthb = outputs[f"eval_PTHB_seed{seeds[0]}"]
         if pthb.showcase:
             episode = pthb.showcase[0]
+            config = _config(domain, preset)
             centres = CategoricalBelief(episode.get("belief").shape[-1] // 2, config.epsilon).bin_centres
-            figures["door_belief"] = plots.door_belief(
-                episode.get("belief"), centres, episode.get(("truth", "thresholds"))[0], out / "door_belief.png"
+            thresholds = episode.get(("truth", "thresholds"))[0]
+            figures["door_belief"] = publish(
+                out / "door_belief.png",
+                lambda path: plots.door_belief(episode.get("belief"), centres, thresholds, path),
             )
     write_json(out / "results.json", results)
-    (out / "results.md").write_text(results_markdown(domain, results, preset_name))
-    summary_logger = make_logger(logger, out / "logs", "figures", group=group)
-    log_run(summary_logger, {"domain": domain, "preset": preset_name, "seed": seed}, {}, figures)
+    publish(out / "results.md", lambda path: path.write_text(results_markdown(domain, results, preset_name)))
+    log_run(loggers.get("figures"), {"domain": domain, "preset": preset_name, "seed": seed}, {}, figures)
+    loggers.finish("figures")
     print(format_table(results["rows"]))
+    return results
+
+
+def reproduce(
+    domain: str,
+    out,
+    preset: Preset,
+    seed: int = 0,
+    logger: str = "csv",
+    preset_name: str = "custom",
+    progress: bool = True,
+    backend: Callable[[list[Stage]], dict] | None = None,
+) -> dict:
+    """Run the domain's whole experiment into `out`; returns results.json's content. `backend` runs the
+    stages and returns their outputs by name: None runs them in turn here (run_in_order), ray_backend's
+    RayBackend as tasks on a Ray cluster (in other processes, elsewhere: they get `out` as an absolute path)."""
+    if domain not in DOMAIN_ROWS:
+        raise ValueError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAIN_ROWS)}")
+    out = Path(out) if backend is None else Path(out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    loggers = RunLoggers(logger, out / "logs", f"reproduce_{domain}_{out.resolve().name}")
+    started = time.perf_counter()
+    write_json(
+        out / "preset.json", {"domain": domain, "seed": seed, "preset": preset_name, **dataclasses.asdict(preset)}
+    )
+    stages = reproduction_stages(domain, out, preset, seed, loggers, progress)
+    outputs = (backend or run_in_order)(stages)
+    results = write_results(domain, out, preset, preset_name, seed, loggers, outputs)
     print(
         f"reproduction of {domain} ({preset_name}) took {time.perf_counter() - started:.0f} s -> {out / 'results.md'}"
     )
