@@ -53,7 +53,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def preset_from_args(args: argparse.Namespace) -> tuple[str, Preset]:
     name = "quick" if args.quick else "full"
-    overrides = {f: getattr(args, f) for f in ("demos", "episodes", "steps", "envs") if getattr(args, f) is not None}
+    overrides = {f: getattr(args, f) for f in ("demos", "episodes", "envs") if getattr(args, f) is not None}
+    if args.steps is not None:  # a training setting (Preset.training)
+        overrides["training"] = {**PRESETS[name].training, "steps": args.steps}
     if args.stalk_demonstrator is not None:
         overrides["stalk_demonstrator"] = args.stalk_demonstrator
     return (name if not overrides else f"{name}+overrides"), dataclasses.replace(PRESETS[name], **overrides)

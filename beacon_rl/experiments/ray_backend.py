@@ -133,7 +133,13 @@ class RayBackend:
         if own:
             env = {"env_vars": {"OMP_NUM_THREADS": str(self.cpus_per_task)}}
             local = {"include_dashboard": False} if self.address is None else {}
-            ray.init(address=self.address, runtime_env=env, **local)
+            try:
+                ray.init(address=self.address, runtime_env=env, **local)
+            except ConnectionError as err:
+                raise UserError(
+                    f"--address {self.address}: no Ray cluster to join ({err}); a head started with token "
+                    "authentication also needs RAY_AUTH_MODE=token and its token here"
+                ) from err
         try:
             return self._run(ray, stages)
         finally:

@@ -62,6 +62,8 @@ def test_reproduce_options_are_checked(tmp_path):
     name, preset = preset_from_args(argparse.Namespace(demos=3, **options))
     assert name == "quick+overrides" and preset.demos == 3 and preset.training == PRESETS["quick"].training
     assert preset.stalk_demonstrator == "belief"
+    _, steps = preset_from_args(argparse.Namespace(demos=None, **{**options, "steps": 7}))
+    assert steps.training == {**PRESETS["quick"].training, "steps": 7}
     _, markov = preset_from_args(argparse.Namespace(demos=None, **{**options, "stalk_demonstrator": "belief_markov"}))
     assert markov.stalk_demonstrator == "belief_markov"
     with pytest.raises(ValueError, match="unknown domain"):
