@@ -5,7 +5,6 @@ import os
 import sys
 from pathlib import Path
 
-import pytest
 import ray
 
 from beacon_rl.cli import main
@@ -52,7 +51,6 @@ def _files(folder: Path) -> dict[str, int]:
     return {str(p.relative_to(folder)): p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()}
 
 
-@pytest.mark.slow  # 60-72 s on a loaded 2-core machine: a Ray start, the local reference, two Ray runs
 def test_ray_backend_survives_a_killed_worker_writes_the_local_results_and_reuses_a_finished_run(tmp_path, capsys):
     marker = tmp_path / "killed"  # the worker_process_setup_hook kills the first training to fit twice, once
     env = {"OMP_NUM_THREADS": "1", "PYTHONPATH": str(HERE), "BEACON_TEST_KILL_MARKER": str(marker)}
