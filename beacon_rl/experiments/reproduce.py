@@ -117,14 +117,15 @@ PRESETS = {
         seeds=3,
         selection_episodes=20,
     ),
-    # the short check: 20 demos, 1500 steps, 20 episodes, 200 particles, DDIM-10, small U-Net; 1 seed,
-    # the last checkpoint (no validation rollouts)
+    # the short check: 100 demos, 1500 steps at batch 128 with the default U-Net, 20 episodes, 200 particles,
+    # DDIM-10; 1 seed, the last checkpoint (no validation rollouts). 20 demos at batch 64 with a small U-Net
+    # trained no row but the privileged one to any success (docs/results.md)
     "quick": Preset(
-        demos=20,
+        demos=100,
         episodes=20,
         envs=20,
         particles=200,
-        training={"steps": 1500, "batch_size": 64, "down_dims": (16, 32), "sampler": "ddim"},
+        training={"steps": 1500, "batch_size": 128, "sampler": "ddim"},
         encoder={"latent_dim": 32, "embed_dim": 32, "num_particles": 64},
         showcase=1,
     ),
