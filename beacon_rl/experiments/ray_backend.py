@@ -113,6 +113,23 @@ def progress_line(stages: list[Stage], done: set[str], started: set[str], elapse
     return f"[ray {elapsed:.0f} s] " + " | ".join(parts)
 
 
+def check_reachable(address: str | None, timeout_s: float = 5.0) -> None:
+    """A HOST:PORT (or ray://HOST:PORT) address must accept a TCP connection before any work: ray.init
+    keeps retrying a dead one for minutes. None (a local instance) and "auto" are not checked."""
+    if address is None or address == "auto":
+        return
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise UserError(f"--address must be auto or HOST:PORT, got {address!r}")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as err:
+        raise UserError(
+            f"--address {address}: nothing answers there ({err.strerror or err}); start the head with "
+            f"`ray start --head --port={port}`"
+        ) from err
+
+
 @dataclass(frozen=True)
 class RayBackend:
     """Runs a reproduction's stages as Ray tasks of `cpus_per_task` CPUs each (and as many torch threads).
@@ -125,7 +142,8 @@ class RayBackend:
     poll_s: float = 10.0
 
     def __post_init__(self):
-        import_ray()  # before any work: a missing extra is the user's to fix
+        import_ray()  # before any work: a missing extra or a dead address is the user's to fix
+        check_reachable(self.address)
 
     def __call__(self, stages: list[Stage]) -> dict:
         ray = import_ray()

@@ -8,7 +8,7 @@ from pathlib import Path
 import ray
 
 from beacon_rl.cli import main
-from beacon_rl.experiments.ray_backend import RayBackend, progress_line
+from beacon_rl.experiments.ray_backend import RayBackend, check_reachable, progress_line
 from beacon_rl.experiments.reproduce import PRESETS, Stage, reproduce, run_in_order
 
 HERE = Path(__file__).parent
@@ -45,6 +45,26 @@ def test_backend_ray_without_ray_installed_is_a_one_line_error(tmp_path, monkeyp
     assert not out.exists()  # refused before any work
     assert main(["reproduce", "--domain", "door", "--out", str(out), "--address", "auto"]) == 2
     assert "--address only apply with --backend ray" in capsys.readouterr().err
+
+
+def test_an_address_where_nothing_listens_is_a_one_line_error_before_any_work(tmp_path, capsys):
+    import socket
+
+    with socket.socket() as probe:  # a port that was free a moment ago: nothing listens on it now
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    out = tmp_path / "run"
+    argv = ["reproduce", "--domain", "door", "--out", str(out), "--backend", "ray", "--address", f"127.0.0.1:{port}"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"--address 127.0.0.1:{port}: nothing answers there" in err
+    assert not out.exists()
+    assert main([*argv[:-1], "no-port"]) == 2
+    assert "--address must be auto or HOST:PORT, got 'no-port'" in capsys.readouterr().err
+    with socket.socket() as head:  # something listening passes the check
+        head.bind(("127.0.0.1", 0))
+        head.listen()
+        check_reachable(f"127.0.0.1:{head.getsockname()[1]}")
 
 
 def _files(folder: Path) -> dict[str, int]:
