@@ -14,8 +14,8 @@ from beacon_rl.files import write_json
 from beacon_rl.tasks import env_config, get_row
 
 PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
-# the shipped stalk policy was trained on the paper's world-frame summary: the beacon_world row
-BEACON_ROW = {"stalk": "beacon_world", "door": "PTHB"}
+# the rows of the policies `beacon demo` shows (pretrained/README.md)
+BEACON_ROW = {"stalk": "beacon", "door": "PTHB"}
 
 
 def pretrained_checkpoint(domain: str) -> Path:
