@@ -20,7 +20,6 @@ import argparse
 import functools
 import math
 import os
-import statistics
 import time
 
 import numpy as np
@@ -62,18 +61,6 @@ def make_scene(batch: int, n: int, seed: int = 0):
     gripper = torch.stack((xy[:, 0], xy[:, 1], torch.cos(theta), torch.sin(theta)), -1)
     contact = torch.ones(batch, dtype=torch.long)
     return states, weights, gripper, contact, estimate, std, config.gripper
-
-
-def median_cpu_seconds(fn, reps: int) -> float:
-    """Median CPU time (time.process_time) of `reps` calls of fn after one warm-up: unlike wall time, it does
-    not count the time other jobs hold the core, so it varies less on a shared machine."""
-    fn()
-    times = []
-    for _ in range(reps):
-        t0 = time.process_time()
-        fn()
-        times.append(time.process_time() - t0)
-    return statistics.median(times)
 
 
 def filter_draws(batch: int, seed: int) -> FilterDraws:
@@ -269,7 +256,7 @@ def main(argv=None) -> None:
         return pf.update(states, weights, gripper, contact, estimate, std, gen)
 
     t_default = median_seconds(update, args.repeats)
-    cpu_default = median_cpu_seconds(update, args.repeats)
+    cpu_default = median_seconds(update, args.repeats, clock=time.process_time)
     if args.profile:
         profile_stages(pf, update, args.repeats)
 
@@ -286,7 +273,7 @@ def main(argv=None) -> None:
             reference_update(s_np[b], w_np[b], segments[b], int(contact[b]), floor[b], pf, rng)
 
     t_ref = median_seconds(reference, 3) * args.envs / sub
-    cpu_ref = median_cpu_seconds(reference, 3) * args.envs / sub
+    cpu_ref = median_seconds(reference, 3, clock=time.process_time) * args.envs / sub
 
     # same numbers: eq. 1-2 from both on env 0
     lik_torch = pf.log_likelihood(states[:1], gripper[:1], contact[:1]).exp()[0].double()

@@ -18,12 +18,14 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def median_seconds(fn, reps: int) -> float:
-    """Median wall time of `reps` calls of fn, after one warm-up call."""
+def median_seconds(fn, reps: int, clock=time.perf_counter) -> float:
+    """Median time of `reps` calls of fn by `clock`, after one warm-up call: wall time by default;
+    time.process_time gives CPU time, which does not count the time other jobs hold the core, so it
+    varies less on a shared machine."""
     fn()
     times = []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return statistics.median(times)
