@@ -3,9 +3,15 @@
 It is the belief demonstrator (door_belief.py) handed a belief that is certain: all the
 mass on the one fine bin (`resolution` degrees wide) that holds each true threshold. It so
 turns each part the right way at once, to the threshold rounded up to `resolution` plus
-the same margin, and never tries a wrong direction; the only failed attempts it makes are
+`margin`, and never tries a wrong direction; the only failed attempts it makes are
 slips, which it retries in place (a certain belief does not move on evidence). As the
 stalk's privileged set reads ("truth", "state"), this reads ("truth", "thresholds").
+
+Its margin defaults to the widest the part limit allows (10 degrees; the belief demonstrator
+keeps 5). The belief demonstrator's turns end near its cover of ~90 degrees whatever the
+threshold, while the oracle's end at threshold + margin, a target that moves with every door:
+policies imitating it at 5 degrees stopped short of the threshold in all their failures
+(docs/door_levers.md, section 8), and 10 degrees absorbs most of that undershoot.
 """
 
 from __future__ import annotations
@@ -21,9 +27,10 @@ from beacon_rl.experts.door_belief import BeliefDoorExpert
 class OracleDoorExpert(TensorDictModuleBase):
     """Batched door demonstrator that goes straight to the thresholds; writes "action" [B, 5]."""
 
-    def __init__(self, config: LatchedDoorConfig | None = None, resolution: float = 0.5, margin: float = 5.0):
+    def __init__(self, config: LatchedDoorConfig | None = None, resolution: float = 0.5, margin: float | None = None):
         super().__init__()
         config = config or LatchedDoorConfig()
+        margin = config.part_limit - config.threshold_max if margin is None else margin
         span = config.threshold_max - config.threshold_min
         self.half = max(1, round(span / resolution))  # fine bins per direction
         # no handle try first: the oracle knows the latch is locked

@@ -196,6 +196,14 @@ def test_oracle_belief_is_one_hot_on_the_thresholds_fine_bin():
     assert cover.tolist() == [60.5, 72.5]  # the threshold rounded up to the bin's outer edge
 
 
+def test_oracle_margin_defaults_to_the_widest_the_part_limit_allows():
+    """The oracle's targets move with each door's thresholds, so it keeps the widest margin that stays
+    inside the part limit: 100 - 90 = 10 degrees here, while the belief demonstrator keeps 5."""
+    assert OracleDoorExpert(CONFIG).expert.margin == CONFIG.part_limit - CONFIG.threshold_max == 10.0
+    assert OracleDoorExpert(CONFIG, margin=2.0).expert.margin == 2.0
+    assert BeliefDoorExpert(CONFIG).margin == 5.0
+
+
 def _failed_attempts(counts):
     """A step hook counting failed attempts, and those that a locked part explains (not a slip)."""
 
