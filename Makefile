@@ -9,6 +9,7 @@ $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q -c constraints.txt torch==2.13.0
 	$(PY) -m pip install -q -c constraints.txt -e ".[test]"
+	$(PY) -c "from beacon_rl.transforms.fused_filter import main; main()"  # the filter's C++ kernel, now, not at first use
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -6,10 +6,12 @@ env runs the likelihood, the manifold step (M = 100) and, with resample_below = 
 systematic resampling with roughening. The reference is the same algorithm written
 straightforwardly: Python loops over envs and particles, math/NumPy scalar code. It runs
 on a subset of the envs and its time is scaled to B (it is linear in B), as printed.
-The default path (eager) is timed, and with --compile also ParticleFilter(compile=True);
-the last lines are the default path's median and its speedup over the reference in the
-same run (wall time), after the same two in CPU time, which other jobs on the machine disturb less. --profile adds the per-stage profile of one update, and a scaling table over
-B x N follows (--no-scaling skips it).
+The default path (the C++ kernel of fused_filter, on CPU) and the torch path it replaces
+(ParticleFilter(fused=False), the same numbers bit for bit, checked here) are timed in the same
+run, and with --compile also ParticleFilter(compile=True); the last lines are the default path's
+median and its speedup over the reference in the same run (wall time), after the same two in CPU
+time, which other jobs on the machine disturb less. --profile adds the per-stage profile of one
+update for both paths, and a scaling table over B x N follows (--no-scaling skips it).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/belief_update.py [--profile] [--compile]
 """
@@ -17,9 +19,11 @@ B x N follows (--no-scaling skips it).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import math
 import os
+import resource
 import time
 
 import numpy as np
@@ -28,8 +32,9 @@ from timing import cpu_model, median_seconds  # benchmarks/timing.py (run as scr
 
 from beacon_rl.envs import StalkAlignConfig
 from beacon_rl.envs.geometry import capsule_touching_segment, gripper_segments, stalk_params, stalk_state
+from beacon_rl.heap import DEFAULT_MEGABYTES
 from beacon_rl.seeding import env_generators
-from beacon_rl.transforms import ParticleFilter
+from beacon_rl.transforms import ParticleFilter, fused_filter
 from beacon_rl.transforms.particle_belief import FilterDraws
 
 
@@ -177,13 +182,25 @@ def reference_update(states, weights, segments, z, floor, pf: ParticleFilter, rn
 
 
 STAGES = ("log_likelihood", "touching", "_add_manifold", "_reseed", "_resample_roughened")
+KERNELS = (
+    "contact_log_likelihood",
+    "touching_segment",
+    "replace_columns",
+    "systematic_draw",
+    "weighted_std",
+    "roughen",
+)
+DRAWS = ("uniform", "normal")
 
 
-def profile_stages(pf: ParticleFilter, update, repeats: int) -> None:
+def profile_stages(pf: ParticleFilter, update, repeats: int, label: str) -> None:
     """Per-stage CPU time of one update (torch.profiler around the filter's stage methods) and the top ops."""
     from torch.profiler import profile, record_function
 
-    originals = {name: getattr(type(pf), name) for name in STAGES if hasattr(type(pf), name)}
+    # the filter's stage methods, the kernel's entry points (absent before it) and the per-row random draws
+    owners = [(type(pf), STAGES, ""), (FilterDraws, DRAWS, "draws."), (fused_filter, KERNELS, "kernel ")]
+    originals = [(owner, name, label, getattr(owner, name)) for owner, names, label in owners for name in names]
+    originals = [entry for entry in originals if entry[3] is not None]
 
     def timed(name, fn):
         def stage(*args, **kwargs):
@@ -192,8 +209,8 @@ def profile_stages(pf: ParticleFilter, update, repeats: int) -> None:
 
         return stage
 
-    for name, fn in originals.items():
-        setattr(type(pf), name, timed(name, fn))
+    for owner, name, label, fn in originals:
+        setattr(owner, name, timed(label + name, fn))
     try:
         update()
         with profile() as prof:
@@ -201,10 +218,12 @@ def profile_stages(pf: ParticleFilter, update, repeats: int) -> None:
                 with record_function("stage update"):
                     update()
     finally:
-        for name, fn in originals.items():
-            setattr(type(pf), name, fn)
+        for owner, name, _, fn in originals:
+            setattr(owner, name, fn)
     events = prof.key_averages()
-    print(f"per-stage profile ({repeats} updates, CPU ms per update; nested stages are included in their parent):")
+    print(
+        f"per-stage profile, {label} ({repeats} updates, CPU ms per update; nested stages are included in their parent):"
+    )
     for event in sorted((e for e in events if e.key.startswith("stage ")), key=lambda e: -e.cpu_time_total):
         print(
             f"  {event.key[6:]:22s} {event.cpu_time_total / 1e3 / repeats:8.3f} ms  ({event.count / repeats:g} calls)"
@@ -251,14 +270,30 @@ def main(argv=None) -> None:
     states, weights, gripper, contact, estimate, std, geometry = make_scene(args.envs, args.particles)
     pf = ParticleFilter(args.particles, resample_below=1.0, gripper=geometry)
     gen = filter_draws(args.envs, 1)
+    kernel = fused_filter.usable(states)
+    print(
+        f"default path: {'the fused C++ kernel' if kernel else 'torch (the kernel is not built or not used)'}; "
+        f"heap slack {os.environ.get('BEACON_HEAP_SLACK_MB', DEFAULT_MEGABYTES)} MB (BEACON_HEAP_SLACK_MB)"
+    )
 
     def update():
         return pf.update(states, weights, gripper, contact, estimate, std, gen)
 
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     t_default = median_seconds(update, args.repeats)
+    faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / (args.repeats + 1)
     cpu_default = median_seconds(update, args.repeats, clock=time.process_time)
+    torch_pf = dataclasses.replace(pf, fused=False)
+
+    def torch_update():
+        return torch_pf.update(states, weights, gripper, contact, estimate, std, filter_draws(args.envs, 1))
+
+    fresh_default = pf.update(states, weights, gripper, contact, estimate, std, filter_draws(args.envs, 1))
+    same = all(torch.equal(a, b) for a, b in zip(torch_update(), fresh_default))
+    t_torch = median_seconds(torch_update, args.repeats)
     if args.profile:
-        profile_stages(pf, update, args.repeats)
+        profile_stages(pf, update, args.repeats, "default path")
+        profile_stages(torch_pf, torch_update, args.repeats, "torch path")
 
     sub = min(args.reference_envs, args.envs)
     pose = torch.stack((gripper[:, 0], gripper[:, 1], torch.atan2(gripper[:, 3], gripper[:, 2])), -1)
@@ -310,7 +345,14 @@ def main(argv=None) -> None:
         f"CPU time (process_time): default path median {cpu_default * 1e3:.2f} ms, NumPy reference "
         f"{cpu_ref * 1e3:.0f} ms (scaled as above): {cpu_ref / cpu_default:.0f}x"
     )
-    print(f"batched torch, default path (eager): median {t_default * 1e3:.2f} ms ({args.repeats} runs)")
+    print(
+        f"torch path (fused=False): median {t_torch * 1e3:.2f} ms; the same states, weights, ESS and recovery "
+        f"flags bit for bit: {same}"
+    )
+    print(
+        f"default path: median {t_default * 1e3:.2f} ms ({args.repeats} runs, {faults:.0f} page faults per update), "
+        f"{t_torch / t_default:.2f}x the torch path"
+    )
     print(f"update_ms: {t_default * 1e3:.2f}")
     print(f"speedup: {t_ref / t_default:.0f}x")  # the default path vs the NumPy loop, same run
 

@@ -7,6 +7,7 @@ import beacon_rl
 
 # lowest first; a module may import its own layer and those before it
 LAYERS = (
+    "heap",  # process set-up (glibc's malloc), below everything: imports nothing of beacon_rl
     "seeding",
     "files",
     "envs",

@@ -162,6 +162,12 @@ def stalk_state(params: torch.Tensor) -> torch.Tensor:
     )
 
 
+def segment_normal(segment: torch.Tensor) -> torch.Tensor:
+    """The unit normal [..., 2] of segments [..., 2, 2], the segment's direction turned by +90 degrees."""
+    u = segment[..., 1, :] - segment[..., 0, :]
+    return torch.stack((-u[..., 1], u[..., 0]), dim=-1) / u.norm(dim=-1, keepdim=True).clamp_min(_EPS)
+
+
 def capsule_touching_segment(state: torch.Tensor, segment: torch.Tensor) -> torch.Tensor:
     """Translate capsules [..., 6] along the contact normal until their surface just touches segment [..., 2, 2].
 
@@ -174,8 +180,7 @@ def capsule_touching_segment(state: torch.Tensor, segment: torch.Tensor) -> torc
     """
     q0, q1 = segment[..., 0, :], segment[..., 1, :]
     r = state[..., 5]
-    u = q1 - q0
-    seg_normal = torch.stack((-u[..., 1], u[..., 0]), dim=-1) / u.norm(dim=-1, keepdim=True).clamp_min(_EPS)
+    seg_normal = segment_normal(segment)
     side = torch.where(dot2(state[..., :2] - q0, seg_normal) < 0, -1.0, 1.0).to(state.dtype)
     seg_normal = seg_normal * side[..., None]
 

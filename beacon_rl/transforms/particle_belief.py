@@ -55,10 +55,12 @@ from beacon_rl.envs.geometry import (
     capsule_gripper_sq_distances,
     capsule_touching_segment,
     gripper_segments,
+    segment_normal,
     stalk_params,
     stalk_state,
 )
 from beacon_rl.seeding import Seeds, env_generators
+from beacon_rl.transforms import fused_filter
 from beacon_rl.transforms.refilter import refilter
 from beacon_rl.transforms.resampling import systematic_draw
 
@@ -121,22 +123,24 @@ class FilterDraws:
 
     def uniform(self, *shape: int, dim: int = 0) -> torch.Tensor:
         """U(0, 1) draws, `shape` per row, rows along `dim` (a view: each row's draws are contiguous)."""
-        return self._per_row(torch.rand, shape, dim)
+        return self._per_row(torch.Tensor.uniform_, shape, dim)
 
     def normal(self, *shape: int, dim: int = 0) -> torch.Tensor:
         """N(0, 1) draws, `shape` per row, rows along `dim` (a view: each row's draws are contiguous)."""
-        return self._per_row(torch.randn, shape, dim)
+        return self._per_row(torch.Tensor.normal_, shape, dim)
 
-    def _per_row(self, draw, shape: tuple[int, ...], dim: int) -> torch.Tensor:
+    def _per_row(self, fill, shape: tuple[int, ...], dim: int) -> torch.Tensor:
+        """fill_(row, generator=) per row: the numbers of torch.rand / torch.randn(shape, generator=), with less
+        overhead per call."""
         out = torch.empty((len(self.generators), *shape), dtype=self.dtype, device=self.device)
         for row, generator in zip(out.unbind(0), self.generators):
-            draw(shape, generator=generator, out=row)
+            fill(row, generator=generator)
         return out.movedim(0, dim)
 
 
-def systematic_resample(weights: torch.Tensor, num: int, draws: FilterDraws) -> torch.Tensor:
+def systematic_resample(weights: torch.Tensor, num: int, draws: FilterDraws, fused: bool = True) -> torch.Tensor:
     """Indices [B, num] drawn from weights [B, N] by systematic resampling, one random offset per row."""
-    return systematic_draw(weights, num, draws.uniform())
+    return systematic_draw(weights, num, draws.uniform(), fused=fused)
 
 
 def draw_around(estimate: torch.Tensor, std: torch.Tensor, num: int, draws: FilterDraws) -> torch.Tensor:
@@ -155,9 +159,11 @@ def columns_first(states: torch.Tensor) -> torch.Tensor:
     return states if by_coordinate.is_contiguous() else by_coordinate.contiguous().permute(1, 2, 0)
 
 
-def weighted_std(states: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+def weighted_std(states: torch.Tensor, weights: torch.Tensor, fused: bool = True) -> torch.Tensor:
     """Weighted std [B, 6] of each coordinate of particles states [B, N, 6] with normalised weights [B, N]."""
     by_coordinate = columns_first(states).permute(2, 0, 1)
+    if fused and fused_filter.usable(by_coordinate, weights):
+        return fused_filter.weighted_std(by_coordinate, weights)
     weighted = by_coordinate * weights
     mean = weighted.sum(-1, keepdim=True)
     return torch.sub(by_coordinate, mean, out=weighted).square_().mul_(weights).sum(-1).sqrt_().T
@@ -191,6 +197,9 @@ class ParticleFilter:
     gripper: the gripper's segments (must match the env's).
     compile: run eq. 1-2 and the manifold projection through torch.compile (fused loops;
         the first call of a process compiles, once for all shapes; timings in docs/benchmarks.md).
+    fused: on CPU, run eq. 1-2, the manifold projection, the systematic draws and the roughening in
+        the C++ kernel of fused_filter (the same numbers bit for bit, several times faster; the torch
+        code runs where it is not built, and on other devices).
     """
 
     num_particles: int = 1000
@@ -203,6 +212,7 @@ class ParticleFilter:
     min_evidence: float = 1e-6
     gripper: GripperGeometry = GripperGeometry()
     compile: bool = False
+    fused: bool = True
 
     def __post_init__(self):
         if isinstance(self.num_particles, bool) or not isinstance(self.num_particles, int) or self.num_particles < 1:
@@ -233,8 +243,17 @@ class ParticleFilter:
         return torch.cat((floor[:, :3], 2 * floor[:, 3:4], 2 * floor[:, 3:4], floor[:, 4:]), -1)
 
     def log_likelihood(self, states: torch.Tensor, gripper: torch.Tensor, contact: torch.Tensor) -> torch.Tensor:
+        if self._fused(states, gripper):
+            g = self.gripper
+            by_coordinate = columns_first(states).permute(2, 0, 1)
+            return fused_filter.contact_log_likelihood(
+                by_coordinate, gripper, contact, g.palm_width, g.finger_length, self.sigma_c, self.epsilon
+            )
         fn = _compiled(contact_log_likelihood) if self.compile else contact_log_likelihood
         return fn(states, gripper, contact, self.gripper, self.sigma_c, self.epsilon)
+
+    def _fused(self, *tensors: torch.Tensor) -> bool:
+        return self.fused and not self.compile and fused_filter.usable(*tensors)
 
     def touching(self, states: torch.Tensor, segment: torch.Tensor) -> torch.Tensor:
         fn = _compiled(capsule_touching_segment) if self.compile else capsule_touching_segment
@@ -280,7 +299,7 @@ class ParticleFilter:
         log_norm = torch.logsumexp(log_post, -1, keepdim=True)
         recovered = recovered | ~torch.isfinite(log_norm[:, 0])
         weights = log_post.sub_(log_norm).exp_()
-        spread, floor = weighted_std(states, weights), self.spread_floor(std)
+        spread, floor = weighted_std(states, weights, fused=self._fused(weights)), self.spread_floor(std)
         recovered = recovered | (spread < self.collapse_below * floor).all(-1)
 
         rows = recovered.nonzero().squeeze(-1)
@@ -304,14 +323,27 @@ class ParticleFilter:
         """
         m, n = self.num_manifold, self.num_particles
         segment = gripper_segments(_pose(gripper), self.gripper)[torch.arange(contact.shape[0]), contact]
-        ancestors = systematic_resample(weights, m, draws)
-        on_manifold = columns_first(self.touching(_gather_particles(states, ancestors), segment[:, None]))
+        ancestors = systematic_resample(weights, m, draws, fused=self._fused(weights))
+        fused = self._fused(states, gripper)
+        states = columns_first(states)
+        by_coordinate = states.permute(2, 0, 1)  # [6, B, N], contiguous
+        if fused:
+            normal = segment_normal(segment)
+            on_manifold = fused_filter.touching_segment(by_coordinate, ancestors, segment, normal).permute(1, 2, 0)
+        else:
+            on_manifold = columns_first(self.touching(_gather_particles(states, ancestors), segment[:, None]))
         replace = torch.topk(log_prior + log_lik, m, dim=-1, largest=False, sorted=False).indices
         kept_mass = (1.0 - weights.gather(1, replace).sum(-1, keepdim=True)).clamp_min(1e-30)
         f = m / n
         log_mix = log_prior.sub_(kept_mass.log()).add_(math.log1p(-f) if f < 1 else -math.inf)
         log_mix = log_mix.scatter_(1, replace, math.log(f / m))
-        by_coordinate = states.permute(2, 0, 1).scatter(2, replace.expand(6, -1, -1), on_manifold.permute(2, 0, 1))
+        new = on_manifold.permute(2, 0, 1)  # [6, B, M], contiguous
+        if fused:
+            by_coordinate = fused_filter.replace_columns(by_coordinate, replace, new)
+        else:
+            flat = (replace + torch.arange(0, replace.shape[0] * n, n, device=replace.device)[:, None]).view(-1)
+            by_coordinate = by_coordinate.clone()
+            by_coordinate.view(6, -1).index_copy_(1, flat, new.reshape(6, -1))
         log_lik = log_lik.scatter_(1, replace, self.log_likelihood(on_manifold, gripper, contact))
         return by_coordinate.permute(1, 2, 0), log_mix, log_lik
 
@@ -331,9 +363,14 @@ class ParticleFilter:
         """Systematic resampling plus Gaussian roughening with std roughening * scale [rows, 6] per coordinate."""
         rows, n = weights.shape
         by_coordinate = columns_first(states).permute(2, 0, 1)  # [6, rows, n], contiguous
-        flat = systematic_resample(weights, n, draws) + torch.arange(0, rows * n, n, device=weights.device)[:, None]
+        drawn = systematic_resample(weights, n, draws, fused=self._fused(weights))
+        noise = draws.normal(6, n)  # [rows, 6, n]
+        if self._fused(by_coordinate, scale, noise):
+            moved = fused_filter.roughen(by_coordinate, drawn, self.roughening * scale.T, noise)
+            return moved.permute(1, 2, 0), torch.full_like(weights, 1.0 / n)
+        flat = drawn + torch.arange(0, rows * n, n, device=weights.device)[:, None]
         moved = by_coordinate.reshape(6, rows * n).index_select(1, flat.view(-1)).view(6, rows, n)
-        moved.addcmul_(self.roughening * scale.T[..., None], draws.normal(6, n, dim=1))
+        moved.addcmul_(self.roughening * scale.T[..., None], noise.movedim(0, 1))
         moved[2].clamp_(min=0.0)
         moved[5].clamp_(min=0.0)
         moved[3:5] *= (moved[3].square() + moved[4].square()).clamp_min_(1e-18).rsqrt_()
