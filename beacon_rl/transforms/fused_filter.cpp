@@ -269,6 +269,7 @@ template <typename T>
 int systematic_draw(const T* weights, int64_t R, int64_t N, int64_t num, const T* offset, int64_t* out) {
   int invalid = 0;
   std::vector<T> cdfs(4 * N);
+  std::vector<T> positions(N);
   std::vector<int64_t> bins(N), last(num + 1);
   for (int64_t row = 0; row < R; ++row) {
     const T* cdf = cdfs.data() + (row % 4) * N;
@@ -281,13 +282,13 @@ int systematic_draw(const T* weights, int64_t R, int64_t N, int64_t num, const T
     const T scale = (T(1) / total) * T(num);
     const T u = offset[row];
     int64_t below_total = 0, descents = 0;
-    for (int64_t i = 0; i < N; ++i) {
+    for (int64_t i = 0; i < N; ++i) {  // separate loops, each vectorized
       T below = std::ceil(cdf[i] * scale - u);
       below = below > T(0) ? below : T(0);  // torch's clamp_(0, num) (and a NaN, never an index, to 0)
-      below = below < T(num) ? below : T(num);
-      bins[i] = int64_t(below);
-      below_total += cdf[i] < total;
+      positions[i] = below < T(num) ? below : T(num);
     }
+    for (int64_t i = 0; i < N; ++i) bins[i] = int64_t(positions[i]);
+    for (int64_t i = 0; i < N; ++i) below_total += cdf[i] < total;
     for (int64_t i = 1; i < N; ++i) descents += bins[i] < bins[i - 1];
     std::fill(last.begin(), last.end(), 0);
     if (descents == 0) {
@@ -319,16 +320,20 @@ void roughen(const T* states, int64_t R, int64_t N, const int64_t* index, const 
     T* o = out + row * N;
     T k[6];
     for (int c = 0; c < 6; ++c) k[c] = scale[c * R + row];
-    for (int64_t i = 0; i < N; ++i) {
-      const int64_t src = idx[i];
-      T v[6];
-      for (int c = 0; c < 6; ++c) v[c] = std::fma(k[c], eta[c * N + i], s[c * stride + src]);
-      v[2] = max0(v[2]), v[5] = max0(v[5]);
-      T norm_sq = v[3] * v[3] + v[4] * v[4];
+    for (int64_t i = 0; i < N; ++i) {  // the gather, particle by particle (indices ascend: memory is read in order)
+      const T* from = s + idx[i];
+      for (int c = 0; c < 6; ++c) o[c * stride + i] = std::fma(k[c], eta[c * N + i], from[c * stride]);
+    }
+    T* d = o + 2 * stride;
+    T* cos2 = o + 3 * stride;
+    T* sin2 = o + 4 * stride;
+    T* r = o + 5 * stride;
+    for (int64_t i = 0; i < N; ++i) {  // then contiguous, vectorized: d, r >= 0 and the angle pair normalised
+      d[i] = max0(d[i]), r[i] = max0(r[i]);
+      T norm_sq = cos2[i] * cos2[i] + sin2[i] * sin2[i];
       norm_sq = norm_sq < T(1e-18) ? T(1e-18) : norm_sq;
       const T inv = T(1) / std::sqrt(norm_sq);  // torch's rsqrt: an exact sqrt, then a division
-      v[3] = v[3] * inv, v[4] = v[4] * inv;
-      for (int c = 0; c < 6; ++c) o[c * stride + i] = v[c];
+      cos2[i] = cos2[i] * inv, sin2[i] = sin2[i] * inv;
     }
   }
 }
