@@ -190,7 +190,7 @@ KERNELS = (
     "weighted_std",
     "roughen",
 )
-DRAWS = ("uniform", "normal")
+DRAWS = ("uniform", "normal", "uniform_then_normal")
 
 
 def profile_stages(pf: ParticleFilter, update, repeats: int, label: str) -> None:
@@ -199,7 +199,7 @@ def profile_stages(pf: ParticleFilter, update, repeats: int, label: str) -> None
 
     # the filter's stage methods, the kernel's entry points (absent before it) and the per-row random draws
     owners = [(type(pf), STAGES, ""), (FilterDraws, DRAWS, "draws."), (fused_filter, KERNELS, "kernel ")]
-    originals = [(owner, name, label, getattr(owner, name)) for owner, names, label in owners for name in names]
+    originals = [(owner, name, prefix, getattr(owner, name, None)) for owner, names, prefix in owners for name in names]
     originals = [entry for entry in originals if entry[3] is not None]
 
     def timed(name, fn):
@@ -209,8 +209,8 @@ def profile_stages(pf: ParticleFilter, update, repeats: int, label: str) -> None
 
         return stage
 
-    for owner, name, label, fn in originals:
-        setattr(owner, name, timed(label + name, fn))
+    for owner, name, prefix, fn in originals:
+        setattr(owner, name, timed(prefix + name, fn))
     try:
         update()
         with profile() as prof:
@@ -279,10 +279,10 @@ def main(argv=None) -> None:
     def update():
         return pf.update(states, weights, gripper, contact, estimate, std, gen)
 
-    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     t_default = median_seconds(update, args.repeats)
-    faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / (args.repeats + 1)
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt  # counted once warm, over the CPU-time runs
     cpu_default = median_seconds(update, args.repeats, clock=time.process_time)
+    faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / (args.repeats + 1)
     torch_pf = dataclasses.replace(pf, fused=False)
 
     def torch_update():

@@ -129,6 +129,16 @@ class FilterDraws:
         """N(0, 1) draws, `shape` per row, rows along `dim` (a view: each row's draws are contiguous)."""
         return self._per_row(torch.Tensor.normal_, shape, dim)
 
+    def uniform_then_normal(self, *shape: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """One U(0, 1) draw [rows] and then N(0, 1) draws [rows, *shape] per row, in one pass over the
+        generators: the numbers of uniform() followed by normal(*shape)."""
+        offsets = torch.empty(len(self.generators), dtype=self.dtype, device=self.device)
+        noise = torch.empty((len(self.generators), *shape), dtype=self.dtype, device=self.device)
+        for offset, row, generator in zip(offsets.unbind(0), noise.unbind(0), self.generators):
+            offset.uniform_(generator=generator)
+            row.normal_(generator=generator)
+        return offsets, noise
+
     def _per_row(self, fill, shape: tuple[int, ...], dim: int) -> torch.Tensor:
         """fill_(row, generator=) per row: the numbers of torch.rand / torch.randn(shape, generator=), with less
         overhead per call."""
@@ -363,8 +373,8 @@ class ParticleFilter:
         """Systematic resampling plus Gaussian roughening with std roughening * scale [rows, 6] per coordinate."""
         rows, n = weights.shape
         by_coordinate = columns_first(states).permute(2, 0, 1)  # [6, rows, n], contiguous
-        drawn = systematic_resample(weights, n, draws, fused=self._fused(weights))
-        noise = draws.normal(6, n)  # [rows, 6, n]
+        offsets, noise = draws.uniform_then_normal(6, n)  # [rows], [rows, 6, n]
+        drawn = systematic_draw(weights, n, offsets, fused=self._fused(weights))
         if self._fused(by_coordinate, scale, noise):
             moved = fused_filter.roughen(by_coordinate, drawn, self.roughening * scale.T, noise)
             return moved.permute(1, 2, 0), torch.full_like(weights, 1.0 / n)
