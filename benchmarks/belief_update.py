@@ -68,9 +68,9 @@ def make_scene(batch: int, n: int, seed: int = 0):
     return states, weights, gripper, contact, estimate, std, config.gripper
 
 
-def filter_draws(batch: int, seed: int) -> FilterDraws:
+def filter_draws(batch: int, seed: int, fused: bool = True) -> FilterDraws:
     """The filter's random numbers for `batch` envs: one generator per env, as ParticleBelief gives them."""
-    return FilterDraws(env_generators(seed, batch), torch.float32, torch.device("cpu"))
+    return FilterDraws(env_generators(seed, batch), torch.float32, torch.device("cpu"), fused=fused)
 
 
 # ---------------------------------------------------------------- the NumPy reference
@@ -284,9 +284,10 @@ def main(argv=None) -> None:
     cpu_default = median_seconds(update, args.repeats, clock=time.process_time)
     faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / (args.repeats + 1)
     torch_pf = dataclasses.replace(pf, fused=False)
+    torch_draws = filter_draws(args.envs, 1, fused=False)
 
     def torch_update():
-        return torch_pf.update(states, weights, gripper, contact, estimate, std, filter_draws(args.envs, 1))
+        return torch_pf.update(states, weights, gripper, contact, estimate, std, torch_draws)
 
     fresh_default = pf.update(states, weights, gripper, contact, estimate, std, filter_draws(args.envs, 1))
     same = all(torch.equal(a, b) for a, b in zip(torch_update(), fresh_default))

@@ -49,13 +49,17 @@ def library_path(cxx: str) -> Path:
     """Where the library for this source, these flags, this compiler and this CPU is (or will be) built."""
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True, check=False).stdout
     key = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), " ".join(FLAGS).encode(), version.encode(), _cpu_identity().encode()):
+    for part in (SOURCE.read_bytes(), " ".join(FLAGS).encode(), version.encode(), cpu_identity().encode()):
         key.update(part)
-    cache = Path(os.environ.get("BEACON_CACHE") or Path.home() / ".cache" / "beacon_rl")
-    return cache / f"fused_filter-{key.hexdigest()[:16]}.so"
+    return cache_dir() / f"fused_filter-{key.hexdigest()[:16]}.so"
 
 
-def _cpu_identity() -> str:
+def cache_dir() -> Path:
+    """Where the kernels are built: $BEACON_CACHE, else ~/.cache/beacon_rl."""
+    return Path(os.environ.get("BEACON_CACHE") or Path.home() / ".cache" / "beacon_rl")
+
+
+def cpu_identity() -> str:
     """The machine and its CPU's model and flags: -march=native code must not run on another CPU."""
     try:
         lines = Path("/proc/cpuinfo").read_text().splitlines()
@@ -264,7 +268,21 @@ def roughen(by_coordinate: torch.Tensor, index: torch.Tensor, scale: torch.Tenso
 
 
 def main() -> None:
-    """Build and check the kernel ahead of time (`make install`); without a compiler, say so and carry on."""
+    """Build and check the kernels ahead of time (`make install`): this one and fused_draws' extension, which
+    is only ever built here; without a compiler, say so and carry on."""
+    from beacon_rl.transforms import fused_draws
+
     library = _library()
     status = f"built in {library._name}" if library is not None else "not used, the filter runs in torch (see above)"
     print(f"fused particle-filter kernel: {status}")
+    try:
+        built = fused_draws.build()
+    except (OSError, RuntimeError, subprocess.SubprocessError) as error:
+        built, reason = None, f"the build failed: {error}"
+    else:
+        reason = "no C++ compiler or no AVX2 here"
+    used = built is not None and fused_draws.extension() is not None
+    status = (
+        f"built in {built}" if used else f"not used ({reason if built is None else 'its draws differ from torch here'})"
+    )
+    print(f"fused per-row draws: {status}; without it the filter draws row by row in Python, with the same numbers")

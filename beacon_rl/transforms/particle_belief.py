@@ -60,7 +60,7 @@ from beacon_rl.envs.geometry import (
     stalk_state,
 )
 from beacon_rl.seeding import Seeds, env_generators
-from beacon_rl.transforms import fused_filter
+from beacon_rl.transforms import fused_draws, fused_filter
 from beacon_rl.transforms.refilter import refilter
 from beacon_rl.transforms.resampling import systematic_draw
 
@@ -112,40 +112,62 @@ class FilterDraws:
     """Every random number of the filter comes from here: uniform offsets for the systematic draws and
     standard normals for the prior draws and roughening. Row r draws from its own generator
     (`generators[r]`), so its numbers depend on its own stream only, not on the other rows nor on how
-    many there are; `rows(index)` hands a subset of rows their generators. The loop runs over generator
-    calls only: one per row and draw."""
+    many there are; `rows(index)` hands a subset of rows their generators. With `fused`, the rows are
+    drawn in one call of fused_draws' extension where it is built (the same numbers), else one generator
+    call per row and draw."""
 
-    def __init__(self, generators: Sequence[torch.Generator | None], dtype: torch.dtype, device: torch.device):
-        self.generators, self.dtype, self.device = list(generators), dtype, device
+    def __init__(
+        self,
+        generators: Sequence[torch.Generator | None],
+        dtype: torch.dtype,
+        device: torch.device,
+        fused: bool = True,
+    ):
+        self.generators, self.dtype, self.device, self.fused = list(generators), dtype, device, fused
 
     def rows(self, index: torch.Tensor) -> FilterDraws:
-        return FilterDraws([self.generators[i] for i in index.tolist()], self.dtype, self.device)
+        return FilterDraws([self.generators[i] for i in index.tolist()], self.dtype, self.device, self.fused)
 
     def uniform(self, *shape: int, dim: int = 0) -> torch.Tensor:
         """U(0, 1) draws, `shape` per row, rows along `dim` (a view: each row's draws are contiguous)."""
-        return self._per_row(torch.Tensor.uniform_, shape, dim)
+        out = self._empty(shape)
+        if not shape and self._fused(out):
+            fused_draws.extension().uniform_rows(self.generators, out)
+        else:
+            self._per_row(torch.Tensor.uniform_, out)
+        return out.movedim(0, dim)
 
     def normal(self, *shape: int, dim: int = 0) -> torch.Tensor:
         """N(0, 1) draws, `shape` per row, rows along `dim` (a view: each row's draws are contiguous)."""
-        return self._per_row(torch.Tensor.normal_, shape, dim)
+        out = self._empty(shape)
+        if self._fused(out):
+            fused_draws.extension().normal_rows(self.generators, out)
+        else:
+            self._per_row(torch.Tensor.normal_, out)
+        return out.movedim(0, dim)
 
     def uniform_then_normal(self, *shape: int) -> tuple[torch.Tensor, torch.Tensor]:
         """One U(0, 1) draw [rows] and then N(0, 1) draws [rows, *shape] per row, in one pass over the
         generators: the numbers of uniform() followed by normal(*shape)."""
-        offsets = torch.empty(len(self.generators), dtype=self.dtype, device=self.device)
-        noise = torch.empty((len(self.generators), *shape), dtype=self.dtype, device=self.device)
+        offsets, noise = self._empty(()), self._empty(shape)
+        if self._fused(noise):
+            fused_draws.extension().uniform_then_normal_rows(self.generators, offsets, noise)
+            return offsets, noise
         for offset, row, generator in zip(offsets.unbind(0), noise.unbind(0), self.generators):
             offset.uniform_(generator=generator)
             row.normal_(generator=generator)
         return offsets, noise
 
-    def _per_row(self, fill, shape: tuple[int, ...], dim: int) -> torch.Tensor:
-        """fill_(row, generator=) per row: the numbers of torch.rand / torch.randn(shape, generator=), with less
-        overhead per call."""
-        out = torch.empty((len(self.generators), *shape), dtype=self.dtype, device=self.device)
+    def _fused(self, out: torch.Tensor) -> bool:
+        return self.fused and fused_draws.usable(out, self.generators)
+
+    def _empty(self, shape: tuple[int, ...]) -> torch.Tensor:
+        return torch.empty((len(self.generators), *shape), dtype=self.dtype, device=self.device)
+
+    def _per_row(self, fill, out: torch.Tensor) -> None:
+        """fill_(row, generator=) per row: the numbers of torch.rand / torch.randn(shape, generator=)."""
         for row, generator in zip(out.unbind(0), self.generators):
             fill(row, generator=generator)
-        return out.movedim(0, dim)
 
 
 def systematic_resample(weights: torch.Tensor, num: int, draws: FilterDraws, fused: bool = True) -> torch.Tensor:
@@ -207,9 +229,10 @@ class ParticleFilter:
     gripper: the gripper's segments (must match the env's).
     compile: run eq. 1-2 and the manifold projection through torch.compile (fused loops;
         the first call of a process compiles, once for all shapes; timings in docs/benchmarks.md).
-    fused: on CPU, run eq. 1-2, the manifold projection, the systematic draws and the roughening in
-        the C++ kernel of fused_filter (the same numbers bit for bit, several times faster; the torch
-        code runs where it is not built, and on other devices).
+    fused: on CPU, run eq. 1-2, the manifold projection, the systematic draws, the weighted std and the
+        roughening in the C++ kernel of fused_filter, and ParticleBelief's per-row draws in fused_draws'
+        (the same numbers bit for bit, ~2.5x faster together; the torch code runs where they are not
+        built, and on other devices).
     """
 
     num_particles: int = 1000
@@ -450,7 +473,7 @@ class ParticleBelief(Transform):
         gens = self._generators
         if gens is None or len(gens) != rows or gens[0].device != torch.device(device):
             self._generators = env_generators(self.seed, rows, device)
-        return FilterDraws(self._generators, dtype, device)
+        return FilterDraws(self._generators, dtype, device, fused=self.filter.fused)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         """A fresh set around the prior on the rows in "_reset" (all rows without it), drawn from those rows'
