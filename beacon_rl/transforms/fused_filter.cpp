@@ -240,26 +240,6 @@ void touching_segment(VectorSqrt<T> vsqrt, const T* states, int64_t B, int64_t N
   }
 }
 
-// torch's float32 cumsum, accumulated in double, of `rows` <= 4 rows [rows, N] side by side: each row's
-// sum is a chain of dependent adds, so four chains keep the adder busy.
-template <typename T>
-void cumsum4(const T* w, int64_t rows, int64_t N, T* cdf) {
-  if (rows < 4) {
-    for (int64_t k = 0; k < rows; ++k) {
-      double acc = 0.0;
-      for (int64_t i = 0; i < N; ++i) cdf[k * N + i] = T(acc += w[k * N + i]);
-    }
-    return;
-  }
-  double a0 = 0.0, a1 = 0.0, a2 = 0.0, a3 = 0.0;
-  for (int64_t i = 0; i < N; ++i) {
-    cdf[i] = T(a0 += w[i]);
-    cdf[N + i] = T(a1 += w[N + i]);
-    cdf[2 * N + i] = T(a2 += w[2 * N + i]);
-    cdf[3 * N + i] = T(a3 += w[3 * N + i]);
-  }
-}
-
 // resampling.systematic_draw for rows of weights [R, N] (float32 cumsum accumulates in double, as torch's).
 // index_j = #{i : b_i <= j}. For weights >= 0 the b_i ascend, and index_j is the running maximum of
 // last[b] = 1 + the last i with b_i = b: stores only, no chain of increments on one counter. Rows whose
@@ -268,12 +248,11 @@ void cumsum4(const T* w, int64_t rows, int64_t N, T* cdf) {
 template <typename T>
 int systematic_draw(const T* weights, int64_t R, int64_t N, int64_t num, const T* offset, int64_t* out) {
   int invalid = 0;
-  std::vector<T> cdfs(4 * N);
-  std::vector<T> positions(N);
+  std::vector<T> cdf(N), positions(N);
   std::vector<int64_t> bins(N), last(num + 1);
   for (int64_t row = 0; row < R; ++row) {
-    const T* cdf = cdfs.data() + (row % 4) * N;
-    if (row % 4 == 0) cumsum4(weights + row * N, std::min<int64_t>(4, R - row), N, cdfs.data());
+    double acc = 0.0;
+    for (int64_t i = 0; i < N; ++i) cdf[i] = T(acc += weights[row * N + i]);
     const T total = cdf[N - 1];
     if (!(total > T(0) && total <= std::numeric_limits<T>::max())) {
       ++invalid;
@@ -282,7 +261,7 @@ int systematic_draw(const T* weights, int64_t R, int64_t N, int64_t num, const T
     const T scale = (T(1) / total) * T(num);
     const T u = offset[row];
     int64_t below_total = 0, descents = 0;
-    for (int64_t i = 0; i < N; ++i) {  // separate loops, each vectorized
+    for (int64_t i = 0; i < N; ++i) {  // in separate loops: the conversion and the counts vectorize
       T below = std::ceil(cdf[i] * scale - u);
       below = below > T(0) ? below : T(0);  // torch's clamp_(0, num) (and a NaN, never an index, to 0)
       positions[i] = below < T(num) ? below : T(num);
