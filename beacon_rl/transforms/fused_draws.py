@@ -37,9 +37,16 @@ def _supported() -> bool:
     return torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512")
 
 
+def buildable() -> bool:
+    """A CPU with AVX2, a C++ compiler and ninja (which torch's extension builder needs)."""
+    from torch.utils.cpp_extension import is_ninja_available
+
+    return _supported() and compiler() is not None and is_ninja_available()
+
+
 def build() -> Path | None:
     """Compile the extension (once per source, torch and CPU); its path, or None where it cannot be built."""
-    if not _supported() or compiler() is None:
+    if not buildable():
         return None
     from torch.utils.cpp_extension import load
 

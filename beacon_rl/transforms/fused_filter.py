@@ -280,7 +280,7 @@ def main() -> None:
     except (OSError, RuntimeError, subprocess.SubprocessError) as error:
         built, reason = None, f"the build failed: {error}"
     else:
-        reason = "no C++ compiler or no AVX2 here"
+        reason = "no C++ compiler, ninja or AVX2 here"
     used = built is not None and fused_draws.extension() is not None
     status = (
         f"built in {built}" if used else f"not used ({reason if built is None else 'its draws differ from torch here'})"

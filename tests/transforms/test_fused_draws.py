@@ -5,7 +5,6 @@ import torch
 
 from beacon_rl.seeding import env_generators
 from beacon_rl.transforms import fused_draws
-from beacon_rl.transforms.fused_filter import compiler
 from beacon_rl.transforms.particle_belief import FilterDraws
 
 
@@ -13,8 +12,8 @@ from beacon_rl.transforms.particle_belief import FilterDraws
 def extension():
     """Built here if `make install` has not built this source yet (~25 s), and it must load: else every
     comparison below would compare the Python loop with itself."""
-    if compiler() is None or torch.backends.cpu.get_cpu_capability() not in ("AVX2", "AVX512"):
-        pytest.skip("no C++ compiler or no AVX2: FilterDraws draws row by row in Python")
+    if not fused_draws.buildable():
+        pytest.skip("no C++ compiler, ninja or AVX2: FilterDraws draws row by row in Python")
     if fused_draws.extension() is None:
         fused_draws.build()
         fused_draws.extension.cache_clear()
