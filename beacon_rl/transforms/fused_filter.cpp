@@ -51,6 +51,14 @@ inline void sqrt_block(VectorSqrt<T> vsqrt, T* values, int64_t n) {
   }
 }
 
+// Whether every one of `count` indices lies in [0, n): the kernels that gather or scatter by index check
+// first, and refuse (return 1) rather than touch memory outside their tensors.
+inline bool in_range(const int64_t* index, int64_t count, int64_t n) {
+  int64_t low = 0, high = 0;
+  for (int64_t i = 0; i < count; ++i) low = std::min(low, index[i]), high = std::max(high, index[i]);
+  return low >= 0 && (count == 0 || high < n);
+}
+
 // geometry.axis_direction: (cos phi, sin phi) of the unit pairs (cos 2phi, sin 2phi) of n particles
 template <typename T>
 inline void axis_direction(VectorSqrt<T> vsqrt, const T* cos2, const T* sin2, int64_t n, T* c, T* s) {
@@ -192,8 +200,9 @@ inline T closest_gap_sq(T p0x, T p0y, T p1x, T p1y, T q0x, T q0y, T q1x, T q1y, 
 // geometry.capsule_touching_segment on the particles states[:, b, ancestors[b]] and row b's segment [2, 2];
 // normal [B, 2] is each segment's unit normal before the side flip; out is columns-first [6, B, M].
 template <typename T>
-void touching_segment(VectorSqrt<T> vsqrt, const T* states, int64_t B, int64_t N, const int64_t* ancestors,
-                      int64_t M, const T* segment, const T* normal, T* out) {
+int touching_segment(VectorSqrt<T> vsqrt, const T* states, int64_t B, int64_t N, const int64_t* ancestors,
+                     int64_t M, const T* segment, const T* normal, T* out) {
+  if (!in_range(ancestors, B * M, N)) return 1;
   const int64_t stride = B * N, out_stride = B * M;
   // one array per quantity: gcc vectorizes these loops over plain arrays, not over rows of a 2D one
   T cx[kBlock], cy[kBlock], d[kBlock], c2[kBlock], s2[kBlock], r[kBlock], cphi[kBlock], sphi[kBlock];
@@ -238,6 +247,7 @@ void touching_segment(VectorSqrt<T> vsqrt, const T* states, int64_t B, int64_t N
         for (int64_t i = 0; i < n; ++i) out[c * out_stride + b * M + start + i] = columns[c][i];
     }
   }
+  return 0;
 }
 
 // resampling.systematic_draw for rows of weights [R, N] (float32 cumsum accumulates in double, as torch's).
@@ -290,7 +300,8 @@ int systematic_draw(const T* weights, int64_t R, int64_t N, int64_t num, const T
 // (one rounding: torch's CPU addcmul is a fused multiply-add),
 // then d, r >= 0 and the (cos 2phi, sin 2phi) pair back onto the unit circle. noise [R, 6, N], scale [6, R].
 template <typename T>
-void roughen(const T* states, int64_t R, int64_t N, const int64_t* index, const T* scale, const T* noise, T* out) {
+int roughen(const T* states, int64_t R, int64_t N, const int64_t* index, const T* scale, const T* noise, T* out) {
+  if (!in_range(index, R * N, N)) return 1;
   const int64_t stride = R * N;
   for (int64_t row = 0; row < R; ++row) {
     const T* s = states + row * N;
@@ -315,14 +326,17 @@ void roughen(const T* states, int64_t R, int64_t N, const int64_t* index, const 
       cos2[i] = cos2[i] * inv, sin2[i] = sin2[i] * inv;
     }
   }
+  return 0;
 }
 
 // out[:, b, index[b, j]] = values[:, b, j] for out [6, B, N] and values [6, B, M] (index_copy_ on the flat rows)
 template <typename T>
-void scatter_columns(T* out, int64_t B, int64_t N, const int64_t* index, int64_t M, const T* values) {
+int scatter_columns(T* out, int64_t B, int64_t N, const int64_t* index, int64_t M, const T* values) {
+  if (!in_range(index, B * M, N)) return 1;
   for (int64_t c = 0; c < 6; ++c)
     for (int64_t b = 0; b < B; ++b)
       for (int64_t j = 0; j < M; ++j) out[(c * B + b) * N + index[b * M + j]] = values[(c * B + b) * M + j];
+  return 0;
 }
 
 // torch's CPU sum over a contiguous last dim (ATen's cascade_sum, vectorized_inner_sum): the row is read as
@@ -420,13 +434,13 @@ void weighted_std(VectorSqrt<T> vsqrt, int64_t vector_bytes, const T* states, co
                                            int64_t B, int64_t N, double log_epsilon, int64_t epsilon_zero) {           \
     contact_combine<T>(log_alpha, x, mismatch, contact, B, N, T(log_epsilon), epsilon_zero);                      \
   }                                                                                                               \
-  extern "C" void touching_segment_##SUFFIX(VectorSqrt<T> vsqrt, const T* states, int64_t B, int64_t N, const int64_t* ancestors,       \
+  extern "C" int touching_segment_##SUFFIX(VectorSqrt<T> vsqrt, const T* states, int64_t B, int64_t N, const int64_t* ancestors,       \
                                             int64_t M, const T* segment, const T* normal, T* out) {               \
-    touching_segment<T>(vsqrt, states, B, N, ancestors, M, segment, normal, out);                                        \
+    return touching_segment<T>(vsqrt, states, B, N, ancestors, M, segment, normal, out);                                        \
   }                                                                                                               \
-  extern "C" void scatter_columns_##SUFFIX(T* out, int64_t B, int64_t N, const int64_t* index, int64_t M,          \
+  extern "C" int scatter_columns_##SUFFIX(T* out, int64_t B, int64_t N, const int64_t* index, int64_t M,          \
                                            const T* values) {                                                      \
-    scatter_columns<T>(out, B, N, index, M, values);                                                              \
+    return scatter_columns<T>(out, B, N, index, M, values);                                                              \
   }                                                                                                               \
   extern "C" void row_sums_##SUFFIX(int64_t vector_bytes, const T* x, int64_t R, int64_t N, T* out) {          \
     row_sums<T>(vector_bytes, x, R, N, out);                                                                      \
@@ -439,9 +453,9 @@ void weighted_std(VectorSqrt<T> vsqrt, int64_t vector_bytes, const T* states, co
                                            int64_t* out) {                                                        \
     return systematic_draw<T>(weights, R, N, num, offset, out);                                                          \
   }                                                                                                               \
-  extern "C" void roughen_##SUFFIX(const T* states, int64_t R, int64_t N, const int64_t* index, const T* scale,    \
+  extern "C" int roughen_##SUFFIX(const T* states, int64_t R, int64_t N, const int64_t* index, const T* scale,    \
                                    const T* noise, T* out) {                                                      \
-    roughen<T>(states, R, N, index, scale, noise, out);                                                           \
+    return roughen<T>(states, R, N, index, scale, noise, out);                                                           \
   }
 
 BEACON_KERNELS(float, f32)

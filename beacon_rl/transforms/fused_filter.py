@@ -183,6 +183,11 @@ def _arg(value, dtype: torch.dtype):
     return ctypes.c_double(value) if isinstance(value, float) else ctypes.c_int64(value)
 
 
+def _checked(status: int, name: str) -> None:
+    if status:
+        raise IndexError(f"fused_filter: {name} out of range of the particles")
+
+
 def contact_log_likelihood(
     by_coordinate: torch.Tensor,
     gripper: torch.Tensor,
@@ -218,7 +223,7 @@ def touching_segment(
     m = ancestors.shape[1]
     out = torch.empty((6, b, m), dtype=by_coordinate.dtype)
     args = (by_coordinate, b, n, ancestors.contiguous(), m, segment.contiguous(), normal.contiguous(), out)
-    _call("touching_segment", by_coordinate.dtype, *args, with_sqrt=True)
+    _checked(_call("touching_segment", by_coordinate.dtype, *args, with_sqrt=True), "ancestors")
     return out
 
 
@@ -227,7 +232,9 @@ def replace_columns(by_coordinate: torch.Tensor, index: torch.Tensor, values: to
     (values [6, B, M]; the indices of a row distinct)."""
     out = by_coordinate.clone()
     _, b, n = by_coordinate.shape
-    _call("scatter_columns", out.dtype, out, b, n, index.contiguous(), index.shape[1], values.contiguous())
+    _checked(
+        _call("scatter_columns", out.dtype, out, b, n, index.contiguous(), index.shape[1], values.contiguous()), "index"
+    )
     return out
 
 
@@ -263,7 +270,8 @@ def roughen(by_coordinate: torch.Tensor, index: torch.Tensor, scale: torch.Tenso
     clamped to >= 0 and the angle pair normalised, as ParticleFilter._resample_roughened: [6, R, N]."""
     _, rows, n = by_coordinate.shape
     out = torch.empty_like(by_coordinate)
-    _call("roughen", by_coordinate.dtype, by_coordinate, rows, n, index.contiguous(), scale.contiguous(), noise, out)
+    args = (by_coordinate, rows, n, index.contiguous(), scale.contiguous(), noise, out)
+    _checked(_call("roughen", by_coordinate.dtype, *args), "index")
     return out
 
 

@@ -166,6 +166,20 @@ def test_kernel_arguments_are_checked_before_the_raw_pointers_pass():
     assert not fused_filter.usable(weights, torch.rand(3))  # mixed dtypes take the torch path
 
 
+def test_indices_outside_the_set_are_refused_before_any_memory_is_read():
+    states, gripper, _ = _scene(2, 10, torch.float32)
+    by_coordinate = states.permute(2, 0, 1)
+    segment = torch.zeros(2, 2, 2)
+    segment[:, 1, 0] = 1.0
+    bad = torch.tensor([[0, 10], [3, 4]])  # particle 10 of 10
+    with pytest.raises(IndexError, match="ancestors out of range of the particles"):
+        fused_filter.touching_segment(by_coordinate, bad, segment, segment_normal(segment))
+    with pytest.raises(IndexError, match="index out of range of the particles"):
+        fused_filter.replace_columns(by_coordinate, -bad, torch.zeros(6, 2, 2))
+    with pytest.raises(IndexError, match="index out of range of the particles"):
+        fused_filter.roughen(by_coordinate, torch.full((2, 10), 10), torch.ones(6, 2), torch.zeros(2, 6, 10))
+
+
 def test_build_is_cached_per_source_flags_and_compiler(kernel, tmp_path, monkeypatch):
     monkeypatch.setenv("BEACON_CACHE", str(tmp_path))
     path = fused_filter.build()
