@@ -2,6 +2,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 RAY_STAMP := $(VENV)/.installed-ray
+KERNELS := $(VENV)/.kernels
 
 .PHONY: install demo test lint format bench
 
@@ -9,17 +10,21 @@ $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q -c constraints.txt torch==2.13.0
 	$(PY) -m pip install -q -c constraints.txt -e ".[test]"
-	$(PY) -c "from beacon_rl.transforms.fused_filter import main; main()"  # the filter's C++ kernel, now, not at first use
 	touch $(STAMP)
 
-install: $(STAMP)
+# the particle filter's C++ kernels, built now rather than at first use (again when their source changes)
+$(KERNELS): $(STAMP) beacon_rl/transforms/fused_filter.cpp beacon_rl/transforms/fused_draws.cpp
+	$(PY) -c "from beacon_rl.transforms.fused_filter import main; main()"
+	touch $(KERNELS)
+
+install: $(STAMP) $(KERNELS)
 
 # the suite also tests `beacon reproduce --backend ray`: the test install adds the optional extra
 $(RAY_STAMP): $(STAMP)
 	$(PY) -m pip install -q -c constraints.txt -e ".[ray]"
 	touch $(RAY_STAMP)
 
-demo: $(STAMP)
+demo: install
 	$(VENV)/bin/beacon demo
 
 lint: $(STAMP)
@@ -30,8 +35,8 @@ format: $(STAMP)
 	$(VENV)/bin/ruff check --fix .
 	$(VENV)/bin/ruff format .
 
-test: lint $(RAY_STAMP)
+test: lint $(RAY_STAMP) $(KERNELS)
 	$(PY) -m pytest
 
-bench: $(STAMP)
+bench: install
 	$(PY) benchmarks/belief_update.py
