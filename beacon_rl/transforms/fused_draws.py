@@ -26,6 +26,7 @@ SOURCE = Path(__file__).with_name("fused_draws.cpp")
 FLAGS = ("-O3", "-mavx2", "-mfma")  # torch's AVX2 kernels, whose Box-Muller this reproduces
 
 
+@functools.cache
 def _name() -> str:
     key = hashlib.sha256()
     for part in (SOURCE.read_bytes(), " ".join(FLAGS).encode(), torch.__version__.encode(), cpu_identity().encode()):

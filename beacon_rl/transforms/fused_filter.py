@@ -31,6 +31,8 @@ from pathlib import Path
 
 import torch
 
+from beacon_rl.envs.geometry import GripperGeometry
+
 SOURCE = Path(__file__).with_name("fused_filter.cpp")
 FLAGS = ("-std=c++17", "-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared")
 _SUFFIX = {torch.float32: "f32", torch.float64: "f64"}
@@ -105,7 +107,7 @@ def _library() -> ctypes.CDLL | None:
             f"the fused particle-filter kernel is not available, the filter runs in torch: {error}", stacklevel=2
         )
         return None
-    mismatch = _differs_from_torch(library)
+    mismatch = _differs_from_torch(library)  # also sets library.vector_bytes
     if mismatch:
         warnings.warn(
             f"the fused particle-filter kernel's {mismatch} differs from torch's here; the filter runs in torch",
@@ -117,20 +119,16 @@ def _library() -> ctypes.CDLL | None:
 
 def _differs_from_torch(library: ctypes.CDLL) -> str | None:
     """Which of the kernel's two non-elementwise pieces would round differently from this torch build: its sqrt
-    (torch's may be MKL's) or its sums (torch's cascade order depends on its CPU vector width, found here).
-    Elementwise +, -, *, / and fma are exact in both."""
+    (torch's may be MKL's) or its sums (torch's cascade order depends on its CPU vector width, found here and
+    kept as library.vector_bytes). Elementwise +, -, *, / and fma are exact in both."""
     for dtype, suffix in _SUFFIX.items():
         probe = torch.logspace(-12, 12, 4097, dtype=dtype) * torch.linspace(1.0, 2.0, 4097, dtype=dtype)
         out = probe.clone()
         getattr(library, f"sqrt_{suffix}")(_vector_sqrt(dtype), *(_arg(a, dtype) for a in (out, len(out))))
         if not torch.equal(out, probe.sqrt()):
             return "sqrt"
-    global _VECTOR_BYTES
-    _VECTOR_BYTES = next((width for width in (32, 64) if _sums_like_torch(library, width)), None)
-    return "sum" if _VECTOR_BYTES is None else None
-
-
-_VECTOR_BYTES: int | None = None  # the width of torch's CPU vectors in its sum kernels, found by _differs_from_torch
+    library.vector_bytes = next((width for width in (32, 64) if _sums_like_torch(library, width)), None)
+    return "sum" if library.vector_bytes is None else None
 
 
 def _sums_like_torch(library: ctypes.CDLL, vector_bytes: int) -> bool:
@@ -163,8 +161,8 @@ def usable(*tensors: torch.Tensor) -> bool:
     dtype = tensors[0].dtype
     return (
         dtype in _SUFFIX
-        and all(t.device.type == "cpu" and t.dtype == dtype for t in tensors if t.is_floating_point())
         and all(t.device.type == "cpu" for t in tensors)
+        and all(t.dtype == dtype for t in tensors if t.is_floating_point())
         and _library() is not None
     )
 
@@ -192,8 +190,7 @@ def contact_log_likelihood(
     by_coordinate: torch.Tensor,
     gripper: torch.Tensor,
     contact: torch.Tensor,
-    palm_width: float,
-    finger_length: float,
+    geometry: GripperGeometry,
     sigma_c: float,
     epsilon: float,
 ) -> torch.Tensor:
@@ -205,7 +202,19 @@ def contact_log_likelihood(
     _call(
         "contact_terms",
         dtype,
-        *(by_coordinate, gripper, contact, b, n, palm_width / 2, finger_length, sigma_c, x, x_safe, mismatch),
+        *(
+            by_coordinate,
+            gripper,
+            contact,
+            b,
+            n,
+            geometry.palm_width / 2,
+            geometry.finger_length,
+            sigma_c,
+            x,
+            x_safe,
+            mismatch,
+        ),
         with_sqrt=True,
     )
     log_alpha = torch.nn.functional.logsigmoid(x_safe)
@@ -245,7 +254,7 @@ def weighted_std(by_coordinate: torch.Tensor, weights: torch.Tensor) -> torch.Te
     _call(
         "weighted_std",
         by_coordinate.dtype,
-        _VECTOR_BYTES,
+        _library().vector_bytes,
         by_coordinate,
         weights.contiguous(),
         b,

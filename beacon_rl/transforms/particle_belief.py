@@ -277,10 +277,9 @@ class ParticleFilter:
 
     def log_likelihood(self, states: torch.Tensor, gripper: torch.Tensor, contact: torch.Tensor) -> torch.Tensor:
         if self._fused(states, gripper):
-            g = self.gripper
             by_coordinate = columns_first(states).permute(2, 0, 1)
             return fused_filter.contact_log_likelihood(
-                by_coordinate, gripper, contact, g.palm_width, g.finger_length, self.sigma_c, self.epsilon
+                by_coordinate, gripper, contact, self.gripper, self.sigma_c, self.epsilon
             )
         fn = _compiled(contact_log_likelihood) if self.compile else contact_log_likelihood
         return fn(states, gripper, contact, self.gripper, self.sigma_c, self.epsilon)
