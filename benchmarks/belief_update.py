@@ -106,13 +106,23 @@ def _axis(s):
     return s[:2] - off, s[:2] + off
 
 
-def _likelihood(s, segments, z, sigma_c, eps):
+def _surface(pf: ParticleFilter) -> bool:
+    """Whether the filter scores contacts two-sided (filters before the choice, for a "before" run: eq. 1)."""
+    return getattr(pf, "likelihood", "paper") == "surface"
+
+
+def _roughening(pf: ParticleFilter) -> float:
+    return getattr(pf, "roughening_scale", pf.roughening)
+
+
+def _likelihood(s, segments, z, sigma_c, eps, surface=True):
     a0, a1 = _axis(s)
     dists = [_segment_distance(a0, a1, seg[0], seg[1])[0] for seg in segments]
     d_min = min(dists)
-    alpha = 1.0 / (1.0 + math.exp(-(s[5] - d_min) / sigma_c))
+    x = (s[5] - d_min) / sigma_c
     if z < 0:
-        return 1.0 - alpha
+        return 1.0 - 1.0 / (1.0 + math.exp(-x))
+    alpha = 2.0 / (1.0 + math.exp(abs(x))) if surface else 1.0 / (1.0 + math.exp(-x))
     return alpha if dists[z] <= d_min + 1e-9 else alpha * eps  # k_hat == z; ties (an axis through a corner) match
 
 
@@ -151,7 +161,7 @@ def reference_update(states, weights, segments, z, floor, pf: ParticleFilter, rn
 
     The recovery (step 3) is left out: the benchmark scene never takes it."""
     n, m = len(states), pf.num_manifold
-    lik = np.array([_likelihood(s, segments, z, pf.sigma_c, pf.epsilon) for s in states])
+    lik = np.array([_likelihood(s, segments, z, pf.sigma_c, pf.epsilon, _surface(pf)) for s in states])
     prior = weights.copy()
     states = states.copy()
     if z >= 0 and m > 0:
@@ -164,7 +174,7 @@ def reference_update(states, weights, segments, z, floor, pf: ParticleFilter, rn
         for i, a in zip(replace, ancestors):
             states[i] = _touch(states[a], segments[z])
             prior[i] = f / m
-            lik[i] = _likelihood(states[i], segments, z, pf.sigma_c, pf.epsilon)
+            lik[i] = _likelihood(states[i], segments, z, pf.sigma_c, pf.epsilon, _surface(pf))
     post = prior * lik
     post = post / post.sum()
     ess = 1.0 / float((post**2).sum())
@@ -173,7 +183,7 @@ def reference_update(states, weights, segments, z, floor, pf: ParticleFilter, rn
         spread = np.sqrt(np.maximum((post[:, None] * states**2).sum(0) - mean**2, 0.0))
         new = []
         for i in _systematic(post, n, rng):
-            s = states[i] + pf.roughening * np.maximum(spread, floor) * rng.normal(size=6)
+            s = states[i] + _roughening(pf) * np.maximum(spread, floor) * rng.normal(size=6)
             s[2], s[5] = max(s[2], 0.0), max(s[5], 0.0)
             s[3:5] /= max(math.hypot(s[3], s[4]), 1e-9)
             new.append(s)
@@ -313,7 +323,9 @@ def main(argv=None) -> None:
 
     # same numbers: eq. 1-2 from both on env 0
     lik_torch = pf.log_likelihood(states[:1], gripper[:1], contact[:1]).exp()[0].double()
-    lik_ref = torch.tensor([_likelihood(s, segments[0], int(contact[0]), pf.sigma_c, pf.epsilon) for s in s_np[0]])
+    lik_ref = torch.tensor(
+        [_likelihood(s, segments[0], int(contact[0]), pf.sigma_c, pf.epsilon, _surface(pf)) for s in s_np[0]]
+    )
     moved = capsule_touching_segment(states[0, :200].double(), torch.as_tensor(segments[0, 1]))
     moved_ref = torch.tensor(np.array([_touch(s, segments[0, 1]) for s in s_np[0, :200]]))
     print(

@@ -120,17 +120,19 @@ inline void gripper_sq_distances(const T* s, int64_t stride, T cphi, T sphi, con
 template <typename T>
 constexpr T kLogSigmoidIsX = sizeof(T) == 4 ? T(-20) : T(-40);
 
-// eq. 1-2 before the log-sigmoid: x = (r - d_min) / sigma_c, x_safe = x where the log-sigmoid needs computing
-// (0 where it is x itself), and the mismatch sign(d_z^2 - d_min^2)
+// The likelihood before the log-sigmoid: its argument a = x = (r - d_min) / sigma_c (with `surface`, a = -|x| on
+// contact rows), a_safe = a where the log-sigmoid needs computing (0 where it is a itself), and the mismatch
+// sign(d_z^2 - d_min^2)
 template <typename T>
 void contact_terms(VectorSqrt<T> vsqrt, const T* states, const T* gripper, const int64_t* contact, int64_t B,
-                   int64_t N, T w, T length, T sigma_c, T* x_out, T* x_safe_out, T* mismatch_out) {
+                   int64_t N, T w, T length, T sigma_c, int64_t surface, T* x_out, T* x_safe_out, T* mismatch_out) {
   const int64_t stride = B * N;
   T cphi[kBlock], sphi[kBlock], d_min[kBlock];
   for (int64_t b = 0; b < B; ++b) {
     const T* g = gripper + 4 * b;
     const int64_t z = contact[b];
     const T is0 = z == 0, is1 = z == 1, is2 = z == 2;
+    const bool two_sided = surface && z >= 0;
     for (int64_t start = 0; start < N; start += kBlock) {
       const int64_t n = std::min(kBlock, N - start);
       const T* s = states + b * N + start;
@@ -148,17 +150,23 @@ void contact_terms(VectorSqrt<T> vsqrt, const T* states, const T* gripper, const
       }
       sqrt_block(vsqrt, d_min, n);
       for (int64_t i = 0; i < n; ++i) {
-        x[i] = (s[5 * stride + i] - d_min[i]) / sigma_c;
+        const T gap = (s[5 * stride + i] - d_min[i]) / sigma_c;
+        x[i] = two_sided ? -std::abs(gap) : gap;
         x_safe[i] = x[i] > kLogSigmoidIsX<T> ? x[i] : T(0);
       }
     }
   }
 }
 
-// eq. 1-2 from the log-sigmoid on: log_alpha (in place, log-sigmoid(x_safe)) - x (1 - touching) + log_mismatch touching
+// log 2 rounded to T from the double, as torch rounds the Python scalar math.log(2) it adds to a T tensor
+template <typename T>
+constexpr T kLn2 = T(0.693147180559945309417232121458176568);
+
+// The likelihood from the log-sigmoid on: log_alpha (in place, log-sigmoid(a_safe)) - a (1 - touching)
+// + (log_mismatch [+ log 2 with `surface`]) touching
 template <typename T>
 void contact_combine(T* log_alpha, const T* x, const T* mismatch, const int64_t* contact, int64_t B, int64_t N,
-                     T log_epsilon, int64_t epsilon_zero) {
+                     T log_epsilon, int64_t epsilon_zero, int64_t surface) {
   const T log2 = std::log1p(T(1));  // only ever multiplied by touching = 0
   for (int64_t b = 0; b < B; ++b) {
     const T touching = contact[b] >= 0, not_touching = T(1) - touching;
@@ -167,7 +175,8 @@ void contact_combine(T* log_alpha, const T* x, const T* mismatch, const int64_t*
     const T* mb = mismatch + b * N;
     for (int64_t i = 0; i < N; ++i) {
       const T m = mb[i];
-      const T log_mismatch = epsilon_zero ? (m > T(0) ? -INFINITY : (m < T(0) ? log2 : T(-0.0))) : m * log_epsilon;
+      const T mismatch_term = epsilon_zero ? (m > T(0) ? -INFINITY : (m < T(0) ? log2 : T(-0.0))) : m * log_epsilon;
+      const T log_mismatch = surface ? mismatch_term + kLn2<T> : mismatch_term;
       const T log_sigmoid = xb[i] > kLogSigmoidIsX<T> ? la[i] : xb[i];
       la[i] = (log_sigmoid - xb[i] * not_touching) + log_mismatch * touching;
     }
@@ -427,12 +436,12 @@ void weighted_std(VectorSqrt<T> vsqrt, int64_t vector_bytes, const T* states, co
     for (int64_t start = 0; start < n; start += kBlock) sqrt_block(vsqrt, values + start, std::min(kBlock, n - start)); \
   }                                                                                                               \
   extern "C" void contact_terms_##SUFFIX(VectorSqrt<T> vsqrt, const T* states, const T* gripper, const int64_t* contact, int64_t B,    \
-                                         int64_t N, double w, double length, double sigma_c, T* x, T* x_safe, T* mismatch) {  \
-    contact_terms<T>(vsqrt, states, gripper, contact, B, N, T(w), T(length), T(sigma_c), x, x_safe, mismatch);                   \
+                                         int64_t N, double w, double length, double sigma_c, int64_t surface, T* x, T* x_safe, T* mismatch) {  \
+    contact_terms<T>(vsqrt, states, gripper, contact, B, N, T(w), T(length), T(sigma_c), surface, x, x_safe, mismatch);                   \
   }                                                                                                               \
   extern "C" void contact_combine_##SUFFIX(T* log_alpha, const T* x, const T* mismatch, const int64_t* contact,   \
-                                           int64_t B, int64_t N, double log_epsilon, int64_t epsilon_zero) {           \
-    contact_combine<T>(log_alpha, x, mismatch, contact, B, N, T(log_epsilon), epsilon_zero);                      \
+                                           int64_t B, int64_t N, double log_epsilon, int64_t epsilon_zero, int64_t surface) {           \
+    contact_combine<T>(log_alpha, x, mismatch, contact, B, N, T(log_epsilon), epsilon_zero, surface);                      \
   }                                                                                                               \
   extern "C" int touching_segment_##SUFFIX(VectorSqrt<T> vsqrt, const T* states, int64_t B, int64_t N, const int64_t* ancestors,       \
                                             int64_t M, const T* segment, const T* normal, T* out) {               \

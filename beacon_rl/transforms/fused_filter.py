@@ -193,6 +193,7 @@ def contact_log_likelihood(
     geometry: GripperGeometry,
     sigma_c: float,
     epsilon: float,
+    surface: bool = True,
 ) -> torch.Tensor:
     """particle_belief.contact_log_likelihood [B, N] of states by_coordinate [6, B, N] (contiguous)."""
     _, b, n = by_coordinate.shape
@@ -211,6 +212,7 @@ def contact_log_likelihood(
             geometry.palm_width / 2,
             geometry.finger_length,
             sigma_c,
+            int(surface),
             x,
             x_safe,
             mismatch,
@@ -219,7 +221,7 @@ def contact_log_likelihood(
     )
     log_alpha = torch.nn.functional.logsigmoid(x_safe)
     log_epsilon = math.log(epsilon) if epsilon > 0 else 0.0
-    _call("contact_combine", dtype, log_alpha, x, mismatch, contact, b, n, log_epsilon, int(epsilon == 0))
+    _call("contact_combine", dtype, log_alpha, x, mismatch, contact, b, n, log_epsilon, int(epsilon == 0), int(surface))
     return log_alpha
 
 

@@ -5,11 +5,14 @@ The belief is a weighted particle set per env, kept in the TensorDict as
 SerialEnv/ParallelEnv, is recorded in demonstrations, and is read back each step.
 Every update is one batched torch computation over [B, N]: no loop over envs or particles.
 
-One filter update on the observation z (the contact label of the new gripper pose):
+One filter update on the observation z (the contact label of the new gripper pose), unless z and
+the gripper pose repeat the last observation taken in (`repeat_tolerance`: the same reading is
+not new evidence, and the belief stays as it is):
 
-1. Likelihood, eq. 1-2, in log space: alpha = sigmoid((r - d_min) / sigma_c) with d_min the
-   capsule-axis distance to the nearest gripper segment k_hat; P(none) = 1 - alpha,
-   P(z = k) = alpha if k_hat == k else alpha * epsilon.
+1. Likelihood, in log space, with x = (r - d_min) / sigma_c and d_min the capsule-axis distance to
+   the nearest gripper segment k_hat: P(none) = 1 - sigmoid(x) (eq. 1); P(z = k) = 2 sigmoid(-|x|)
+   (`likelihood="surface"`, the default) or sigmoid(x) (`"paper"`, eq. 1 as written), times
+   epsilon if k_hat != k (eq. 2). docs/belief.md measures why the default is two-sided.
 2. Manifold particle filter (Koval et al. 2013), on contact rows only: M = round(f N) of
    the particles with the lowest posterior weight are replaced by particles drawn from the
    belief before this observation (systematic sampling) and translated along the contact
@@ -31,7 +34,8 @@ One filter update on the observation z (the contact label of the new gripper pos
    copies of one particle weigh as much as distinct ones, and no observation the sensor
    gives separates them again.
 4. Systematic resampling when the effective sample size 1 / sum w^2 falls under
-   `resample_below * N`, then roughening: Gaussian noise with std `roughening` times the
+   `resample_below * N`, then roughening: Gaussian noise with std `roughening` (by default half
+   the regularised particle filter's optimal kernel width for N, ~0.22 at N = 1000) times the
    weighted std of each of the 6 coordinates, or times the floor where that is larger (so
    roughening cannot shrink with a cloud that lost its diversity), the (cos 2phi, sin 2phi)
    pair projected back onto the unit circle, d and r clamped to >= 0.
@@ -66,8 +70,16 @@ from beacon_rl.transforms.resampling import systematic_draw
 
 ESS_KEY = ("belief_info", "ess")
 RECOVERED_KEY = ("belief_info", "recovered")
+# the last observation the filter took in (ParticleFilter.repeat_tolerance); NaN / -2 on a fresh belief
+EVIDENCE_GRIPPER_KEY = ("belief_info", "evidence_gripper")
+EVIDENCE_CONTACT_KEY = ("belief_info", "evidence_contact")
+NO_EVIDENCE = -2
+EVIDENCE_KEYS = (EVIDENCE_GRIPPER_KEY, EVIDENCE_CONTACT_KEY)
 ESTIMATE_KEY = ("prior", "estimate")
 PRIOR_STD_KEY = ("prior", "std")
+
+
+LIKELIHOODS = ("surface", "paper")
 
 
 def contact_log_likelihood(
@@ -77,25 +89,40 @@ def contact_log_likelihood(
     geometry: GripperGeometry,
     sigma_c: float,
     epsilon: float,
+    surface: bool = True,
 ) -> torch.Tensor:
-    """log P(z | s), eq. 1-2, for particles states [B, N, 6], grippers [B, 4], contact z [B] -> [B, N].
+    """log P(z | s) for particles states [B, N, 6], grippers [B, 4], contact z [B] -> [B, N].
 
     z = -1 is no contact, z = k in {0, 1, 2} contact on gripper segment k; k_hat = argmin_k
     of the axis distances, and a particle equidistant to two segments counts as a match.
+    x = (r - d_min) / sigma_c; P(none) = 1 - sigmoid(x) (eq. 1). A contact scores
+    2 sigmoid(-|x|) with `surface` (1 on the surface, falling off on both sides: the env never
+    lets the gripper cut into the stalk, so a particle it cuts into is as wrong as one it misses),
+    else sigmoid(x) as eq. 1 has it (rising to 1 inside: biased towards penetrating particles,
+    docs/belief.md); times epsilon when k_hat != z (eq. 2).
     """
     left, palm, right = capsule_gripper_sq_distances(states, gripper[:, None], geometry)
     sq_min = torch.minimum(left, palm)
     sq_min = torch.minimum(sq_min, right, out=sq_min)
     d_min = sq_min.sqrt()
     x = torch.sub(states[..., 5], d_min, out=d_min).div_(sigma_c)
-    log_alpha = F.logsigmoid(x)
     z = contact.long()[:, None]
+    log_alpha = F.logsigmoid(torch.where(z >= 0, x.abs().neg_(), x) if surface else x)
     touching = (z >= 0).to(states.dtype)
     sq_z = left.mul_(z == 0).add_(palm.mul_(z == 1)).add_(right.mul_(z == 2))  # 0 on rows without contact
     mismatch = sq_z.sub_(sq_min).sign_()  # 0 where segment z is the nearest, else 1 (on contact rows)
     log_mismatch = mismatch.mul_(math.log(epsilon)) if epsilon > 0 else mismatch.neg_().log1p_()
-    # none: log(1 - alpha) = log(alpha) - x; contact: log(alpha) (+ log epsilon on a mismatch)
+    if surface:
+        log_mismatch = log_mismatch.add_(math.log(2.0))
+    # none: log(1 - sigmoid(x)) = log(sigmoid(x)) - x; contact: log-sigmoid of its argument (+ log 2) (+ log epsilon)
     return log_alpha.sub_(x.mul_(1 - touching)).add_(log_mismatch.mul_(touching))
+
+
+def regularised_bandwidth(num_particles: int, dim: int = 5) -> float:
+    """Half the optimal Gaussian kernel width of a regularised particle filter, in units of the cloud's std:
+    h = (4 / ((d + 2) N))^(1 / (d + 4)) / 2 (Musso, Oudjane and Le Gland 2001: h_opt over-smooths a
+    multimodal posterior, and they advise half of it). d = 5: (c_x, c_y, d, phi, r)."""
+    return 0.5 * (4.0 / ((dim + 2) * num_particles)) ** (1.0 / (dim + 4))
 
 
 @functools.cache
@@ -222,7 +249,15 @@ class ParticleFilter:
     epsilon: likelihood factor for a contact on another segment than the nearest (eq. 2).
     manifold_fraction: share f of the set re-drawn on the contact manifold on each contact.
     resample_below: resample when ESS < resample_below * N.
-    roughening: std of the post-resampling jitter, as a fraction of the weighted std (or of the floor).
+    likelihood: "surface" (two-sided contact term, the default) or "paper" (eq. 1 as written); see
+        contact_log_likelihood.
+    roughening: std of the post-resampling jitter, as a fraction of the weighted std (or of the floor);
+        None: regularised_bandwidth(num_particles), ~0.22 at N = 1000.
+    repeat_tolerance: an observation with the contact label of the last one the filter took in, at a
+        gripper pose within this distance of that one's in every coordinate (cm, and cos / sin of the
+        heading), carries no new evidence and leaves the belief as it is (a gripper resting on the stalk
+        reads the same contact for many steps; multiplying it in each time makes the cloud over-confident).
+        0 takes in every observation.
     collapse_below: a posterior narrower than this fraction of the floor in every coordinate
         is a collapse and triggers the recovery (0 turns the check off).
     min_evidence: below this marginal likelihood of an observation the set is re-drawn.
@@ -240,10 +275,12 @@ class ParticleFilter:
     epsilon: float = 0.1
     manifold_fraction: float = 0.1
     resample_below: float = 0.5
-    roughening: float = 0.1
+    roughening: float | None = None
     collapse_below: float = 0.1
     min_evidence: float = 1e-6
     gripper: GripperGeometry = GripperGeometry()
+    likelihood: str = "surface"
+    repeat_tolerance: float = 1e-2
     compile: bool = False
     fused: bool = True
 
@@ -258,12 +295,20 @@ class ParticleFilter:
             raise ValueError(f"manifold_fraction must lie in [0, 1], got {self.manifold_fraction!r}")
         if not 0.0 <= self.resample_below <= 1.0:
             raise ValueError(f"resample_below must lie in [0, 1], got {self.resample_below!r}")
-        if not self.roughening >= 0:
-            raise ValueError(f"roughening must be >= 0, got {self.roughening!r}")
+        if self.roughening is not None and not self.roughening >= 0:
+            raise ValueError(f"roughening must be >= 0 or None (the regularised bandwidth), got {self.roughening!r}")
+        if self.likelihood not in LIKELIHOODS:
+            raise ValueError(f"likelihood must be one of {', '.join(LIKELIHOODS)}, got {self.likelihood!r}")
+        if not self.repeat_tolerance >= 0:
+            raise ValueError(f"repeat_tolerance must be >= 0 (cm), got {self.repeat_tolerance!r}")
         if not 0.0 <= self.collapse_below <= 1.0:
             raise ValueError(f"collapse_below must lie in [0, 1], got {self.collapse_below!r}")
         if not 0.0 <= self.min_evidence < 1.0:
             raise ValueError(f"min_evidence must lie in [0, 1), got {self.min_evidence!r}")
+
+    @property
+    def roughening_scale(self) -> float:
+        return regularised_bandwidth(self.num_particles) if self.roughening is None else self.roughening
 
     @property
     def num_manifold(self) -> int:
@@ -279,10 +324,24 @@ class ParticleFilter:
         if self._fused(states, gripper):
             by_coordinate = columns_first(states).permute(2, 0, 1)
             return fused_filter.contact_log_likelihood(
-                by_coordinate, gripper, contact, self.gripper, self.sigma_c, self.epsilon
+                by_coordinate, gripper, contact, self.gripper, self.sigma_c, self.epsilon, self.surface
             )
         fn = _compiled(contact_log_likelihood) if self.compile else contact_log_likelihood
-        return fn(states, gripper, contact, self.gripper, self.sigma_c, self.epsilon)
+        return fn(states, gripper, contact, self.gripper, self.sigma_c, self.epsilon, self.surface)
+
+    @property
+    def surface(self) -> bool:
+        return self.likelihood == "surface"
+
+    def repeated(
+        self, gripper: torch.Tensor, contact: torch.Tensor, last_gripper: torch.Tensor, last_contact: torch.Tensor
+    ) -> torch.Tensor:
+        """[B] rows whose observation (gripper [B, 4], contact [B]) repeats the last one taken in (see
+        repeat_tolerance); a NaN last gripper (a fresh belief) never matches."""
+        if self.repeat_tolerance == 0:
+            return torch.zeros_like(contact, dtype=torch.bool)
+        moved = (gripper - last_gripper).abs().amax(-1)
+        return (contact.long() == last_contact.long()) & (moved <= self.repeat_tolerance)
 
     def _fused(self, *tensors: torch.Tensor) -> bool:
         return self.fused and not self.compile and fused_filter.usable(*tensors)
@@ -307,13 +366,32 @@ class ParticleFilter:
         estimate: torch.Tensor,
         std: torch.Tensor,
         draws: FilterDraws,
+        repeated: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """One step on observation contact [B] at gripper [B, 4]: (states, weights, ess [B], recovered [B]).
 
         ess is that of the posterior weights before any resampling of this step. Steps 2-4
-        of the module docstring run on the rows that need them, gathered by index.
+        of the module docstring run on the rows that need them, gathered by index. Rows in
+        `repeated` [B] (see `repeated()`) keep their belief and draw nothing.
         States come back columns-first (see columns_first).
         """
+        states = columns_first(states)
+        if repeated is None or not bool(repeated.any()):
+            return self._update(states, weights, gripper, contact, estimate, std, draws)
+        ess, recovered = effective_sample_size(weights), torch.zeros_like(repeated)
+        rows = (~repeated).nonzero().squeeze(-1)
+        if rows.numel() == 0:
+            return states, weights, ess, recovered
+        states, weights, ess, recovered = _on_rows(
+            rows, self._update_rows, (states, weights, ess, recovered), gripper, contact, estimate, std, draws
+        )
+        return columns_first(states), weights, ess, recovered
+
+    def _update_rows(self, states, weights, _ess, _recovered, gripper, contact, estimate, std, draws):
+        """_update on the rows _on_rows hands over (their _ess and _recovered are recomputed)."""
+        return self._update(states, weights, gripper, contact, estimate, std, draws)
+
+    def _update(self, states, weights, gripper, contact, estimate, std, draws):
         states = columns_first(states)
         contact = contact.long()
         log_prior = weights.log()
@@ -398,15 +476,21 @@ class ParticleFilter:
         offsets, noise = draws.uniform_then_normal(6, n)  # [rows], [rows, 6, n]
         drawn = systematic_draw(weights, n, offsets, fused=self._fused(weights))
         if self._fused(by_coordinate, scale, noise):
-            moved = fused_filter.roughen(by_coordinate, drawn, self.roughening * scale.T, noise)
+            moved = fused_filter.roughen(by_coordinate, drawn, self.roughening_scale * scale.T, noise)
             return moved.permute(1, 2, 0), torch.full_like(weights, 1.0 / n)
         flat = drawn + torch.arange(0, rows * n, n, device=weights.device)[:, None]
         moved = by_coordinate.reshape(6, rows * n).index_select(1, flat.view(-1)).view(6, rows, n)
-        moved.addcmul_(self.roughening * scale.T[..., None], noise.movedim(0, 1))
+        moved.addcmul_(self.roughening_scale * scale.T[..., None], noise.movedim(0, 1))
         moved[2].clamp_(min=0.0)
         moved[5].clamp_(min=0.0)
         moved[3:5] *= (moved[3].square() + moved[4].square()).clamp_min_(1e-18).rsqrt_()
         return moved.permute(1, 2, 0), torch.full_like(weights, 1.0 / n)
+
+
+def _no_evidence(weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(evidence gripper [B, 4] NaN, evidence contact [B] NO_EVIDENCE): a belief that has taken in nothing yet."""
+    rows = weights.shape[0]
+    return weights.new_full((rows, 4), math.nan), torch.full((rows,), NO_EVIDENCE, device=weights.device)
 
 
 def _on_rows(rows: torch.Tensor, fn, tensors: tuple[torch.Tensor, ...], *row_args):
@@ -442,8 +526,9 @@ class ParticleBelief(Transform):
 
     Reads "gripper", "contact", ("prior", "estimate") and ("prior", "std") (the env's k
     already scales that std, so one k governs estimate noise and particle spread); writes
-    ("particles", "states"), ("particles", "weights"), ("belief_info", "ess") and
-    ("belief_info", "recovered"); `out_key` names the particle group. `seed` (one per env or an int, as
+    ("particles", "states"), ("particles", "weights"), ("belief_info", "ess"),
+    ("belief_info", "recovered") and the observation last taken in, ("belief_info",
+    "evidence_gripper" / "evidence_contact"); `out_key` names the particle group. `seed` (one per env or an int, as
     seeding.env_seeds) seeds one generator per env, so env b's particles depend on its own seed only; `gripper` must match the env's geometry. A reset
     redraws only the rows in "_reset". `forward` re-filters recorded steps (a [T] or [B, T]
     rollout) and gives back the beliefs a fresh env stack with this seed recorded.
@@ -462,7 +547,7 @@ class ParticleBelief(Transform):
         self.states_key, self.weights_key = (out_key, "states"), (out_key, "weights")
         super().__init__(
             in_keys=["gripper", "contact", ESTIMATE_KEY, PRIOR_STD_KEY],
-            out_keys=[self.states_key, self.weights_key, ESS_KEY, RECOVERED_KEY],
+            out_keys=[self.states_key, self.weights_key, ESS_KEY, RECOVERED_KEY, *EVIDENCE_KEYS],
         )
         self.seed = seed
         self._generators: list[torch.Generator] | None = None
@@ -496,6 +581,7 @@ class ParticleBelief(Transform):
             weights,
             torch.full_like(weights[:, 0], float(n)),
             torch.zeros_like(weights[:, 0], dtype=torch.bool),
+            *_no_evidence(weights),
         )
         if rows is not None:
             kept = self._kept_beliefs(tensordict, estimate.shape[:-1].numel(), weights)
@@ -504,21 +590,25 @@ class ParticleBelief(Transform):
         return tensordict_reset
 
     def _kept_beliefs(self, tensordict: TensorDictBase, rows: int, like: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """(states [rows, N, 6], weights [rows, N], ess [rows], recovered [rows]) of the tensordict, or blank
-        ones (zeros, uniform weights) where it holds none."""
+        """(states [rows, N, 6], weights [rows, N], ess [rows], recovered [rows], evidence gripper [rows, 4] and
+        contact [rows]) of the tensordict, or blank ones (zeros, uniform weights, no evidence) where it holds none."""
         n = self.filter.num_particles
         if tensordict.get(self.states_key, None) is None:
+            weights = like.new_full((rows, n), 1.0 / n)
             return (
                 like.new_zeros(rows, n, 6),
-                like.new_full((rows, n), 1.0 / n),
+                weights,
                 like.new_full((rows,), float(n)),
                 torch.zeros(rows, dtype=torch.bool, device=like.device),
+                *_no_evidence(weights),
             )
         return (
             tensordict.get(self.states_key).reshape(rows, n, 6),
             tensordict.get(self.weights_key).reshape(rows, n),
             tensordict.get(ESS_KEY).reshape(rows),
             tensordict.get(RECOVERED_KEY).reshape(rows),
+            tensordict.get(EVIDENCE_GRIPPER_KEY).reshape(rows, 4),
+            tensordict.get(EVIDENCE_CONTACT_KEY).reshape(rows),
         )
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -538,24 +628,33 @@ class ParticleBelief(Transform):
         estimate = tensordict.get(ESTIMATE_KEY) if estimate is None else estimate
         std = next_tensordict.get(PRIOR_STD_KEY, None)
         std = tensordict.get(PRIOR_STD_KEY) if std is None else std
+        contact = next_tensordict.get("contact").reshape(-1)
+        last_gripper = tensordict.get(EVIDENCE_GRIPPER_KEY).reshape(-1, 4)
+        last_contact = tensordict.get(EVIDENCE_CONTACT_KEY).reshape(-1)
+        repeated = self.filter.repeated(gripper, contact, last_gripper, last_contact)
         out = self.filter.update(
             states.reshape(-1, n, 6),
             tensordict.get(self.weights_key).reshape(-1, n),
             gripper,
-            next_tensordict.get("contact").reshape(-1),
+            contact,
             estimate.reshape(-1, 6).to(states.dtype),
             std.reshape(-1, 5).to(states.dtype),
             self._draws(gripper.shape[0], states.dtype, states.device),
+            repeated,
         )
-        self._write(next_tensordict, batch, *out)
+        taken = ~repeated
+        evidence = (torch.where(taken[:, None], gripper, last_gripper), torch.where(taken, contact, last_contact))
+        self._write(next_tensordict, batch, *out, *evidence)
         return next_tensordict
 
-    def _write(self, td, batch, states, weights, ess, recovered):
+    def _write(self, td, batch, states, weights, ess, recovered, evidence_gripper, evidence_contact):
         n = states.shape[-2]
         td.set(self.states_key, states.reshape(*batch, n, 6))
         td.set(self.weights_key, weights.reshape(*batch, n))
         td.set(ESS_KEY, ess.reshape(*batch, 1))
         td.set(RECOVERED_KEY, recovered.reshape(*batch, 1))
+        td.set(EVIDENCE_GRIPPER_KEY, evidence_gripper.reshape(*batch, 4))
+        td.set(EVIDENCE_CONTACT_KEY, evidence_contact.reshape(*batch, 1).long())
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         batch, device, n = observation_spec.shape, observation_spec.device, self.filter.num_particles
@@ -566,4 +665,6 @@ class ParticleBelief(Transform):
         info = ensure_composite(observation_spec, "belief_info")
         info["ess"] = Unbounded(shape=(*batch, 1), dtype=dtype, device=device)
         info["recovered"] = Binary(n=1, shape=(*batch, 1), dtype=torch.bool, device=device)
+        info["evidence_gripper"] = Unbounded(shape=(*batch, 4), dtype=dtype, device=device)
+        info["evidence_contact"] = Bounded(NO_EVIDENCE, 2, shape=(*batch, 1), dtype=torch.int64, device=device)
         return observation_spec

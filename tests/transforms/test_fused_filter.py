@@ -60,10 +60,11 @@ def _scene(batch, n, dtype, seed=0):
 
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("epsilon", [0.1, 0.0])
-def test_likelihood_is_torchs_to_the_bit(dtype, epsilon):
+@pytest.mark.parametrize("likelihood", ["surface", "paper"])
+def test_likelihood_is_torchs_to_the_bit(dtype, epsilon, likelihood):
     states, gripper, contact = _scene(16, 1000, dtype)
-    fused = ParticleFilter(1000, epsilon=epsilon).log_likelihood(states, gripper, contact)
-    reference = contact_log_likelihood(states, gripper, contact, GEO, 0.1, epsilon)
+    fused = ParticleFilter(1000, epsilon=epsilon, likelihood=likelihood).log_likelihood(states, gripper, contact)
+    reference = contact_log_likelihood(states, gripper, contact, GEO, 0.1, epsilon, likelihood == "surface")
     assert torch.equal(fused, reference)
     assert (fused > -20 * 10).any() and (fused < -20).any()  # both sides of the log-sigmoid shortcut were taken
 
@@ -139,7 +140,15 @@ def _run(fused, dtype, steps=8, **params):
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("params", [{}, {"resample_below": 1.0}, {"manifold_fraction": 0.3, "epsilon": 0.0}])
+@pytest.mark.parametrize(
+    "params",
+    [
+        {},
+        {"resample_below": 1.0},
+        {"manifold_fraction": 0.3, "epsilon": 0.0},
+        {"likelihood": "paper", "roughening": 0.1},
+    ],
+)
 def test_filter_updates_are_torchs_to_the_bit(dtype, params):
     fused, reference = _run(True, dtype, **params), _run(False, dtype, **params)
     for step, (a, b) in enumerate(zip(fused, reference)):

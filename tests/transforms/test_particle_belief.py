@@ -18,7 +18,12 @@ from beacon_rl.envs.geometry import (
 )
 from beacon_rl.seeding import env_generators
 from beacon_rl.transforms import ParticleBelief, ParticleFilter, contact_log_likelihood
-from beacon_rl.transforms.particle_belief import FilterDraws, effective_sample_size, systematic_resample
+from beacon_rl.transforms.particle_belief import (
+    FilterDraws,
+    effective_sample_size,
+    regularised_bandwidth,
+    systematic_resample,
+)
 from beacon_rl.transforms.resampling import systematic_draw
 
 GEO = GripperGeometry(palm_width=6.0, finger_length=5.0)
@@ -51,21 +56,36 @@ ALPHA = [_sigmoid(0.0), _sigmoid(-2.0), _sigmoid(1.0), _sigmoid(5.0), _sigmoid(-
 K_HAT = [1, 1, 0, 1, 1]
 
 
+# the surface (two-sided) contact term 2 sigmoid(-|x|) of the same particles, x = 0, -2, 1, 5, -15
+SURFACE = [1.0, 0.238406, 0.537883, 0.013386, 6.1180e-7]
+
+
 @pytest.mark.parametrize("z", [-1, 0, 1, 2])
 def test_likelihood_eq_1_2_by_hand(z):
     eps = 0.1
     expected = [
         1 - a if z < 0 else (a if k == z else a * eps) for a, k in zip(ALPHA, K_HAT)
     ]  # alpha: 0.5, 0.1192, 0.7311, 0.9933, 3.06e-7
-    log_lik = contact_log_likelihood(HAND_SET[None], AT_ORIGIN, torch.tensor([z]), GEO, 0.1, eps)
+    log_lik = contact_log_likelihood(HAND_SET[None], AT_ORIGIN, torch.tensor([z]), GEO, 0.1, eps, surface=False)
     assert log_lik.shape == (1, 5)
     assert torch.allclose(log_lik.exp()[0], torch.tensor(expected), rtol=1e-4, atol=1e-9)
+
+
+@pytest.mark.parametrize("z", [-1, 0, 1, 2])
+def test_surface_likelihood_by_hand(z):
+    """A contact scores 1 on the surface and falls off both inside (x = 1, 5) and outside; no contact is eq. 1's."""
+    eps = 0.1
+    expected = [1 - a if z < 0 else (c if k == z else c * eps) for a, c, k in zip(ALPHA, SURFACE, K_HAT)]
+    log_lik = contact_log_likelihood(HAND_SET[None], AT_ORIGIN, torch.tensor([z]), GEO, 0.1, eps)
+    assert torch.allclose(log_lik.exp()[0], torch.tensor(expected), rtol=1e-4, atol=1e-9)
+    if z == 1:  # the particle the palm cuts 0.5 cm into (x = 5) scored 0.99 under eq. 1, above the touching one's 0.5
+        assert log_lik[0, 3] < log_lik[0, 0] == 0.0
 
 
 def test_likelihood_is_batched_per_env_and_handles_epsilon_zero():
     states = HAND_SET.expand(3, 5, 6)
     grippers = torch.cat((AT_ORIGIN, AT_ORIGIN, _gripper(-20.0, 0.0, 0.0)))  # env 2: gripper 20 cm away
-    log_lik = contact_log_likelihood(states, grippers, torch.tensor([1, 0, -1]), GEO, 0.1, 0.0)
+    log_lik = contact_log_likelihood(states, grippers, torch.tensor([1, 0, -1]), GEO, 0.1, 0.0, surface=False)
     lik = log_lik.exp()
     assert torch.allclose(lik[0], torch.tensor([ALPHA[0], ALPHA[1], 0.0, ALPHA[3], ALPHA[4]]), rtol=1e-4, atol=1e-9)
     assert torch.allclose(lik[1], torch.tensor([0.0, 0.0, ALPHA[2], 0.0, 0.0]), rtol=1e-4, atol=1e-9)
@@ -223,8 +243,8 @@ def test_a_collapsed_cloud_is_detected_and_recovered_though_its_ess_is_full():
 
 def test_a_narrow_cloud_is_roughened_at_the_floor():
     # copies of two states 0.6 floor apart in c_x (so not collapsed), all mass on 20 of them (ESS 20):
-    # resampling jitters every coordinate by 0.1 floor, even those in which the cloud has no spread at all
-    pf = ParticleFilter(400, gripper=GEO)
+    # resampling jitters every coordinate by roughening x floor, even those in which the cloud has no spread at all
+    pf = ParticleFilter(400, gripper=GEO, roughening=0.1)
     floor = pf.spread_floor(PRIOR_STD)[0]
     truth = _truth()
     pair = torch.stack((truth, truth + torch.tensor([0.6 * floor[0].item(), 0, 0, 0, 0, 0])))
@@ -237,9 +257,19 @@ def test_a_narrow_cloud_is_roughened_at_the_floor():
     torch.testing.assert_close(jitter, 0.1 * floor[[1, 2, 5]], rtol=0.15, atol=0)
 
 
+def test_the_default_roughening_is_half_the_regularised_bandwidth():
+    # h = (4 / ((d + 2) N))^(1 / (d + 4)) / 2 with d = 5: N = 1000 -> (4 / 7000)^(1/9) / 2 = 0.436177 / 2
+    assert regularised_bandwidth(1000) == pytest.approx(0.218088, abs=1e-6)
+    assert regularised_bandwidth(200) == pytest.approx(0.260793, abs=1e-6)
+    assert ParticleFilter(5000).roughening_scale == pytest.approx(0.182377, abs=1e-6)
+    assert ParticleFilter(1000, roughening=0.1).roughening_scale == 0.1
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [
+        ({"likelihood": "one-sided"}, "likelihood"),
+        ({"repeat_tolerance": -1.0}, "repeat_tolerance"),
         ({"num_particles": 0}, "num_particles"),
         ({"sigma_c": 0.0}, "sigma_c"),
         ({"sigma_c": -1.0}, "sigma_c"),
@@ -381,3 +411,44 @@ def test_a_batch_mates_auto_reset_leaves_a_rows_filter_alone():
     for key in ("states", "weights"):
         assert torch.equal(alone.get(("particles", key)), beside.get(("particles", key)))
     assert (alone.get("contact") >= 0).any()  # the shared episode touched: its manifold draws ran
+
+
+@pytest.mark.parametrize("tolerance, repeated_is_new_evidence", [(1e-2, False), (0.0, True)])
+def test_a_repeated_observation_is_evidence_once(tolerance, repeated_is_new_evidence):
+    # the gripper stands still: step 1 takes its reading in, step 2 repeats it (same pose, same contact label)
+    base = StalkAlignEnv(StalkAlignConfig(), num_envs=3, seed=0)
+    env = TransformedEnv(base, ParticleBelief(200, gripper=base.config.gripper, seed=0, repeat_tolerance=tolerance))
+    td = env.reset()
+    assert torch.isnan(td["belief_info", "evidence_gripper"]).all()
+    assert (td["belief_info", "evidence_contact"] == -2).all()
+    td.set("action", env.action_spec.zero())
+    first = env.step(td)["next"]
+    assert torch.equal(first["belief_info", "evidence_gripper"], first["gripper"])
+    second = env.step(first.clone().set("action", env.action_spec.zero()))["next"]
+    same = torch.equal(second["particles", "weights"], first["particles", "weights"]) and torch.equal(
+        second["particles", "states"], first["particles", "states"]
+    )
+    assert same != repeated_is_new_evidence
+
+
+def test_repeated_rows_keep_their_belief_and_the_others_update_as_alone():
+    pf = ParticleFilter(300, gripper=GEO)
+    truth = _truth()
+    states = torch.stack(
+        [truth + 0.3 * torch.randn(300, 6, generator=torch.Generator().manual_seed(i)) for i in range(3)]
+    )
+    states[..., 3:5] = torch.nn.functional.normalize(states[..., 3:5], dim=-1)
+    states[..., [2, 5]] = states[..., [2, 5]].abs()
+    weights = torch.full((3, 300), 1 / 300)
+    grippers, contact = AT_ORIGIN.expand(3, 4), torch.tensor([1, 1, -1])
+    est, std = truth[None].expand(3, 6), PRIOR_STD.expand(3, 5)
+    repeated = torch.tensor([False, True, False])
+    new = pf.update(states, weights, grippers, contact, est, std, _draws(5, 3), repeated)
+    assert torch.equal(new[0][1], states[1]) and torch.equal(new[1][1], weights[1])
+    alone = pf.update(states[[0, 2]], weights[[0, 2]], grippers[[0, 2]], contact[[0, 2]], est[[0, 2]], std[[0, 2]],
+                      _draws(5, 3).rows(torch.tensor([0, 2])))  # fmt: skip
+    for got, want in zip(new, alone):
+        assert torch.equal(got[[0, 2]], want)
+    assert pf.repeated(grippers, contact, grippers + 0.005, contact).all()
+    assert not pf.repeated(grippers, contact, grippers + 0.02, contact).any()
+    assert not pf.repeated(grippers, contact, torch.full_like(grippers, math.nan), contact).any()
