@@ -9,6 +9,7 @@ from beacon_rl.experiments.collect import collect
 from beacon_rl.experts import DEMONSTRATORS
 from beacon_rl.files import UserError
 from beacon_rl.tasks import DOMAINS, task
+from beacon_rl.tasks.stalk import BELIEF_FILTERS, DEFAULT_FILTER
 
 HELP = "record scripted demonstrations (one domain, one demonstrator) into a dataset folder"
 
@@ -38,6 +39,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--particles", type=positive_int, default=None, help="particles N of the stalk filter (default 1000)"
     )
     parser.add_argument(
+        "--belief-filter",
+        choices=BELIEF_FILTERS,
+        default=None,
+        help=f"settings of the stalk filter (default {DEFAULT_FILTER}; 'paper': eq. 1 as written, docs/belief.md)",
+    )
+    parser.add_argument(
         "--action-noise",
         type=non_negative_float,
         default=None,
@@ -50,8 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.domain == "door" and args.particles is not None:
-        raise UserError("--particles sets the stalk's particle filter; the door's belief has none")
+    for flag, value in (("--particles", args.particles), ("--belief-filter", args.belief_filter)):
+        if args.domain == "door" and value is not None:
+            raise UserError(f"{flag} sets the stalk's particle filter; the door's belief has none")
     manifest = collect(
         args.domain,
         args.demonstrator,
@@ -62,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
         envs=args.envs,
         keep_failed=args.keep_failed,
         particles=1000 if args.particles is None else args.particles,
+        belief_filter=args.belief_filter or DEFAULT_FILTER,
         overwrite=args.overwrite,
         action_noise=args.action_noise,
         progress=not args.no_progress,

@@ -6,9 +6,10 @@ import argparse
 import dataclasses
 
 from beacon_rl.cli.arg_types import k_spec, non_negative_int, positive_int
-from beacon_rl.experiments.evaluate import checkpoint_particles, evaluate_policy, format_table, save_videos
+from beacon_rl.experiments.evaluate import checkpoint_filter, evaluate_policy, format_table, save_videos
 from beacon_rl.files import UserError, check_output_folder, holds_json, write_json
 from beacon_rl.tasks import env_config, get_row, parse_k
+from beacon_rl.tasks.stalk import BELIEF_FILTERS
 from beacon_rl.trainers.loggers import LOGGERS, log_run, make_logger
 
 HELP = "evaluate a trained row's checkpoint on N seeded episodes (each counted once): metrics.json, videos"
@@ -55,6 +56,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--particles", type=positive_int, default=None, help="stalk filter particles N (default: the demos'); not door"
     )
     parser.add_argument(
+        "--belief-filter",
+        choices=BELIEF_FILTERS,
+        default=None,
+        help="stalk filter settings (default: the demos'; 'paper' for datasets recorded before the choice); not door",
+    )
+    parser.add_argument(
         "--max-steps", type=positive_int, default=None, help="cap episodes at this many steps (default: the env's)"
     )
     parser.add_argument(
@@ -79,8 +86,9 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(
             f"--inference-steps sets DDIM's step count; {args.checkpoint} samples with {sampler} (add --sampler ddim)"
         )
-    if args.particles is not None and row.domain != "stalk":
-        raise UserError(f"--particles sets the stalk's particle filter; row {row.name!r} is a {row.domain} row")
+    for flag, value in (("--particles", args.particles), ("--belief-filter", args.belief_filter)):
+        if value is not None and row.domain != "stalk":
+            raise UserError(f"{flag} sets the stalk's particle filter; row {row.name!r} is a {row.domain} row")
     policy = load_policy(
         args.checkpoint,
         sampler=args.sampler,
@@ -88,7 +96,11 @@ def run(args: argparse.Namespace) -> int:
         action_horizon=args.action_horizon,
         replan_on_events=args.replan_on_events,
     )
-    particles = args.particles if args.particles is not None else checkpoint_particles(state)
+    stalk_filter = checkpoint_filter(state)
+    if args.particles is not None:
+        stalk_filter["particles"] = args.particles
+    if args.belief_filter is not None:
+        stalk_filter["belief_filter"] = args.belief_filter
     config = env_config(row.domain, k)
     if args.max_steps is not None:
         config = dataclasses.replace(config, max_steps=args.max_steps)
@@ -99,10 +111,10 @@ def run(args: argparse.Namespace) -> int:
         args.seed,
         config,
         num_envs=args.envs,
-        particles=particles,
         showcase=args.videos,
         progress=not args.no_progress,
         workers=args.workers,
+        **stalk_filter,
     )
     metrics = result.metrics
     out.mkdir(parents=True, exist_ok=True)
@@ -115,7 +127,8 @@ def run(args: argparse.Namespace) -> int:
         "max_steps": config.max_steps,
         "envs": args.envs,
         "workers": args.workers,
-        "particles": particles if row.domain == "stalk" else None,
+        "particles": stalk_filter["particles"] if row.domain == "stalk" else None,
+        "belief_filter": stalk_filter["belief_filter"] if row.domain == "stalk" else None,
         "sampler": policy.config.sampler,
         "inference_steps": policy.config.num_inference_steps,
         "action_horizon": policy.config.action_horizon,

@@ -31,6 +31,7 @@ from beacon_rl.tasks import (
     record_next_keys,
     task,
 )
+from beacon_rl.tasks.stalk import DEFAULT_FILTER, check_belief_filter
 
 NOISE_STREAM = 7  # derive_seed stream of the action noise (0-2 here, 3-6 evaluation)
 MAX_RUNS_PER_EPISODE = 10  # give up when the demonstrator needs more than this many runs per kept episode
@@ -54,11 +55,13 @@ def collect(
     overwrite: bool = False,
     progress: bool = True,
     action_noise: float | None = None,
+    belief_filter: str = DEFAULT_FILTER,
 ) -> dict:
     """Record the episodes, write the dataset and return its manifest (with the run statistics).
 
     Every setting and `out` are checked before the first episode runs (UserError): `out` must be
-    new, empty or (with `overwrite`) a dataset; `particles` is the stalk filter's (the door has none);
+    new, empty or (with `overwrite`) a dataset; `particles` and `belief_filter` (the settings' name) are the stalk
+    filter's (the door has none);
     `action_noise` None: the domain's default (tasks: ACTION_NOISE)."""
     if domain not in DOMAINS:
         raise UserError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAINS)}")
@@ -71,6 +74,7 @@ def collect(
     k_value = parse_k(k, domain)
     config = env_config(domain, k_value)
     make_demonstrator(domain, demonstrator, config)  # an unknown name fails before any episode runs
+    check_belief_filter(belief_filter)
 
     kept, outcomes, lengths, discarded, batch = [], [], [], 0, 0
     bar = tqdm(total=episodes, desc=f"collect {domain}/{demonstrator}", unit="ep", disable=not progress)
@@ -83,7 +87,7 @@ def collect(
             )
         size = min(envs, episodes - len(kept))
         env = make_recording_env(
-            domain, size, config, derive_seed(seed, batch, 0), derive_seed(seed, batch, 1), particles
+            domain, size, config, derive_seed(seed, batch, 0), derive_seed(seed, batch, 1), particles, belief_filter
         )
         policy = make_demonstrator(domain, demonstrator, config, derive_seed(seed, batch, 2))
         keys = record_keys(domain)
@@ -123,7 +127,7 @@ def collect(
         "action_noise": action_noise,
         "discarded": discarded,
         "episodes_run": len(outcomes),
-        **({"particles": particles} if domain == "stalk" else {}),
+        **({"particles": particles, "belief_filter": belief_filter} if domain == "stalk" else {}),
         "expert": stats,
     }
     return write_dataset(out, kept, info)

@@ -13,8 +13,10 @@ Metrics (metrics.json), over the N episodes, at each one's last step:
 - stalk: success and insertion rates with 95% Wilson intervals, steps, the final dist_cm and
   align_deg (of every episode, deployed or not), contact onsets, and the belief entropy
   (GaussianSummary's h): its per-step mean over the episodes still running (index 0 = reset)
-  and its mean at each episode's end;
-- door: success rate with its interval, steps (T_exec), final dtheta_H / dtheta_L, n_grasp.
+  and its mean at each episode's end; where the failures come from (calibration.failure_classes:
+  never deployed, deployed on a wrong belief, deployed off its own belief), as shares of all episodes;
+- door: success rate with its interval, steps (T_exec), final dtheta_H / dtheta_L, n_grasp;
+- both: each episode's success (0 / 1, in episode order), for paired comparisons of rows on the same episodes.
 """
 
 from __future__ import annotations
@@ -28,12 +30,14 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
+from beacon_rl.experiments.calibration import FAILURES, as_stalk_state, failure_classes
 from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
 from beacon_rl.experiments.stats import rate_with_interval, running_mean_std
 from beacon_rl.files import UserError
 from beacon_rl.seeding import derive_seed
 from beacon_rl.tasks import RowSpec, env_config, record_next_keys
 from beacon_rl.tasks.eval_stack import eval_policy, make_eval_env
+from beacon_rl.tasks.stalk import DEFAULT_FILTER, LEGACY_FILTER
 
 ENTROPY = ("belief_info", "entropy")
 STALK_METRICS = (
@@ -48,6 +52,10 @@ STALK_METRICS = (
     "contacts_mean",
     "entropy_per_step",
     "entropy_final_mean",
+    "never_deployed_rate",
+    "belief_wrong_rate",
+    "motor_rate",
+    "success_per_episode",
 )
 DOOR_METRICS = (
     "episodes",
@@ -57,7 +65,10 @@ DOOR_METRICS = (
     "dtheta_H_mean",
     "dtheta_L_mean",
     "n_grasp_mean",
+    "success_per_episode",
 )
+# ("next", ...) keys an evaluation keeps besides the recorded ones, for the failure classes
+FINAL_KEYS = {"stalk": ("belief", "gripper", ("truth", "state")), "door": ()}
 # seed streams of an evaluation episode (env, filter, policy noise) or batch (a policy's own generator,
 # the showcase); collect.derive_seed uses 0-2 for the demonstrations
 ENV_STREAM, FILTER_STREAM, POLICY_STREAM, SHOWCASE_STREAM, NOISE_STREAM = 3, 4, 5, 6, 7
@@ -124,10 +135,21 @@ def _mean(x: torch.Tensor) -> float:
     return float(x.double().mean())
 
 
-def stalk_metrics(episodes: list) -> dict:
-    """The stalk metrics of STALK_METRICS over the episodes (see the module docstring)."""
+def stalk_metrics(episodes: list, config=None) -> dict:
+    """The stalk metrics of STALK_METRICS over the episodes (see the module docstring); `config` (default the
+    domain's) gives the success thresholds the failure classes test the belief mean against."""
     final = episode_outcomes(episodes)
     metrics = final.get("metrics")
+    gripper = final.get("gripper")
+    pose = torch.stack((gripper[:, 0], gripper[:, 1], torch.atan2(gripper[:, 3], gripper[:, 2])), -1)
+    classes = failure_classes(
+        final.get(("truth", "state")),
+        as_stalk_state(final.get("belief")[:, :6]),
+        pose,
+        metrics.get("deployed").reshape(-1),
+        metrics.get("success").reshape(-1),
+        env_config("stalk") if config is None else config,
+    )
     success, success_ci = rate_with_interval(metrics.get("success"))
     inserted, inserted_ci = rate_with_interval(metrics.get("inserted"))
     entropy_mean, _, _ = running_mean_std([entropy_trace(ep) for ep in episodes])
@@ -143,11 +165,13 @@ def stalk_metrics(episodes: list) -> dict:
         "contacts_mean": _mean(final.get("contacts")),
         "entropy_per_step": entropy_mean.tolist(),
         "entropy_final_mean": _mean(final.get(ENTROPY)),
+        **{f"{name}_rate": _mean(classes[name]) for name in FAILURES},
+        "success_per_episode": metrics.get("success").reshape(-1).int().tolist(),
     }
 
 
-def door_metrics(episodes: list) -> dict:
-    """The door metrics of DOOR_METRICS over the episodes."""
+def door_metrics(episodes: list, config=None) -> dict:
+    """The door metrics of DOOR_METRICS over the episodes (`config` unused: the stalk's takes one)."""
     final = episode_outcomes(episodes).get("metrics")
     success, success_ci = rate_with_interval(final.get("success"))
     return {
@@ -158,13 +182,16 @@ def door_metrics(episodes: list) -> dict:
         "dtheta_H_mean": _mean(final.get("dtheta_H")),
         "dtheta_L_mean": _mean(final.get("dtheta_L")),
         "n_grasp_mean": _mean(final.get("n_grasp")),
+        "success_per_episode": final.get("success").reshape(-1).int().tolist(),
     }
 
 
 METRICS = {"stalk": stalk_metrics, "door": door_metrics}
 
 
-def _make_row_env(row: RowSpec, config, particles: int, policy_config, env_seeds, filter_seeds, noise_seeds):
+def _make_row_env(
+    row: RowSpec, config, particles: int, belief_filter: str, policy_config, env_seeds, filter_seeds, noise_seeds
+):
     """The row's eval stack for a policy of `policy_config`; a policy whose observation size is not the
     row's (trained on an earlier version of its inputs) is refused before any episode runs."""
     c = policy_config
@@ -179,6 +206,7 @@ def _make_row_env(row: RowSpec, config, particles: int, policy_config, env_seeds
         particles=particles,
         filter_seed=filter_seeds,
         noise_seed=noise_seeds,
+        belief_filter=belief_filter,
     )
     size = env.observation_spec["observation"].shape[-1]
     if size != c.obs_dim:
@@ -190,10 +218,12 @@ def _make_row_env(row: RowSpec, config, particles: int, policy_config, env_seeds
     return env
 
 
-def eval_env_factory(row: RowSpec, policy, config, particles: int = 1000) -> Callable:
+def eval_env_factory(
+    row: RowSpec, policy, config, particles: int = 1000, belief_filter: str = DEFAULT_FILTER
+) -> Callable:
     """make_env(env_seeds, filter_seeds, noise_seeds) building the row's eval stack (base env `config`) for
     `policy`; a partial of a module-level function, so worker processes can unpickle it."""
-    return functools.partial(_make_row_env, row, config, particles, policy.config)
+    return functools.partial(_make_row_env, row, config, particles, belief_filter, policy.config)
 
 
 @dataclass
@@ -217,17 +247,19 @@ def evaluate_policy(
     showcase: int = 0,
     progress: bool = True,
     workers: int = 1,
+    belief_filter: str = DEFAULT_FILTER,
 ) -> Evaluation:
     """Evaluate a trained diffusion policy of `row` on N seeded episodes of the base env `config`
-    (default: the domain's, k = 1.0), plus `showcase` episodes of a batch of their own."""
+    (default: the domain's, k = 1.0), plus `showcase` episodes of a batch of their own; `particles` and
+    `belief_filter` set the stalk's filter (checkpoint_filter gives those its demonstrations were recorded with)."""
     config = env_config(row.domain) if config is None else config
-    make_env = eval_env_factory(row, policy, config, particles)
+    make_env = eval_env_factory(row, policy, config, particles, belief_filter)
     step_policy = eval_policy(policy, row)
 
     def make_policy(_batch_seed):  # the policy's noise is keyed per episode by the eval env (NoiseKeys)
         return step_policy
 
-    next_keys = (*record_next_keys(row.domain), ENTROPY)
+    next_keys = (*record_next_keys(row.domain), ENTROPY, *FINAL_KEYS[row.domain])
     run = run_first_episodes(
         make_env,
         make_policy,
@@ -252,7 +284,7 @@ def evaluate_policy(
             next_keys=next_keys,
             progress=False,
         )
-    return Evaluation(METRICS[row.domain](run), run, shown)
+    return Evaluation(METRICS[row.domain](run, config), run, shown)
 
 
 def save_videos(row: RowSpec, episodes: list, out, config) -> list[Path]:
@@ -289,6 +321,11 @@ def format_table(rows: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def checkpoint_particles(state: dict) -> int:
-    """The filter size the row's demonstrations were recorded with (1000 if the manifest does not say)."""
-    return int(state.get("manifest", {}).get("particles", 1000))
+def checkpoint_filter(state: dict) -> dict:
+    """{"particles", "belief_filter"} of the stalk filter the row's demonstrations were recorded with, from the
+    manifest a checkpoint (or {"manifest": a dataset's}) holds: 1000 and the legacy settings where it does not say."""
+    manifest = state.get("manifest", {})
+    return {
+        "particles": int(manifest.get("particles", 1000)),
+        "belief_filter": str(manifest.get("belief_filter", LEGACY_FILTER)),
+    }

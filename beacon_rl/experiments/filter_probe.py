@@ -2,7 +2,8 @@
 
 Stalk: the blind ProbeScript (experts/stalk_probe.py) on a batch of stalks, the particle filter
 (ParticleBelief + GaussianSummary) listening; printed every 20 steps: mean belief entropy, error
-of the belief mean against the truth (centre in cm, angle in degrees) and contacts so far;
+of the belief mean against the truth (centre in cm, angle in degrees) and contacts so far; at the
+end, the belief's coverage of the truth (calibration.py: how often it lies outside the 95% / 99% regions);
 written: a PNG of env 0 at a few steps. Door: the belief-reading DoorProbe (experts/door_probe.py);
 printed: the belief over directions as it sharpens; written: both histograms over time (env 0)
 and a frame of the final state.
@@ -21,11 +22,14 @@ from torchrl.envs.utils import step_mdp
 
 from beacon_rl.envs.latched_door import LatchedDoorConfig, LatchedDoorEnv
 from beacon_rl.envs.stalk_align import StalkAlignConfig, StalkAlignEnv
+from beacon_rl.experiments.calibration import nees, over_bounds
 from beacon_rl.experts import make_scripted_policy
 from beacon_rl.experts.stalk_probe import belief_errors
 from beacon_rl.transforms.categorical_belief import CategoricalBelief
 from beacon_rl.transforms.gaussian_summary import GaussianSummary
 from beacon_rl.transforms.particle_belief import ParticleBelief
+
+PARTICLES, WEIGHTS, TRUTH = ("particles", "states"), ("particles", "weights"), ("truth", "state")
 
 
 def _report(step: int, td: TensorDictBase) -> tuple[float, float]:
@@ -52,14 +56,22 @@ def probe_stalk(args: argparse.Namespace) -> int:
     print(f"stalk demo: B={args.envs} envs, N=1000 particles, k={config.k}, {steps} steps of a scripted probe")
     start = _report(0, td)
     frames = [base.render(0, td)]
+    coverage = []  # the truth's NEES on every env-step from the env's first contact on
     for t in range(1, steps + 1):
         td = step_mdp(env.step(probe(td)))
+        touched = (td.get("contacts") > 0).reshape(-1)
+        coverage.append(nees(td.get(PARTICLES)[touched], td.get(WEIGHTS)[touched], td.get(TRUTH)[touched]))
         if t % 20 == 0:
             end = _report(t, td)
         if t in frame_steps:
             frames.append(base.render(0, td))
     print(f"start: mean entropy {start[0]:.3f}, centre error mean {start[1]:.2f} cm, median {start[2]:.2f} cm")
     print(f"end:   mean entropy {end[0]:.3f}, centre error mean {end[1]:.2f} cm, median {end[2]:.2f} cm")
+    above_95, above_99 = over_bounds(torch.cat(coverage))
+    print(
+        f"coverage: the truth lies outside the belief's 95% region on {above_95:.1%} of the steps after a first "
+        f"contact, outside its 99% region on {above_99:.1%} (a calibrated belief: 5% / 1%; docs/belief.md)"
+    )
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, "stalk_probe.png")
     _save_strip(frames, frame_steps, path)

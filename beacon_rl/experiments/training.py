@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from beacon_rl.data.row_dataset import load_row_dataset
-from beacon_rl.experiments.evaluate import checkpoint_particles, evaluate_policy
+from beacon_rl.experiments.evaluate import checkpoint_filter, evaluate_policy
 from beacon_rl.files import write_json
 from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
 from beacon_rl.seeding import derive_seed
@@ -115,8 +115,8 @@ def train_row(
         policy = load_policy(out / "latest.pt", row=row.name)
         ev = evaluate_policy(
             row, policy, selection.episodes, validation_seed(selection.seed), config,
-            num_envs=min(selection.num_envs, selection.episodes), particles=checkpoint_particles({"manifest": dataset.manifest}),
-            progress=progress,
+            num_envs=min(selection.num_envs, selection.episodes), progress=progress,
+            **checkpoint_filter({"manifest": dataset.manifest}),
         )  # fmt: skip
         rate = ev.metrics["success_rate"]
         if not log["candidates"] or rate >= max(c["success_rate"] for c in log["candidates"]):

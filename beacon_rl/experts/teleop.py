@@ -40,6 +40,7 @@ from beacon_rl.experts.teleop_keys import DISCARD_KEYS, FINE_STEP, KEY_MAPS, QUI
 from beacon_rl.files import UserError
 from beacon_rl.seeding import derive_seed
 from beacon_rl.tasks import env_config, make_recording_env, parse_k, record_keys, record_next_keys
+from beacon_rl.tasks.stalk import DEFAULT_FILTER
 from beacon_rl.transforms.categorical_belief import CategoricalBelief
 
 SCENE = 560  # square scene, px
@@ -295,7 +296,7 @@ class DoorView:
 
 
 VIEWS = {"stalk": StalkView, "door": DoorView}
-_MATCHED_FIELDS = ("source", "domain", "k", "particles")
+_MATCHED_FIELDS = ("source", "domain", "k", "particles", "belief_filter")
 
 
 def check_output_folder(out: str | os.PathLike, info: dict) -> None:
@@ -476,5 +477,5 @@ def make_teleop_session(
     env = make_recording_env(domain, 1, config, derive_seed(seed, 0, 0), derive_seed(seed, 0, 1), particles)
     info = {"seed": seed, "k": None if domain == "door" else (k or "1.0")}
     if domain == "stalk":
-        info["particles"] = particles
+        info["particles"], info["belief_filter"] = particles, DEFAULT_FILTER
     return TeleopSession(env, domain, out, info, show_truth=show_truth, keep_failed=keep_failed)

@@ -63,11 +63,20 @@ def env_config(domain: str, k=None):
     return stalk.env_config(k) if task(domain) is stalk else door.env_config()
 
 
-def make_recording_env(domain: str, num_envs: int, config, seed: int, filter_seed: int = 0, particles: int = 1000):
-    """The batched recording stack of `domain`; `particles` (N) and `filter_seed` are the stalk filter's."""
+def make_recording_env(
+    domain: str,
+    num_envs: int,
+    config,
+    seed: int,
+    filter_seed: int = 0,
+    particles: int = 1000,
+    belief_filter: str = stalk.DEFAULT_FILTER,
+):
+    """The batched recording stack of `domain`; `particles` (N), `filter_seed` and `belief_filter` (the settings'
+    name, stalk.BELIEF_FILTERS) are the stalk filter's."""
     if task(domain) is door:
         return door.make_recording_env(num_envs, config, seed)
-    return stalk.make_recording_env(num_envs, config, seed, filter_seed=filter_seed, particles=particles)
+    return stalk.make_recording_env(num_envs, config, seed, filter_seed, particles, belief_filter)
 
 
 __all__ = [

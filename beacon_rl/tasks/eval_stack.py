@@ -25,6 +25,7 @@ from beacon_rl.modules.action_chunks import chunk_executor_transforms, chunked_p
 from beacon_rl.seeding import Seeds
 from beacon_rl.tasks import make_recording_env, task
 from beacon_rl.tasks.row_spec import RowSpec
+from beacon_rl.tasks.stalk import DEFAULT_FILTER
 from beacon_rl.transforms.noise_keys import NoiseKeys
 
 WINDOW = "window"
@@ -35,9 +36,17 @@ def window_key(key: NestedKey) -> tuple:
     return (WINDOW, *((key,) if isinstance(key, str) else key))
 
 
-def make_row_env(row: RowSpec, num_envs: int, config, seed: Seeds, particles: int = 1000, filter_seed: Seeds = 0):
+def make_row_env(
+    row: RowSpec,
+    num_envs: int,
+    config,
+    seed: Seeds,
+    particles: int = 1000,
+    filter_seed: Seeds = 0,
+    belief_filter: str = DEFAULT_FILTER,
+):
     """The recording stack of the row's domain plus the row's float "observation" (in the row's key order)."""
-    env = make_recording_env(row.domain, num_envs, config, seed, filter_seed=filter_seed, particles=particles)
+    env = make_recording_env(row.domain, num_envs, config, seed, filter_seed, particles, belief_filter)
     integer_keys = [k for k in row.observation_keys_at_eval if env.observation_spec[k].dtype == torch.int64]
     if integer_keys:  # the stalk's contact label, a step count: the dataset casts them the same way
         env.append_transform(DTypeCastTransform(torch.int64, torch.float32, in_keys=integer_keys))
@@ -56,10 +65,11 @@ def make_eval_env(
     particles: int = 1000,
     filter_seed: Seeds = 0,
     noise_seed: Seeds = 0,
+    belief_filter: str = DEFAULT_FILTER,
 ) -> TransformedEnv:
     """The batched evaluation env of `row` (see the module docstring); `config` is the base env's. Each seed
     is one per env or an int (seeding.env_seeds)."""
-    env = make_row_env(row, num_envs, config, seed, particles=particles, filter_seed=filter_seed)
+    env = make_row_env(row, num_envs, config, seed, particles, filter_seed, belief_filter)
     for transform in observation_window_transforms(obs_horizon):
         env.append_transform(transform)
     for key in row.window_keys:

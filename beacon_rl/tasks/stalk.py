@@ -88,9 +88,27 @@ def env_config(k=None) -> StalkAlignConfig:
     return StalkAlignConfig(k=1.0 if k is None else k)
 
 
-def belief_transforms(particles: int = 1000, filter_seed: int = 0, gripper=None) -> list:
-    """The belief the stalk's policies read: the particle filter and its Gaussian summary."""
-    return [ParticleBelief(particles, seed=filter_seed, gripper=gripper), GaussianSummary()]
+# the stalk filter's settings by name (ParticleFilter fields, docs/belief.md). Datasets and checkpoints record
+# theirs; those made before the choice existed ran "paper" (eq. 1 as written, every reading taken in).
+BELIEF_FILTERS = {
+    "calibrated": {},
+    "paper": {"likelihood": "paper", "roughening": 0.1, "repeat_tolerance": 0.0},
+}
+DEFAULT_FILTER, LEGACY_FILTER = "calibrated", "paper"
+
+
+def check_belief_filter(name: str) -> str:
+    if name not in BELIEF_FILTERS:
+        raise UserError(f"unknown belief filter {name!r}; choose one of {', '.join(BELIEF_FILTERS)}")
+    return name
+
+
+def belief_transforms(
+    particles: int = 1000, filter_seed: int = 0, gripper=None, belief_filter: str = DEFAULT_FILTER
+) -> list:
+    """The belief the stalk's policies read: the particle filter (settings `belief_filter`) and its Gaussian summary."""
+    settings = BELIEF_FILTERS[check_belief_filter(belief_filter)]
+    return [ParticleBelief(particles, seed=filter_seed, gripper=gripper, **settings), GaussianSummary()]
 
 
 def representation_transforms() -> list:
@@ -99,10 +117,16 @@ def representation_transforms() -> list:
 
 
 def make_recording_env(
-    num_envs: int, config: StalkAlignConfig, seed: int, filter_seed: int = 0, particles: int = 1000
+    num_envs: int,
+    config: StalkAlignConfig,
+    seed: int,
+    filter_seed: int = 0,
+    particles: int = 1000,
+    belief_filter: str = DEFAULT_FILTER,
 ) -> TransformedEnv:
     """The batched recording stack (see the module docstring)."""
     base = StalkAlignEnv(config, num_envs=num_envs, seed=seed)
-    transforms = [*belief_transforms(particles, filter_seed, config.gripper), *representation_transforms()]
+    beliefs = belief_transforms(particles, filter_seed, config.gripper, belief_filter)
+    transforms = [*beliefs, *representation_transforms()]
     # StepCounter: the step t (int64 [1]) the demonstrator's forced commit depends on, as a readable input
     return TransformedEnv(base, Compose(InitTracker(), StepCounter(), *transforms, ContactEvents(REPLAN_EVENT_KEY)))

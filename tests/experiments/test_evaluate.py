@@ -65,8 +65,16 @@ class LengthsEnv(EnvBase):
         self.observation_spec = Composite(
             contacts=Unbounded(one, dtype=torch.int64),
             belief_info=Composite(entropy=Unbounded(one), shape=(b,)),
+            belief=Unbounded((b, 27)),
+            gripper=Unbounded((b, 4)),
+            truth=Composite(state=Unbounded((b, 6)), shape=(b,)),
             metrics=Composite(
-                success=flag(), inserted=flag(), dist_cm=Unbounded(one), align_deg=Unbounded(one), shape=(b,)
+                success=flag(),
+                inserted=flag(),
+                deployed=flag(),
+                dist_cm=Unbounded(one),
+                align_deg=Unbounded(one),
+                shape=(b,),
             ),
             shape=(b,),
         )
@@ -76,11 +84,20 @@ class LengthsEnv(EnvBase):
     def _obs(self):
         b = self.t.shape[0]
         even = (torch.arange(b) % 2 == 0)[:, None]
+        # a stalk at the origin along y and a gripper at (-1, 0) facing it; env 1 never deploys, env 3 deploys
+        # where its belief (the stalk 5 cm up) says it should not: on the truth, a belief that is wrong
+        truth = torch.tensor([0.0, 0.0, 2.0, -1.0, 0.0, 1.0]).expand(b, 6).clone()
+        belief = torch.zeros(b, 27)
+        belief[:, :6] = truth + torch.tensor([0.0, 5.0, 0, 0, 0, 0]) * (torch.arange(b) == 3)[:, None]
         return TensorDict(
             contacts=self.t[:, None].clone(),
             belief_info={"entropy": -self.t[:, None].float()},
+            belief=belief,
+            gripper=torch.tensor([-1.0, 5.0, 1.0, 0.0]).expand(b, 4).clone(),
+            truth={"state": truth},
             metrics={
                 "success": even,
+                "deployed": (torch.arange(b) != 1)[:, None],
                 "inserted": even | True,
                 "dist_cm": torch.arange(b).float()[:, None],
                 "align_deg": torch.zeros(b, 1),
@@ -129,7 +146,7 @@ def test_every_episode_counts_once_whatever_its_length():
         4,
         seed=0,
         keys=[("belief_info", "entropy")],
-        next_keys=("done", "contacts", "metrics", ("belief_info", "entropy")),
+        next_keys=("done", "contacts", "metrics", ("belief_info", "entropy"), "belief", "gripper", ("truth", "state")),
         progress=False,
     )
     m = stalk_metrics(episodes)
@@ -145,6 +162,9 @@ def test_every_episode_counts_once_whatever_its_length():
     assert len(m["entropy_per_step"]) == 22
     assert m["entropy_per_step"][0] == 0.0 and m["entropy_per_step"][2] == pytest.approx(-2.0)
     assert m["entropy_per_step"][21] == pytest.approx(-21.0)
+    # env 1 never deployed; env 3 deployed on its belief (aimed at (0, 5)) while the stalk was at the origin
+    assert (m["never_deployed_rate"], m["belief_wrong_rate"], m["motor_rate"]) == (0.25, 0.25, 0.0)
+    assert m["success_per_episode"] == [1, 0, 1, 0]
 
 
 def test_more_episodes_than_envs_run_in_seeded_batches():

@@ -23,9 +23,9 @@ def seeds_used(monkeypatch):
     used = []
     build = eval_stack.make_recording_env
 
-    def spy(domain, num_envs, config, seed, filter_seed=0, particles=1000):
+    def spy(domain, num_envs, config, seed, filter_seed=0, *args):
         used.append(tuple(v for seeds in (seed, filter_seed) for v in ([seeds] if isinstance(seeds, int) else seeds)))
-        return build(domain, num_envs, config, seed, filter_seed=filter_seed, particles=particles)
+        return build(domain, num_envs, config, seed, filter_seed, *args)
 
     monkeypatch.setattr(eval_stack, "make_recording_env", spy)
     return used
