@@ -1,7 +1,8 @@
 """Seeds of independent random streams, per-env seeds, and counter-based random numbers keyed per env.
 
-`derive_seed` gives one 32-bit seed per (user seed, index, stream). An env, filter or policy of a
-batch gets one seed per env (`env_seeds`), so what happens in env b depends on its own seed only,
+`derive_seed` gives one 32-bit seed per (user seed, index, stream); every stream is allocated in the
+`*_STREAM` table below, so no two uses share one by accident. An env, filter or policy of a batch
+gets one seed per env (`env_seeds`), so what happens in env b depends on its own seed only,
 never on which batch or process it runs in, nor on how many envs run beside it. The counter-based
 draws (`counter_uniform`, `counter_normal`) give each env such a stream without a Python loop over
 envs: the numbers are a hash (splitmix64) of (key, counter, index), so they can be drawn for any
@@ -22,21 +23,31 @@ _MIX2 = -7723592293110705685  # 0x94D049BB133111EB
 
 Seeds = int | Sequence[int] | None
 
+# The derive_seed streams: derive_seed(seed, index, stream), each stream's index named beside it.
+ENV_SEED_STREAM = 0  # an env's seed: a collect batch's (index: batch), env b's of env_seeds (index: b)
+DEMO_FILTER_STREAM = 1  # the particle filter of a collect batch
+DEMONSTRATOR_STREAM = 2  # the demonstrator of a collect batch
+ENV_STREAM = 3  # the env of evaluation episode i
+FILTER_STREAM = 4  # the particle filter of evaluation episode i
+POLICY_STREAM = 5  # a policy's own generator, per evaluation batch
+SHOWCASE_STREAM = 6  # the seed of an evaluation's showcase episodes (index 0)
+NOISE_STREAM = 7  # action noise: of a collect batch (DART), of evaluation episode i (the policy's sampling)
+VALIDATION_STREAM = 8  # the evaluation seed of training's validation episodes (index 0)
+
 
 def derive_seed(seed: int, batch: int, stream: int) -> int:
-    """Independent 32-bit seed for one stream of one index (collect: batch 0 env, 1 filter, 2 demonstrator;
-    evaluate: episode, streams 3-6)."""
+    """Independent 32-bit seed for one stream (the `*_STREAM` table above) of one index."""
     return int(np.random.SeedSequence([seed, batch, stream]).generate_state(1)[0])
 
 
 def env_seeds(seed: Seeds, num_envs: int) -> list[int]:
     """One seed per env: a sequence is taken as is (its length must be num_envs); an int s gives env b
-    the seed derive_seed(s, b, 0); None draws s from torch's global RNG, so `torch.manual_seed` before
-    construction reproduces the episodes."""
+    the seed derive_seed(s, b, ENV_SEED_STREAM); None draws s from torch's global RNG, so
+    `torch.manual_seed` before construction reproduces the episodes."""
     if seed is None:
         seed = int(torch.randint(0, 2**62, ()))
     if isinstance(seed, int | np.integer):
-        return [derive_seed(int(seed), b, 0) for b in range(num_envs)]
+        return [derive_seed(int(seed), b, ENV_SEED_STREAM) for b in range(num_envs)]
     seeds = [int(s) for s in seed]
     if len(seeds) != num_envs:
         raise ValueError(f"need one seed per env ({num_envs}), got {len(seeds)}")

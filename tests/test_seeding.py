@@ -1,10 +1,14 @@
 """Per-env seeds and counter-based draws: splitmix64 by hand, uniform and normal statistics, keys independent of the layout."""
 
+import ast
 import math
+from pathlib import Path
 
 import pytest
 import torch
 
+import beacon_rl
+from beacon_rl import seeding
 from beacon_rl.seeding import counter_normal, counter_uniform, derive_seed, env_keys, env_seeds, mix64
 
 MASK = (1 << 64) - 1
@@ -62,3 +66,20 @@ def test_env_seeds_of_an_int_do_not_depend_on_the_batch_size():
     assert env_seeds(None, 3) == drawn  # None: from torch's global RNG
     with pytest.raises(ValueError, match="one seed per env"):
         env_seeds([1, 2, 3], 2)
+
+
+def test_every_stream_is_allocated_once_in_the_table():
+    streams = {name: value for name, value in vars(seeding).items() if name.endswith("_STREAM")}
+    assert len(streams) >= 9 and len(set(streams.values())) == len(streams)
+
+
+def test_derive_seed_is_defined_once_and_every_call_names_its_stream():
+    defined, bare = [], []
+    for path in sorted(Path(beacon_rl.__file__).parent.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef) and node.name == "derive_seed":
+                defined.append(path.name)
+            called = isinstance(node, ast.Call) and getattr(node.func, "id", None) == "derive_seed"
+            if called and len(node.args) == 3 and isinstance(node.args[2], ast.Constant):
+                bare.append(f"{path.name}:{node.lineno}")
+    assert defined == ["seeding.py"] and bare == []

@@ -7,13 +7,12 @@ from (seed, i), so one seed reproduces the dataset byte for byte. Episodes are t
 (batch, env) order; by default only successful ones are kept, until N are, and the failed
 ones before the N-th success are counted as discarded (in the manifest). With
 `--keep-failed` the first N episodes are kept whatever their outcome. With `--action-noise SIGMA`
-the env executes the demonstrator's action plus seeded noise (experts/action_noise.py, stream 7 of
-each batch) and "action" holds the demonstrator's clean action, "executed_action" what ran.
+the env executes the demonstrator's action plus seeded noise (experts/action_noise.py, seeding's
+NOISE_STREAM of each batch) and "action" holds the demonstrator's clean action, "executed_action" what ran.
 """
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -22,6 +21,7 @@ from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
 from beacon_rl.experts import make_demonstrator
 from beacon_rl.experts.action_noise import EXPERT_ACTION, ActionNoise, as_labelled
 from beacon_rl.files import UserError
+from beacon_rl.seeding import DEMO_FILTER_STREAM, DEMONSTRATOR_STREAM, ENV_SEED_STREAM, NOISE_STREAM, derive_seed
 from beacon_rl.tasks import (
     DOMAINS,
     env_config,
@@ -32,13 +32,7 @@ from beacon_rl.tasks import (
     task,
 )
 
-NOISE_STREAM = 7  # derive_seed stream of the action noise (0-2 here, 3-6 evaluation)
 MAX_RUNS_PER_EPISODE = 10  # give up when the demonstrator needs more than this many runs per kept episode
-
-
-def derive_seed(seed: int, batch: int, stream: int) -> int:
-    """Independent 32-bit seed for one stream (0 env, 1 filter, 2 demonstrator) of one batch."""
-    return int(np.random.SeedSequence([seed, batch, stream]).generate_state(1)[0])
 
 
 def collect(
@@ -83,9 +77,14 @@ def collect(
             )
         size = min(envs, episodes - len(kept))
         env = make_recording_env(
-            domain, size, config, derive_seed(seed, batch, 0), derive_seed(seed, batch, 1), particles
+            domain,
+            size,
+            config,
+            derive_seed(seed, batch, ENV_SEED_STREAM),
+            derive_seed(seed, batch, DEMO_FILTER_STREAM),
+            particles,
         )
-        policy = make_demonstrator(domain, demonstrator, config, derive_seed(seed, batch, 2))
+        policy = make_demonstrator(domain, demonstrator, config, derive_seed(seed, batch, DEMONSTRATOR_STREAM))
         keys = record_keys(domain)
         if action_noise > 0:
             bounds = env.action_spec.space

@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
 from beacon_rl.experiments.stats import rate_with_interval, running_mean_std
 from beacon_rl.files import UserError
-from beacon_rl.seeding import derive_seed
+from beacon_rl.seeding import ENV_STREAM, FILTER_STREAM, NOISE_STREAM, POLICY_STREAM, SHOWCASE_STREAM, derive_seed
 from beacon_rl.tasks import RowSpec, env_config, record_next_keys
 from beacon_rl.tasks.eval_stack import eval_policy, make_eval_env
 
@@ -58,9 +58,6 @@ DOOR_METRICS = (
     "dtheta_L_mean",
     "n_grasp_mean",
 )
-# seed streams of an evaluation episode (env, filter, policy noise) or batch (a policy's own generator,
-# the showcase); collect.derive_seed uses 0-2 for the demonstrations
-ENV_STREAM, FILTER_STREAM, POLICY_STREAM, SHOWCASE_STREAM, NOISE_STREAM = 3, 4, 5, 6, 7
 
 
 def run_first_episodes(

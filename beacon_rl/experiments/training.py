@@ -26,7 +26,7 @@ from beacon_rl.data.row_dataset import load_row_dataset
 from beacon_rl.experiments.evaluate import checkpoint_particles, evaluate_policy
 from beacon_rl.files import write_json
 from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
-from beacon_rl.seeding import derive_seed
+from beacon_rl.seeding import VALIDATION_STREAM, derive_seed
 from beacon_rl.tasks import RowSpec, env_config
 from beacon_rl.trainers.checkpoint import export_policy, load_policy
 from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer, TrainerConfig
@@ -37,7 +37,6 @@ POLICY_FIELDS = tuple(
 TRAINER_FIELDS = tuple(f.name for f in dataclasses.fields(TrainerConfig))
 # period -> the fraction of `steps` it may take at most (a 100-step run validates every 100 steps)
 _PERIODS = {"warmup_steps": 0.1, "val_every": 1.0, "checkpoint_every": 1.0}
-VALIDATION_STREAM = 8  # derive_seed stream of the validation episodes' seed (collect 0-2, 7; evaluate 3-6)
 SELECTED, SELECTION_LOG = "selected.pt", "selection.json"
 
 

@@ -38,7 +38,7 @@ from beacon_rl.envs.latched_door import past_threshold
 from beacon_rl.envs.stalk_render import capsule_outlines
 from beacon_rl.experts.teleop_keys import DISCARD_KEYS, FINE_STEP, KEY_MAPS, QUIT_KEYS, TOGGLE_GRIP, key_table
 from beacon_rl.files import UserError
-from beacon_rl.seeding import derive_seed
+from beacon_rl.seeding import DEMO_FILTER_STREAM, ENV_SEED_STREAM, derive_seed
 from beacon_rl.tasks import env_config, make_recording_env, parse_k, record_keys, record_next_keys
 from beacon_rl.transforms.categorical_belief import CategoricalBelief
 
@@ -473,7 +473,9 @@ def make_teleop_session(
     if particles < 1:
         raise UserError(f"--particles must be >= 1, got {particles}")
     config = env_config(domain, parse_k(k, domain))
-    env = make_recording_env(domain, 1, config, derive_seed(seed, 0, 0), derive_seed(seed, 0, 1), particles)
+    env = make_recording_env(
+        domain, 1, config, derive_seed(seed, 0, ENV_SEED_STREAM), derive_seed(seed, 0, DEMO_FILTER_STREAM), particles
+    )
     info = {"seed": seed, "k": None if domain == "door" else (k or "1.0")}
     if domain == "stalk":
         info["particles"] = particles
