@@ -1,7 +1,7 @@
 """The latched door task (Table 2): its rows, demonstration set and env stack.
 
 Recording stack: LatchedDoorEnv + InitTracker + DoorTactile + DoorAttemptHistory +
-CategoricalBelief + DoorEvents ("replan_event", which a policy that re-plans on events reads). Feature groups (keys, size with the defaults n_bins = 12, window = 4):
+CategoricalBelief + DoorEvents (REPLAN_EVENT_KEY, which a policy that re-plans on events reads). Feature groups (keys, size with the defaults n_bins = 12, window = 4):
   P  "proprio"                        4   end-effector x, y (cm), wrist angle (deg), gripper closed
   T  "tactile"                        6   o_H, o_D, attempt_H, attempt_D, holds latch, holds handle
   H  "attempt_history"     6 window + 1   last attempts and outcomes with latch/handle angles,
@@ -26,6 +26,7 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 from beacon_rl.envs.latched_door import LatchedDoorConfig, LatchedDoorEnv
 from beacon_rl.tasks.row_spec import DemoSet, RowSpec
 from beacon_rl.transforms.categorical_belief import CategoricalBelief
+from beacon_rl.transforms.contact_events import REPLAN_EVENT_KEY  # a task attribute: tasks.eval_stack reads it
 from beacon_rl.transforms.door_features import EVENT_SIZE, DoorAttemptHistory, DoorEvents, DoorTactile
 
 # the keys of each feature group, in the order they enter the observation
@@ -63,7 +64,6 @@ def make_row(name: str, label: str = "", paper: dict | None = None) -> RowSpec:
 
 ROWS = tuple(make_row(name, label, paper) for name, (label, paper) in _PAPER.items())
 
-REPLAN_EVENT_KEY = "replan_event"
 EXTRA_KEYS = ("grasp", "latch_angle", "handle_angle", ("belief_info", "entropy"))
 EXTRA_NEXT_KEYS = ()
 # the DART sigma of the demonstrations by default (docs/door_levers.md: 0.1 helped every PTHB row measured)

@@ -1,7 +1,7 @@
 """The stalk alignment task (Table 1): its rows, demonstration sets and env stacks.
 
 Recording stack: StalkAlignEnv (its k) + InitTracker + StepCounter + ParticleBelief + GaussianSummary +
-the gripper-frame views (transforms/gripper_frame.py) + ContactEvents ("replan_event", which a policy
+the gripper-frame views (transforms/gripper_frame.py) + ContactEvents (REPLAN_EVENT_KEY, which a policy
 that re-plans on events reads). It computes every input any stalk row reads:
 gripper, contact, the particle set, the 27D world-frame Gaussian "belief", ("prior", "estimate"),
 ("truth", "state"), and their views relative to the gripper under "gripper_frame"; rows pick
@@ -16,7 +16,7 @@ from torchrl.envs import Compose, InitTracker, StepCounter, TransformedEnv
 from beacon_rl.envs.stalk_align import StalkAlignConfig, StalkAlignEnv
 from beacon_rl.files import UserError
 from beacon_rl.tasks.row_spec import DemoSet, RowSpec
-from beacon_rl.transforms.contact_events import ContactEvents
+from beacon_rl.transforms.contact_events import REPLAN_EVENT_KEY, ContactEvents  # the key: a task attribute
 from beacon_rl.transforms.gaussian_summary import GaussianSummary
 from beacon_rl.transforms.gripper_frame import GRIPPER_FRAME, GripperFrameGaussian, GripperFrameState
 from beacon_rl.transforms.particle_belief import ParticleBelief
@@ -64,7 +64,6 @@ EXTRA_KEYS = (
     ("belief_info", "ess"),
 )
 EXTRA_NEXT_KEYS = ("contacts",)
-REPLAN_EVENT_KEY = "replan_event"  # a touch (ContactEvents), for policies that re-plan on events
 # the DART sigma of the demonstrations by default: noise at 0.3 cost the policies insertions (docs/imitation_levers.md)
 ACTION_NOISE = 0.0
 

@@ -13,11 +13,13 @@ from tensordict import TensorDictBase
 from torchrl.data import Binary, Composite
 from torchrl.envs.transforms import Transform
 
+REPLAN_EVENT_KEY = "replan_event"  # a step's re-planning event (ContactEvents, door_features.DoorEvents)
+
 
 class ContactEvents(Transform):
     """Writes `out_key` (bool [1]): the gripper touched the stalk on this step ("contact" >= 0; False at reset)."""
 
-    def __init__(self, out_key: str = "replan_event"):
+    def __init__(self, out_key: str = REPLAN_EVENT_KEY):
         super().__init__(in_keys=["contact"], out_keys=[out_key])
         self.out_key = out_key
 

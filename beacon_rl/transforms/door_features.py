@@ -7,7 +7,7 @@
   handle angle) with the angles in degrees; zero rows until that many attempts happened.
   Only attempt steps enter the window: a per-step frame stack (CatFrames) would be
   flushed by the many steps spent moving, and the outcomes are what the history is for.
-- `DoorEvents`: "replan_event" bool [1], True on a step whose outcome a plan made before it
+- `DoorEvents`: REPLAN_EVENT_KEY bool [1], True on a step whose outcome a plan made before it
   could not foresee: the grasp changed (a part grasped or released) or an attempt (handle
   turn, pull) was made; the chunk executor can re-plan on it (modules/action_chunks.py).
 """
@@ -20,6 +20,7 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import Transform
 
 from beacon_rl.envs.latched_door import HANDLE, LATCH
+from beacon_rl.transforms.contact_events import REPLAN_EVENT_KEY
 
 _FLAGS = ("attempt_H", "o_H", "attempt_D", "o_D")
 EVENT_SIZE = 6
@@ -95,9 +96,9 @@ class DoorAttemptHistory(Transform):
 
 
 class DoorEvents(Transform):
-    """Writes "replan_event": the grasp changed or an attempt happened on this step (False at reset)."""
+    """Writes `out_key` (bool [1]): the grasp changed or an attempt happened on this step (False at reset)."""
 
-    def __init__(self, out_key: str = "replan_event"):
+    def __init__(self, out_key: str = REPLAN_EVENT_KEY):
         super().__init__(in_keys=["grasp", "attempt_H", "attempt_D"], out_keys=[out_key])
         self.out_key = out_key
 
