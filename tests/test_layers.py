@@ -1,4 +1,4 @@
-"""Imports only go down the layers of DESIGN.md, lazy (function-level) imports included."""
+"""Imports only go down the layers of docs/design.md, lazy (function-level) imports included."""
 
 import ast
 from pathlib import Path
@@ -21,6 +21,7 @@ LAYERS = (
     "cli",
 )
 PACKAGE = Path(beacon_rl.__file__).parent
+DESIGN = PACKAGE.parent / "docs" / "design.md"
 
 
 def _layer(module: str) -> int | None:
@@ -54,3 +55,7 @@ def test_the_check_sees_an_upward_import(tmp_path):
     (tmp_path / "beacon_rl" / "envs").mkdir(parents=True)
     (tmp_path / "beacon_rl" / "envs" / "bad.py").write_text("def f():\n    from beacon_rl.cli import main\n")
     assert upward_imports(tmp_path / "beacon_rl") == ["beacon_rl/envs/bad: imports beacon_rl.cli (cli is above envs)"]
+
+
+def test_the_design_notes_list_the_enforced_layers():
+    assert " < ".join(LAYERS) in DESIGN.read_text()

@@ -14,7 +14,7 @@ from beacon_rl.experiments.collect import collect
 from beacon_rl.tasks import DOOR_ROWS, STALK_ROWS, door, get_row, parse_k
 
 PARTICLES = 16
-# Table 1 input sizes (DESIGN.md): gripper 4 + contact 1 + belief
+# Table 1 input sizes (docs/design.md): gripper 4 + contact 1 + belief
 STALK_SIZES = {
     "init_estimate": 11,
     "belief_k1": 32,
