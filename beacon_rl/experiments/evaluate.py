@@ -60,6 +60,12 @@ DOOR_METRICS = (
 )
 
 
+def episode_seeds(seed: int, first: int, count: int) -> tuple[list[int], list[int], list[int]]:
+    """The env, filter and noise seeds of evaluation episodes first, ..., first + count - 1 of `seed`."""
+    ids = range(first, first + count)
+    return tuple([derive_seed(seed, i, stream) for i in ids] for stream in (ENV_STREAM, FILTER_STREAM, NOISE_STREAM))
+
+
 def run_first_episodes(
     make_env: Callable,
     make_policy: Callable,
@@ -86,12 +92,7 @@ def run_first_episodes(
     if workers < 1 or num_envs % workers:
         raise ValueError(f"workers must be >= 1 and divide the batch size B = {num_envs}, got {workers}")
 
-    def seeds(first: int, count: int) -> tuple[list[int], list[int], list[int]]:
-        ids = range(first, first + count)
-        return tuple(
-            [derive_seed(seed, i, stream) for i in ids] for stream in (ENV_STREAM, FILTER_STREAM, NOISE_STREAM)
-        )
-
+    seeds = functools.partial(episode_seeds, seed)
     out = []
     bar = tqdm(total=episodes, desc=desc, unit="ep", disable=not progress)
     for batch in range(math.ceil(episodes / num_envs)):
@@ -187,6 +188,11 @@ def _make_row_env(row: RowSpec, config, particles: int, policy_config, env_seeds
     return env
 
 
+def eval_next_keys(domain: str) -> tuple:
+    """The ("next", ...) entries an evaluated step keeps: the recorded ones and the belief entropy (METRICS)."""
+    return (*record_next_keys(domain), ENTROPY)
+
+
 def eval_env_factory(row: RowSpec, policy, config, particles: int = 1000) -> Callable:
     """make_env(env_seeds, filter_seeds, noise_seeds) building the row's eval stack (base env `config`) for
     `policy`; a partial of a module-level function, so worker processes can unpickle it."""
@@ -224,7 +230,7 @@ def evaluate_policy(
     def make_policy(_batch_seed):  # the policy's noise is keyed per episode by the eval env (NoiseKeys)
         return step_policy
 
-    next_keys = (*record_next_keys(row.domain), ENTROPY)
+    next_keys = eval_next_keys(row.domain)
     run = run_first_episodes(
         make_env,
         make_policy,
