@@ -3,8 +3,8 @@
 import pytest
 
 from beacon_rl.cli import train as train_cli
-from beacon_rl.data import row_dataset
 from beacon_rl.data.synthetic import synthetic_row_dataset
+from beacon_rl.experiments import training
 from beacon_rl.experiments.collect import collect
 from beacon_rl.tasks import RowSpec
 
@@ -29,7 +29,7 @@ def stalk_dataset(tmp_path_factory):
 def synthetic_row(monkeypatch):
     """`beacon train --row synthetic` trains on a small synthetic dataset (4 episodes x 8 steps), whatever --data."""
     ds = synthetic_row_dataset(episodes=4, steps_per_episode=8)
-    monkeypatch.setattr(row_dataset, "load_row_dataset", lambda data_dir, row, **horizons: ds)
+    monkeypatch.setattr(training, "load_row_dataset", lambda data_dir, row, **horizons: ds)
     synthetic = RowSpec("synthetic", "stalk", ("observation",), "none", "a synthetic row")
     monkeypatch.setattr(train_cli, "get_row", lambda name: synthetic)
     return ds

@@ -6,12 +6,11 @@ import argparse
 
 from beacon_rl.cli.arg_types import non_negative_int, positive_int
 from beacon_rl.cli.config_args import add_config_arguments, overrides
-from beacon_rl.data import row_dataset
-from beacon_rl.experiments.training import build_configs
+from beacon_rl.experiments.training import train_row
 from beacon_rl.files import UserError, check_output_folder, holds_json, to_json, write_json
 from beacon_rl.modules.diffusion_policy import SAMPLERS, DiffusionPolicyConfig
 from beacon_rl.tasks import get_row
-from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer, TrainerConfig
+from beacon_rl.trainers.diffusion_trainer import TrainerConfig
 from beacon_rl.trainers.loggers import LOGGERS, make_logger
 
 HELP = "train a row's diffusion policy (DDPM, EMA, checkpoints latest.pt / best.pt) on a demonstration folder"
@@ -62,24 +61,26 @@ def run(args: argparse.Namespace) -> int:
     latest = out / "latest.pt"
     if latest.exists() and not args.resume:
         raise UserError(f"{latest} exists: pass --resume to continue that run or choose another --out")
+    if args.resume and not latest.exists():
+        raise UserError(f"no checkpoint at {latest}")
+
+    def start(trainer):  # after the resume and the --stop-at check: a refused run writes nothing
+        out.mkdir(parents=True, exist_ok=True)
+        trainer.logger = make_logger(args.logger, out, exp_name=f"{args.row}_seed{trainer.config.seed}")
+        config = {
+            "row": trainer.dataset.row,
+            "policy": trainer.policy_config.to_dict(),
+            "trainer": trainer.config.to_dict(),
+            "parameters": trainer.policy.num_parameters(),
+        }
+        write_json(out / "config.json", config)
+
+    def end(summary):
+        write_json(out / "train_summary.json", summary)
+        print(to_json(summary, indent=None))
+
     given = overrides(args, TRAINER_FLAGS + POLICY_FLAGS)
-    horizons = {k: given[k] for k in ("obs_horizon", "pred_horizon") if k in given}
-    dataset = row_dataset.load_row_dataset(args.data, row, **horizons)
-    policy_config, trainer_config = build_configs(row, dataset, given)
-    trainer = DiffusionTrainer(dataset, policy_config, trainer_config, out)
-    if args.resume:
-        trainer.resume(latest)
-    trainer.end_step(args.stop_at)  # a --stop-at before the resumed step fails here, before any write
-    out.mkdir(parents=True, exist_ok=True)
-    trainer.logger = make_logger(args.logger, out, exp_name=f"{args.row}_seed{trainer_config.seed}")
-    config = {
-        "row": dataset.row,
-        "policy": policy_config.to_dict(),
-        "trainer": trainer_config.to_dict(),
-        "parameters": trainer.policy.num_parameters(),
-    }
-    write_json(out / "config.json", config)
-    summary = trainer.fit(stop_at=args.stop_at, progress=not args.no_progress)
-    write_json(out / "train_summary.json", summary)
-    print(to_json(summary, indent=None))
+    train_row(
+        row, args.data, out, given, progress=not args.no_progress, stop_at=args.stop_at, on_start=start, on_end=end
+    )
     return 0

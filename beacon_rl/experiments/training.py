@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -92,17 +93,31 @@ def train_row(
     logger=None,
     progress: bool = True,
     selection: RolloutSelection | None = None,
+    stop_at: int | None = None,
+    on_start: Callable[[DiffusionTrainer], None] | None = None,
+    on_end: Callable[[dict], None] | None = None,
 ) -> Path:
     """Train (or resume from out/latest.pt) the row's policy on the dataset folder `data`; returns the
-    checkpoint to evaluate: out/selected.pt under a `selection` (log: out/selection.json), else latest.pt."""
+    checkpoint to evaluate: out/selected.pt under a `selection` (log: out/selection.json), else latest.pt.
+
+    Without a selection, `stop_at` stops after that step (keeping the schedule of `steps`) and
+    on_end(summary) gets the trainer's summary. on_start(trainer) runs after the resume and the `stop_at`
+    check, before anything is written (`beacon train` opens its logger and writes its config there)."""
+    if selection is not None and stop_at is not None:
+        raise ValueError("stop_at stops a run without a selection; a selection stops at its candidates' steps")
     horizons = {k: overrides[k] for k in ("obs_horizon", "pred_horizon") if k in overrides}
     dataset = load_row_dataset(data, row, **horizons)
     policy_config, trainer_config = build_configs(row, dataset, overrides)
     trainer = DiffusionTrainer(dataset, policy_config, trainer_config, out, logger)
     if (out / "latest.pt").exists():
         trainer.resume(out / "latest.pt")
+    trainer.end_step(stop_at)  # a stop_at before the resumed step fails here, before any write
+    if on_start is not None:
+        on_start(trainer)
     if selection is None:
-        trainer.fit(progress=progress)
+        summary = trainer.fit(stop_at=stop_at, progress=progress)
+        if on_end is not None:
+            on_end(summary)
         return out / "latest.pt"
     log = json.loads((out / SELECTION_LOG).read_text()) if (out / SELECTION_LOG).exists() else {"candidates": []}
     done = {c["step"] for c in log["candidates"]}

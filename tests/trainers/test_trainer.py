@@ -7,7 +7,9 @@ import pytest
 import torch
 
 from beacon_rl import cli
+from beacon_rl.cli import train as train_cli
 from beacon_rl.data.synthetic import synthetic_row_dataset
+from beacon_rl.experiments.training import train_row
 from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
 from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 from beacon_rl.trainers.diffusion_trainer import (
@@ -217,3 +219,22 @@ def test_beacon_train_cli_writes_checkpoints_logs_and_resumes(tmp_path, syntheti
     loss_csv = out / "synthetic_seed0" / "scalars" / "loss.csv"
     assert [line.split(",")[0] for line in loss_csv.read_text().splitlines()] == ["2", "4"]
     assert (out / "synthetic_seed0" / "scalars" / "val_loss.csv").exists()
+
+
+def test_beacon_train_is_train_row_plus_its_run_folder(tmp_path, synthetic_row, monkeypatch):
+    """One training path: the command hands its row, data, overrides and --stop-at to train_row."""
+    calls = []
+
+    def spy(*args, **kwargs):
+        calls.append((args[0].name, kwargs["stop_at"]))
+        return train_row(*args, **kwargs)
+
+    monkeypatch.setattr(train_cli, "train_row", spy)
+    out = tmp_path / "run"
+    argv = ["train", "--data", str(tmp_path), "--row", "synthetic", "--out", str(out), "--steps", "2"]
+    argv += ["--batch-size", "8", "--down-dims", "16", "32", "--logger", "none", "--no-progress"]
+    assert cli.main(argv + ["--stop-at", "1"]) == 0 and calls == [("synthetic", 1)]
+    assert read_checkpoint(out / "latest.pt")["step"] == 1 and (out / "train_summary.json").exists()
+    fresh = [a if a != str(out) else str(tmp_path / "fresh") for a in argv]
+    assert cli.main(fresh + ["--resume"]) == 2 and not (tmp_path / "fresh").exists()  # no run to resume
+    assert calls == [("synthetic", 1)]
