@@ -34,7 +34,7 @@ from beacon_rl.experiments.calibration import FAILURES, as_stalk_state, failure_
 from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
 from beacon_rl.experiments.stats import rate_with_interval, running_mean_std
 from beacon_rl.files import UserError
-from beacon_rl.seeding import derive_seed
+from beacon_rl.seeding import ENV_STREAM, FILTER_STREAM, NOISE_STREAM, POLICY_STREAM, SHOWCASE_STREAM, derive_seed
 from beacon_rl.tasks import RowSpec, env_config, record_next_keys
 from beacon_rl.tasks.eval_stack import eval_policy, make_eval_env
 from beacon_rl.tasks.stalk import DEFAULT_FILTER, LEGACY_FILTER
@@ -69,9 +69,12 @@ DOOR_METRICS = (
 )
 # ("next", ...) keys an evaluation keeps besides the recorded ones, for the failure classes
 FINAL_KEYS = {"stalk": ("belief", "gripper", ("truth", "state")), "door": ()}
-# seed streams of an evaluation episode (env, filter, policy noise) or batch (a policy's own generator,
-# the showcase); collect.derive_seed uses 0-2 for the demonstrations
-ENV_STREAM, FILTER_STREAM, POLICY_STREAM, SHOWCASE_STREAM, NOISE_STREAM = 3, 4, 5, 6, 7
+
+
+def episode_seeds(seed: int, first: int, count: int) -> tuple[list[int], list[int], list[int]]:
+    """The env, filter and noise seeds of evaluation episodes first, ..., first + count - 1 of `seed`."""
+    ids = range(first, first + count)
+    return tuple([derive_seed(seed, i, stream) for i in ids] for stream in (ENV_STREAM, FILTER_STREAM, NOISE_STREAM))
 
 
 def run_first_episodes(
@@ -100,12 +103,7 @@ def run_first_episodes(
     if workers < 1 or num_envs % workers:
         raise ValueError(f"workers must be >= 1 and divide the batch size B = {num_envs}, got {workers}")
 
-    def seeds(first: int, count: int) -> tuple[list[int], list[int], list[int]]:
-        ids = range(first, first + count)
-        return tuple(
-            [derive_seed(seed, i, stream) for i in ids] for stream in (ENV_STREAM, FILTER_STREAM, NOISE_STREAM)
-        )
-
+    seeds = functools.partial(episode_seeds, seed)
     out = []
     bar = tqdm(total=episodes, desc=desc, unit="ep", disable=not progress)
     for batch in range(math.ceil(episodes / num_envs)):
@@ -218,6 +216,12 @@ def _make_row_env(
     return env
 
 
+def eval_next_keys(domain: str) -> tuple:
+    """The ("next", ...) entries an evaluated step keeps: the recorded ones, the belief entropy and the final
+    state the failure classes read (METRICS)."""
+    return (*record_next_keys(domain), ENTROPY, *FINAL_KEYS[domain])
+
+
 def eval_env_factory(
     row: RowSpec, policy, config, particles: int = 1000, belief_filter: str = DEFAULT_FILTER
 ) -> Callable:
@@ -259,7 +263,7 @@ def evaluate_policy(
     def make_policy(_batch_seed):  # the policy's noise is keyed per episode by the eval env (NoiseKeys)
         return step_policy
 
-    next_keys = (*record_next_keys(row.domain), ENTROPY, *FINAL_KEYS[row.domain])
+    next_keys = eval_next_keys(row.domain)
     run = run_first_episodes(
         make_env,
         make_policy,

@@ -48,6 +48,7 @@ from beacon_rl.experiments.evaluate import (
     ENTROPY,
     METRICS,
     Evaluation,
+    checkpoint_filter,
     entropy_trace,
     evaluate_policy,
     format_table,
@@ -60,7 +61,7 @@ from beacon_rl.experiments.training import RolloutSelection, train_row
 from beacon_rl.experts import make_demonstrator, make_scripted_policy
 from beacon_rl.files import write_json
 from beacon_rl.tasks import DEMO_SETS, DOMAIN_ROWS, ROWS, env_config, make_recording_env, parse_k, record_next_keys
-from beacon_rl.trainers.checkpoint import load_policy
+from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 from beacon_rl.trainers.loggers import finish, log_run, make_logger
 from beacon_rl.transforms.noise_keys import NoiseKeys
 
@@ -430,9 +431,9 @@ def evaluate_stage(
         seed,
         config,
         num_envs=preset.envs,
-        particles=preset.particles,
         showcase=showcase,
         progress=progress,
+        **checkpoint_filter(read_checkpoint(checkpoint)),
     )
     seed_dir = out / "rows" / name / f"seed{training_seed}"
     seed_dir.mkdir(parents=True, exist_ok=True)
@@ -457,8 +458,8 @@ def ablation_stage(checkpoint: Path, k: str, preset: Preset, seed: int, progress
         seed,
         _config("stalk", preset, k),
         num_envs=preset.envs,
-        particles=preset.particles,
         progress=progress,
+        **checkpoint_filter(read_checkpoint(checkpoint)),
     )
 
 

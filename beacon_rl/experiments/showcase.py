@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from beacon_rl.experiments.evaluate import evaluate_policy, format_table, save_videos
+from beacon_rl.experiments.evaluate import checkpoint_filter, evaluate_policy, format_table, save_videos
 from beacon_rl.files import write_json
 from beacon_rl.tasks import env_config, get_row
 
@@ -27,17 +27,27 @@ def pretrained_checkpoint(domain: str) -> Path:
 
 
 def showcase_pretrained(args: argparse.Namespace) -> int:
-    from beacon_rl.trainers.checkpoint import load_policy
+    from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 
     row = get_row(BEACON_ROW[args.domain])
+    checkpoint = pretrained_checkpoint(args.domain)
     # DDIM-10: 10 network calls per chunk where DDPM-100 makes 100 (timings: docs/benchmarks.md)
-    policy = load_policy(pretrained_checkpoint(args.domain), row=row.name, sampler="ddim", num_inference_steps=10)
+    policy = load_policy(checkpoint, row=row.name, sampler="ddim", num_inference_steps=10)
+    stalk_filter = checkpoint_filter(read_checkpoint(checkpoint)) if args.domain == "stalk" else {}
     config = env_config(args.domain, 1.0 if args.domain == "stalk" else None)
     print(
         f"beacon demo: the pretrained {row.name} policy ({row.label}) on {args.envs} {args.domain} episodes, seed {args.seed}"
     )
     ev = evaluate_policy(
-        row, policy, args.envs, args.seed, config, num_envs=args.envs, showcase=args.videos, progress=True
+        row,
+        policy,
+        args.envs,
+        args.seed,
+        config,
+        num_envs=args.envs,
+        showcase=args.videos,
+        progress=True,
+        **stalk_filter,
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
