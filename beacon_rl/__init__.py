@@ -107,8 +107,9 @@ def rollout(policy: Pretrained, env):
     and the evaluator's metrics over them: an experiments.evaluate.Evaluation (metrics, episodes)."""
     import torch
 
-    from beacon_rl.experiments.evaluate import METRICS, Evaluation, eval_next_keys
+    from beacon_rl.experiments.evaluate import Evaluation, eval_next_keys
     from beacon_rl.experiments.rollouts import first_episodes
+    from beacon_rl.tasks import get_task
     from beacon_rl.tasks.eval_stack import eval_policy
 
     domain = policy.row.domain
@@ -116,4 +117,4 @@ def rollout(policy: Pretrained, env):
         episodes = first_episodes(
             env, eval_policy(policy.policy, policy.row), keys=None, next_keys=eval_next_keys(domain)
         )
-    return Evaluation(METRICS[domain](episodes), episodes, [])
+    return Evaluation(get_task(domain).metrics(episodes), episodes, [])

@@ -23,10 +23,9 @@ import time
 import torch
 from timing import cpu_model  # benchmarks/timing.py (run as scripts)
 
-from beacon_rl.experiments.calibration import belief_mean_state, nees, over_bounds, truth_beaten
-from beacon_rl.experts import make_demonstrator
 from beacon_rl.seeding import derive_seed
-from beacon_rl.tasks import env_config, make_recording_env
+from beacon_rl.tasks import env_config, make_demonstrator, make_recording_env
+from beacon_rl.tasks.calibration import belief_mean_state, nees, over_bounds, truth_beaten
 from beacon_rl.tasks.stalk import BELIEF_FILTERS
 from beacon_rl.transforms import ParticleBelief
 

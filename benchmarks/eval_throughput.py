@@ -20,9 +20,9 @@ import torch
 from timing import cpu_model  # benchmarks/timing.py (run as scripts)
 
 from beacon_rl.experiments.evaluate import checkpoint_particles, eval_env_factory, evaluate_policy
-from beacon_rl.experiments.showcase import BEACON_ROW, pretrained_checkpoint
+from beacon_rl.experiments.showcase import pretrained_checkpoint
 from beacon_rl.seeding import env_seeds
-from beacon_rl.tasks import env_config, get_row
+from beacon_rl.tasks import env_config, get_row, get_task, task_names
 from beacon_rl.tasks.eval_stack import eval_policy
 from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 
@@ -45,7 +45,7 @@ class QueryTimer:
 
 def time_rollout(domain: str, fast: bool, envs: int, steps: int, seed: int) -> dict[str, float]:
     path = pretrained_checkpoint(domain)
-    row = get_row(BEACON_ROW[domain])
+    row = get_row(get_task(domain).showcase_row)
     policy = load_policy(path, row=row.name)
     policy.fast = fast
     timer = QueryTimer(policy)
@@ -64,7 +64,7 @@ def time_rollout(domain: str, fast: bool, envs: int, steps: int, seed: int) -> d
 
 def time_evaluation(domain: str, fast: bool, episodes: int, envs: int, seed: int) -> float:
     path = pretrained_checkpoint(domain)
-    row = get_row(BEACON_ROW[domain])
+    row = get_row(get_task(domain).showcase_row)
     policy = load_policy(path, row=row.name)
     policy.fast = fast
     t0 = time.perf_counter()
@@ -74,7 +74,7 @@ def time_evaluation(domain: str, fast: bool, episodes: int, envs: int, seed: int
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--domain", choices=sorted(BEACON_ROW), default="stalk")
+    parser.add_argument("--domain", choices=sorted(task_names()), default="stalk")
     parser.add_argument("--envs", type=int, default=50, help="batch size B of the eval env")
     parser.add_argument("--steps", type=int, default=40, help="timed env steps of the rollout")
     parser.add_argument("--episodes", type=int, default=0, help="also time an N-episode evaluation per path")
@@ -88,7 +88,7 @@ def main() -> None:
         r = time_rollout(args.domain, fast, args.envs, args.steps, args.seed)
         rates[label] = args.envs * args.steps / r["wall"]
         print(
-            f"{args.domain} {BEACON_ROW[args.domain]} ({r['sampler']}), B = {args.envs}, {args.steps} steps, {label:9s}: "
+            f"{args.domain} {get_task(args.domain).showcase_row} ({r['sampler']}), B = {args.envs}, {args.steps} steps, {label:9s}: "
             f"{rates[label]:7.1f} env-steps/s; policy {r['policy']:.2f} s over {r['queries']} queries, "
             f"env + filter + transforms {r['wall'] - r['policy']:.2f} s"
         )

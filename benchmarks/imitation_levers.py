@@ -27,8 +27,7 @@ from beacon_rl.data.row_dataset import load_row_dataset
 from beacon_rl.experiments.collect import collect
 from beacon_rl.experiments.evaluate import evaluate_policy
 from beacon_rl.experiments.training import build_configs, validation_seed
-from beacon_rl.experts import DEMONSTRATORS
-from beacon_rl.tasks import ROWS, env_config, stalk
+from beacon_rl.tasks import ROWS, env_config, get_task, stalk
 from beacon_rl.tasks.row_spec import RowSpec
 from beacon_rl.trainers.checkpoint import load_policy
 from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer
@@ -51,7 +50,7 @@ def _untimed(config, seed):
     return BeliefStalkExpert(config, seed=seed, commit_after=None)
 
 
-DEMONSTRATORS["stalk", "belief_untimed"] = _untimed
+get_task("stalk").demonstrators["belief_untimed"] = _untimed
 G = stalk
 LEVER_ROWS = {
     **{name: ROWS[name] for name in ("beacon", "beacon_world", "privileged")},

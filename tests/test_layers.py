@@ -15,8 +15,8 @@ LAYERS = (
     "modules",
     "data",
     "trainers",
+    "experts",  # scripted demonstrators and the teleop GUI: what a task carries (tasks/)
     "tasks",
-    "experts",
     "experiments",
     "cli",
 )

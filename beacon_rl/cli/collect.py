@@ -6,9 +6,8 @@ import argparse
 
 from beacon_rl.cli.arg_types import k_spec, non_negative_float, non_negative_int, positive_int
 from beacon_rl.experiments.collect import collect
-from beacon_rl.experts import DEMONSTRATORS
 from beacon_rl.files import UserError
-from beacon_rl.tasks import DOMAINS, task
+from beacon_rl.tasks import get_task, task_names
 from beacon_rl.tasks.stalk import BELIEF_FILTERS, DEFAULT_FILTER
 
 HELP = "record scripted demonstrations (one domain, one demonstrator) into a dataset folder"
@@ -16,12 +15,11 @@ HELP = "record scripted demonstrations (one domain, one demonstrator) into a dat
 
 def _demonstrators_help() -> str:
     """The registered demonstrators by domain, e.g. 'belief | privileged (stalk); belief | oracle (door)'."""
-    by_domain = {d: " | ".join(sorted(n for dom, n in DEMONSTRATORS if dom == d)) for d in DOMAINS}
-    return "; ".join(f"{names} ({domain})" for domain, names in by_domain.items())
+    return "; ".join(f"{' | '.join(sorted(get_task(d).demonstrators))} ({d})" for d in task_names())
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--domain", choices=DOMAINS, required=True)
+    parser.add_argument("--domain", choices=task_names(), required=True)
     parser.add_argument("--demonstrator", required=True, help=_demonstrators_help())
     parser.add_argument("--episodes", type=positive_int, required=True, help="N episodes to store")
     parser.add_argument("--seed", type=non_negative_int, default=0)
@@ -50,16 +48,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="SIGMA",
         help="execute the demonstrator's motion + N(0, (SIGMA * max step)^2) and store its clean action as the label "
-        f"(default: {', '.join(f'{d} {task(d).ACTION_NOISE:g}' for d in DOMAINS)})",
+        f"(default: {', '.join(f'{d} {get_task(d).action_noise:g}' for d in task_names())})",
     )
     parser.add_argument("--overwrite", action="store_true", help="replace the dataset in --out (only a dataset)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
-    for flag, value in (("--particles", args.particles), ("--belief-filter", args.belief_filter)):
-        if args.domain == "door" and value is not None:
-            raise UserError(f"{flag} sets the stalk's particle filter; the door's belief has none")
+    for name in get_task(args.domain).unused_settings(particles=args.particles, belief_filter=args.belief_filter):
+        flag = "--" + name.replace("_", "-")
+        raise UserError(f"{flag} sets the stalk's particle filter; the {args.domain}'s belief has none")
     manifest = collect(
         args.domain,
         args.demonstrator,

@@ -8,7 +8,7 @@ import dataclasses
 from beacon_rl.cli.arg_types import k_spec, non_negative_int, positive_int
 from beacon_rl.experiments.evaluate import checkpoint_filter, evaluate_policy, format_table, save_videos
 from beacon_rl.files import UserError, check_output_folder, holds_json, write_json
-from beacon_rl.tasks import env_config, get_row, parse_k
+from beacon_rl.tasks import get_row, get_task
 from beacon_rl.tasks.stalk import BELIEF_FILTERS
 from beacon_rl.trainers.loggers import LOGGERS, log_run, make_logger
 
@@ -80,15 +80,16 @@ def run(args: argparse.Namespace) -> int:
     out = check_output_folder(args.out, holds_json("config.json", "row"), "run")
     state = read_checkpoint(args.checkpoint)
     row = get_row(state["row"])
-    k = parse_k(args.k, row.domain)
+    task = get_task(row.domain)
+    k = task.k(args.k)
     sampler = args.sampler or state["policy_config"]["sampler"]
     if args.inference_steps is not None and sampler != "ddim":
         raise UserError(
             f"--inference-steps sets DDIM's step count; {args.checkpoint} samples with {sampler} (add --sampler ddim)"
         )
-    for flag, value in (("--particles", args.particles), ("--belief-filter", args.belief_filter)):
-        if value is not None and row.domain != "stalk":
-            raise UserError(f"{flag} sets the stalk's particle filter; row {row.name!r} is a {row.domain} row")
+    for name in task.unused_settings(particles=args.particles, belief_filter=args.belief_filter):
+        flag = "--" + name.replace("_", "-")
+        raise UserError(f"{flag} sets the stalk's particle filter; row {row.name!r} is a {row.domain} row")
     policy = load_policy(
         args.checkpoint,
         sampler=args.sampler,
@@ -96,12 +97,12 @@ def run(args: argparse.Namespace) -> int:
         action_horizon=args.action_horizon,
         replan_on_events=args.replan_on_events,
     )
-    stalk_filter = checkpoint_filter(state)
-    if args.particles is not None:
-        stalk_filter["particles"] = args.particles
-    if args.belief_filter is not None:
-        stalk_filter["belief_filter"] = args.belief_filter
-    config = env_config(row.domain, k)
+    recorded = checkpoint_filter(state)
+    settings = task.recording_settings(
+        particles=recorded["particles"] if args.particles is None else args.particles,
+        belief_filter=recorded["belief_filter"] if args.belief_filter is None else args.belief_filter,
+    )
+    config = task.env_config(k)
     if args.max_steps is not None:
         config = dataclasses.replace(config, max_steps=args.max_steps)
     result = evaluate_policy(
@@ -114,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         showcase=args.videos,
         progress=not args.no_progress,
         workers=args.workers,
-        **stalk_filter,
+        **settings,
     )
     metrics = result.metrics
     out.mkdir(parents=True, exist_ok=True)
@@ -127,8 +128,8 @@ def run(args: argparse.Namespace) -> int:
         "max_steps": config.max_steps,
         "envs": args.envs,
         "workers": args.workers,
-        "particles": stalk_filter["particles"] if row.domain == "stalk" else None,
-        "belief_filter": stalk_filter["belief_filter"] if row.domain == "stalk" else None,
+        "particles": settings.get("particles"),
+        "belief_filter": settings.get("belief_filter"),
         "sampler": policy.config.sampler,
         "inference_steps": policy.config.num_inference_steps,
         "action_horizon": policy.config.action_horizon,

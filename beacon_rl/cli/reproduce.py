@@ -8,7 +8,7 @@ import dataclasses
 from beacon_rl.cli.arg_types import non_negative_int, positive_int
 from beacon_rl.experiments.reproduce import PRESETS, STALK_BELIEF_DEMONSTRATORS, Preset, reproduce
 from beacon_rl.files import UserError, check_output_folder, holds_json
-from beacon_rl.tasks import DOMAIN_ROWS
+from beacon_rl.tasks import task_names
 from beacon_rl.trainers.loggers import LOGGERS
 
 BACKENDS = ("local", "ray")
@@ -16,7 +16,7 @@ HELP = "run a domain's whole experiment: collect demos, train and evaluate every
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--domain", choices=sorted(DOMAIN_ROWS), required=True)
+    parser.add_argument("--domain", choices=sorted(task_names()), required=True)
     parser.add_argument("--quick", action="store_true", help="the quick preset (< 15 min on 2 cores); see README")
     parser.add_argument("--out", required=True, help="reproduction folder: new, empty, or a reproduction to continue")
     parser.add_argument(

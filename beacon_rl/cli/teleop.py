@@ -10,13 +10,13 @@ import argparse
 from beacon_rl.cli.arg_types import k_spec, non_negative_int, positive_int
 from beacon_rl.experts.teleop_keys import key_help
 from beacon_rl.files import UserError
-from beacon_rl.tasks import DOMAINS
+from beacon_rl.tasks import get_task, task_names
 
 HELP = "record human demonstrations with a keyboard teleoperation window (stalk or door)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--domain", choices=DOMAINS, required=True)
+    parser.add_argument("--domain", choices=[d for d in task_names() if get_task(d).teleop_view], required=True)
     parser.add_argument(
         "--out", required=True, help="dataset folder (new, empty or a human dataset); kept episodes are appended"
     )
@@ -37,7 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--show-truth", action="store_true", help="draw the hidden stalk / the door's unlock state")
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = "\n".join(
-        f"keys ({domain}):\n" + "\n".join("  " + line for line in key_help(domain)) for domain in DOMAINS
+        f"keys ({domain}):\n" + "\n".join("  " + line for line in key_help(get_task(domain).teleop_keys))
+        for domain in task_names()
+        if get_task(domain).teleop_view
     )
 
 
@@ -46,11 +48,11 @@ def run(args: argparse.Namespace) -> int:
 
     from beacon_rl.experts.teleop import WINDOW_SIZE, make_teleop_session, pygame_events
 
-    if args.domain == "door" and args.particles is not None:
-        raise UserError("--particles sets the stalk's particle filter; the door's belief has none")
-    particles = 1000 if args.particles is None else args.particles
+    task = get_task(args.domain)
+    if task.unused_settings(particles=args.particles):
+        raise UserError(f"--particles sets the stalk's particle filter; the {args.domain}'s belief has none")
     session = make_teleop_session(
-        args.domain, args.out, args.seed, args.k, particles, args.show_truth, keep_failed=args.keep_failed
+        task, args.out, args.seed, args.k, args.particles, args.show_truth, keep_failed=args.keep_failed
     )
     screen = pygame.display.set_mode(WINDOW_SIZE)
     pygame.display.set_caption(f"beacon teleop: {args.domain} -> {args.out}")

@@ -9,7 +9,7 @@ from beacon_rl.cli.config_args import add_config_arguments, overrides
 from beacon_rl.experiments.training import train_row
 from beacon_rl.files import UserError, check_output_folder, holds_json, to_json, write_json
 from beacon_rl.modules.diffusion_policy import SAMPLERS, DiffusionPolicyConfig
-from beacon_rl.tasks import get_row
+from beacon_rl.tasks import ROWS, get_row
 from beacon_rl.trainers.diffusion_trainer import TrainerConfig
 from beacon_rl.trainers.loggers import LOGGERS, make_logger
 
@@ -20,7 +20,7 @@ POLICY_FLAGS = ("obs_horizon", "pred_horizon", "action_horizon", "down_dims", "s
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="dataset folder written by `beacon collect`")
-    parser.add_argument("--row", required=True, help="table row name (e.g. beacon, init_estimate, PTHB)")
+    parser.add_argument("--row", required=True, help=f"table row name: {', '.join(ROWS)}")
     parser.add_argument(
         "--out", required=True, help="run folder for checkpoints, config and logs: new, empty or a run of ours"
     )

@@ -17,21 +17,13 @@ import torch
 from tqdm import tqdm
 
 from beacon_rl.data.dataset_store import check_dataset_output, write_dataset
-from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
-from beacon_rl.experts import make_demonstrator
+from beacon_rl.experiments.rollouts import first_episodes
 from beacon_rl.experts.action_noise import EXPERT_ACTION, ActionNoise, as_labelled
 from beacon_rl.files import UserError
 from beacon_rl.seeding import DEMO_FILTER_STREAM, DEMONSTRATOR_STREAM, ENV_SEED_STREAM, NOISE_STREAM, derive_seed
-from beacon_rl.tasks import (
-    DOMAINS,
-    env_config,
-    make_recording_env,
-    parse_k,
-    record_keys,
-    record_next_keys,
-    task,
-)
-from beacon_rl.tasks.stalk import DEFAULT_FILTER, check_belief_filter
+from beacon_rl.tasks import env_config, get_task, make_recording_env
+from beacon_rl.tasks.stalk import DEFAULT_FILTER
+from beacon_rl.tasks.stats import episode_outcomes
 
 MAX_RUNS_PER_EPISODE = 10  # give up when the demonstrator needs more than this many runs per kept episode
 
@@ -55,20 +47,18 @@ def collect(
 
     Every setting and `out` are checked before the first episode runs (UserError): `out` must be
     new, empty or (with `overwrite`) a dataset; `particles` and `belief_filter` (the settings' name) are the stalk
-    filter's (the door has none);
-    `action_noise` None: the domain's default (tasks: ACTION_NOISE)."""
-    if domain not in DOMAINS:
-        raise UserError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAINS)}")
+    filter's (a task takes the recording settings it names: the door none);
+    `action_noise` None: the domain's default (Task.action_noise)."""
+    task = get_task(domain)
     if episodes < 1 or envs < 1 or particles < 1:
         raise UserError(f"--episodes, --envs and --particles must be >= 1, got {episodes}, {envs}, {particles}")
     out = check_dataset_output(out, replace=overwrite)
-    action_noise = task(domain).ACTION_NOISE if action_noise is None else action_noise
+    action_noise = task.action_noise if action_noise is None else action_noise
     if not action_noise >= 0:
         raise UserError(f"--action-noise must be >= 0, got {action_noise}")
-    k_value = parse_k(k, domain)
-    config = env_config(domain, k_value)
-    make_demonstrator(domain, demonstrator, config)  # an unknown name fails before any episode runs
-    check_belief_filter(belief_filter)
+    config = env_config(domain, task.k(k))
+    task.make_demonstrator(demonstrator, config)  # an unknown name fails before any episode runs
+    settings = task.recording_settings(particles=particles, belief_filter=belief_filter)
 
     kept, outcomes, lengths, discarded, batch = [], [], [], 0, 0
     bar = tqdm(total=episodes, desc=f"collect {domain}/{demonstrator}", unit="ep", disable=not progress)
@@ -89,14 +79,14 @@ def collect(
             particles,
             belief_filter,
         )
-        policy = make_demonstrator(domain, demonstrator, config, derive_seed(seed, batch, DEMONSTRATOR_STREAM))
-        keys = record_keys(domain)
+        policy = task.make_demonstrator(demonstrator, config, derive_seed(seed, batch, DEMONSTRATOR_STREAM))
+        keys = task.record_keys()
         if action_noise > 0:
             bounds = env.action_spec.space
             policy = ActionNoise(policy, action_noise, bounds.low, bounds.high, derive_seed(seed, batch, NOISE_STREAM))
             keys = (*keys, EXPERT_ACTION)
         with torch.no_grad():
-            run = first_episodes(env, policy, keys=keys, next_keys=record_next_keys(domain), progress=bar)
+            run = first_episodes(env, policy, keys=keys, next_keys=task.record_next_keys(), progress=bar)
         env.close()
         if action_noise > 0:
             run = [as_labelled(episode) for episode in run]
@@ -121,13 +111,13 @@ def collect(
         "demonstrator": demonstrator,
         "source": "scripted",
         "seed": seed,
-        "k": None if domain == "door" else (k or "1.0"),
+        "k": task.recorded_k(k),
         "envs": envs,
         "keep_failed": keep_failed,
         "action_noise": action_noise,
         "discarded": discarded,
         "episodes_run": len(outcomes),
-        **({"particles": particles, "belief_filter": belief_filter} if domain == "stalk" else {}),
+        **settings,
         "expert": stats,
     }
     return write_dataset(out, kept, info)

@@ -9,14 +9,14 @@ episodes whatever the batch size B and the number of worker processes (up to flo
 order, which may depend on torch's thread count), never those of the demonstrations recorded with
 that seed.
 
-Metrics (metrics.json), over the N episodes, at each one's last step:
+Metrics (metrics.json: the task's, Task.metrics), over the N episodes, at each one's last step:
 - stalk: success and insertion rates with 95% Wilson intervals, steps, the final dist_cm and
   align_deg (of every episode, deployed or not), contact onsets, and the belief entropy
   (GaussianSummary's h): its per-step mean over the episodes still running (index 0 = reset)
   and its mean at each episode's end; where the failures come from (calibration.failure_classes:
   never deployed, deployed on a wrong belief, deployed off its own belief), as shares of all episodes;
 - door: success rate with its interval, steps (T_exec), final dtheta_H / dtheta_L, n_grasp;
-- both: each episode's success (0 / 1, in episode order), for paired comparisons of rows on the same episodes.
+- every task: each episode's success (0 / 1, in episode order), for paired comparisons of rows on the same episodes.
 """
 
 from __future__ import annotations
@@ -30,45 +30,13 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from beacon_rl.experiments.calibration import FAILURES, as_stalk_state, failure_classes
-from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
-from beacon_rl.experiments.stats import rate_with_interval, running_mean_std
+from beacon_rl.experiments.rollouts import first_episodes
 from beacon_rl.files import UserError
 from beacon_rl.seeding import ENV_STREAM, FILTER_STREAM, NOISE_STREAM, POLICY_STREAM, SHOWCASE_STREAM, derive_seed
-from beacon_rl.tasks import RowSpec, env_config, record_next_keys
+from beacon_rl.tasks import RowSpec, env_config, get_row, get_task, record_next_keys
 from beacon_rl.tasks.eval_stack import eval_policy, make_eval_env
 from beacon_rl.tasks.stalk import DEFAULT_FILTER, LEGACY_FILTER
-
-ENTROPY = ("belief_info", "entropy")
-STALK_METRICS = (
-    "episodes",
-    "success_rate",
-    "success_ci95",
-    "insertion_rate",
-    "insertion_ci95",
-    "steps_mean",
-    "dist_cm_mean",
-    "align_deg_mean",
-    "contacts_mean",
-    "entropy_per_step",
-    "entropy_final_mean",
-    "never_deployed_rate",
-    "belief_wrong_rate",
-    "motor_rate",
-    "success_per_episode",
-)
-DOOR_METRICS = (
-    "episodes",
-    "success_rate",
-    "success_ci95",
-    "steps_mean",
-    "dtheta_H_mean",
-    "dtheta_L_mean",
-    "n_grasp_mean",
-    "success_per_episode",
-)
-# ("next", ...) keys an evaluation keeps besides the recorded ones, for the failure classes
-FINAL_KEYS = {"stalk": ("belief", "gripper", ("truth", "state")), "door": ()}
+from beacon_rl.tasks.task import ENTROPY
 
 
 def episode_seeds(seed: int, first: int, count: int) -> tuple[list[int], list[int], list[int]]:
@@ -124,69 +92,6 @@ def run_first_episodes(
     return out
 
 
-def entropy_trace(episode) -> torch.Tensor:
-    """The belief entropy [T + 1] of an episode: at reset, then after each of its T steps."""
-    return torch.cat((episode.get(ENTROPY)[:1, 0], episode.get(("next", *ENTROPY))[:, 0]))
-
-
-def _mean(x: torch.Tensor) -> float:
-    return float(x.double().mean())
-
-
-def stalk_metrics(episodes: list, config=None) -> dict:
-    """The stalk metrics of STALK_METRICS over the episodes (see the module docstring); `config` (default the
-    domain's) gives the success thresholds the failure classes test the belief mean against."""
-    final = episode_outcomes(episodes)
-    metrics = final.get("metrics")
-    gripper = final.get("gripper")
-    pose = torch.stack((gripper[:, 0], gripper[:, 1], torch.atan2(gripper[:, 3], gripper[:, 2])), -1)
-    classes = failure_classes(
-        final.get(("truth", "state")),
-        as_stalk_state(final.get("belief")[:, :6]),
-        pose,
-        metrics.get("deployed").reshape(-1),
-        metrics.get("success").reshape(-1),
-        env_config("stalk") if config is None else config,
-    )
-    success, success_ci = rate_with_interval(metrics.get("success"))
-    inserted, inserted_ci = rate_with_interval(metrics.get("inserted"))
-    entropy_mean, _, _ = running_mean_std([entropy_trace(ep) for ep in episodes])
-    return {
-        "episodes": len(episodes),
-        "success_rate": success,
-        "success_ci95": success_ci,
-        "insertion_rate": inserted,
-        "insertion_ci95": inserted_ci,
-        "steps_mean": _mean(torch.tensor([ep.shape[0] for ep in episodes])),
-        "dist_cm_mean": _mean(metrics.get("dist_cm")),
-        "align_deg_mean": _mean(metrics.get("align_deg")),
-        "contacts_mean": _mean(final.get("contacts")),
-        "entropy_per_step": entropy_mean.tolist(),
-        "entropy_final_mean": _mean(final.get(ENTROPY)),
-        **{f"{name}_rate": _mean(classes[name]) for name in FAILURES},
-        "success_per_episode": metrics.get("success").reshape(-1).int().tolist(),
-    }
-
-
-def door_metrics(episodes: list, config=None) -> dict:
-    """The door metrics of DOOR_METRICS over the episodes (`config` unused: the stalk's takes one)."""
-    final = episode_outcomes(episodes).get("metrics")
-    success, success_ci = rate_with_interval(final.get("success"))
-    return {
-        "episodes": len(episodes),
-        "success_rate": success,
-        "success_ci95": success_ci,
-        "steps_mean": _mean(torch.tensor([ep.shape[0] for ep in episodes])),
-        "dtheta_H_mean": _mean(final.get("dtheta_H")),
-        "dtheta_L_mean": _mean(final.get("dtheta_L")),
-        "n_grasp_mean": _mean(final.get("n_grasp")),
-        "success_per_episode": final.get("success").reshape(-1).int().tolist(),
-    }
-
-
-METRICS = {"stalk": stalk_metrics, "door": door_metrics}
-
-
 def _make_row_env(
     row: RowSpec, config, particles: int, belief_filter: str, policy_config, env_seeds, filter_seeds, noise_seeds
 ):
@@ -218,8 +123,8 @@ def _make_row_env(
 
 def eval_next_keys(domain: str) -> tuple:
     """The ("next", ...) entries an evaluated step keeps: the recorded ones, the belief entropy and the final
-    state the failure classes read (METRICS)."""
-    return (*record_next_keys(domain), ENTROPY, *FINAL_KEYS[domain])
+    state the task's metrics read (Task.final_keys: the stalk's failure classes)."""
+    return (*record_next_keys(domain), ENTROPY, *get_task(domain).final_keys)
 
 
 def eval_env_factory(
@@ -232,7 +137,7 @@ def eval_env_factory(
 
 @dataclass
 class Evaluation:
-    """metrics: METRICS[domain] over the N episodes; episodes: those N (light keys); showcase: the
+    """metrics: the task's metrics over the N episodes; episodes: those N (light keys); showcase: the
     extra episodes recorded with every key (particle clouds, beliefs) for videos and figures."""
 
     metrics: dict
@@ -288,7 +193,7 @@ def evaluate_policy(
             next_keys=next_keys,
             progress=False,
         )
-    return Evaluation(METRICS[row.domain](run, config), run, shown)
+    return Evaluation(get_task(row.domain).metrics(run, config), run, shown)
 
 
 def save_videos(row: RowSpec, episodes: list, out, config) -> list[Path]:
@@ -302,26 +207,13 @@ def save_videos(row: RowSpec, episodes: list, out, config) -> list[Path]:
 
 
 def format_table(rows: dict[str, dict]) -> str:
-    """A short fixed-width table of rows -> metrics (rates with their 95% interval and trial count)."""
+    """A short fixed-width table of rows -> metrics (rates with their 95% interval and trial count; then the
+    row's task's own columns, Task.summary)."""
     lines = []
     for name, m in rows.items():
         parts = [f"{name:<28}", f"SR {m['success_rate']:6.1%} [{m['success_ci95'][0]:.2f}, {m['success_ci95'][1]:.2f}]"]
-        if "insertion_rate" in m:
-            parts += [
-                f"Ins {m['insertion_rate']:6.1%}",
-                f"steps {m['steps_mean']:6.1f}",
-                f"dist {m['dist_cm_mean']:5.2f} cm",
-                f"align {m['align_deg_mean']:5.1f} deg",
-                f"contacts {m['contacts_mean']:5.2f}",
-                f"H_end {m['entropy_final_mean']:6.2f}",
-            ]
-        else:
-            parts += [
-                f"T_exec {m['steps_mean']:6.1f}",
-                f"dH/dL {m['dtheta_H_mean']:.1f}/{m['dtheta_L_mean']:.1f} deg",
-                f"N_grasp {m['n_grasp_mean']:.2f}",
-            ]
-        lines.append("  ".join(parts) + f"  (n={m['episodes']})")
+        summary = get_task(get_row(name).domain).summary
+        lines.append("  ".join(parts + (summary(m) if summary else [])) + f"  (n={m['episodes']})")
     return "\n".join(lines)
 
 

@@ -22,9 +22,9 @@ from torchrl.envs.utils import step_mdp
 
 from beacon_rl.envs.latched_door import LatchedDoorConfig, LatchedDoorEnv
 from beacon_rl.envs.stalk_align import StalkAlignConfig, StalkAlignEnv
-from beacon_rl.experiments.calibration import nees, over_bounds
-from beacon_rl.experts import make_scripted_policy
 from beacon_rl.experts.stalk_probe import belief_errors
+from beacon_rl.tasks import make_scripted_policy
+from beacon_rl.tasks.calibration import nees, over_bounds
 from beacon_rl.transforms.categorical_belief import CategoricalBelief
 from beacon_rl.transforms.gaussian_summary import GaussianSummary
 from beacon_rl.transforms.particle_belief import ParticleBelief

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from beacon_rl.experiments.stats import running_mean_std
+from beacon_rl.tasks.stats import running_mean_std
 
 
 def _pyplot():

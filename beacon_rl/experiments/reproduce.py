@@ -45,22 +45,29 @@ import torch
 from beacon_rl.data.dataset_store import MANIFEST
 from beacon_rl.experiments.collect import collect
 from beacon_rl.experiments.evaluate import (
-    ENTROPY,
-    METRICS,
     Evaluation,
     checkpoint_filter,
-    entropy_trace,
     evaluate_policy,
     format_table,
     run_first_episodes,
     save_videos,
 )
-from beacon_rl.experiments.rollouts import episode_outcomes
-from beacon_rl.experiments.stats import rate_with_interval
 from beacon_rl.experiments.training import RolloutSelection, train_row
-from beacon_rl.experts import make_demonstrator, make_scripted_policy
 from beacon_rl.files import write_json
-from beacon_rl.tasks import DEMO_SETS, DOMAIN_ROWS, ROWS, env_config, make_recording_env, parse_k, record_next_keys
+from beacon_rl.tasks import (
+    DEMO_SETS,
+    ROWS,
+    env_config,
+    get_task,
+    make_demonstrator,
+    make_recording_env,
+    make_scripted_policy,
+    parse_k,
+    record_next_keys,
+    task_rows,
+)
+from beacon_rl.tasks.stats import entropy_trace, episode_outcomes, rate_with_interval
+from beacon_rl.tasks.task import ENTROPY
 from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 from beacon_rl.trainers.loggers import finish, log_run, make_logger
 from beacon_rl.transforms.noise_keys import NoiseKeys
@@ -245,7 +252,7 @@ def demonstrator_success(row, preset: Preset, config, seed: int, progress: bool)
 
 def pooled_metrics(domain: str, runs: list[tuple[int, Evaluation]]) -> dict:
     """The metrics of the episodes of every seed together, and each seed's success rate."""
-    pooled = METRICS[domain]([ep for _, ev in runs for ep in ev.episodes])
+    pooled = get_task(domain).metrics([ep for _, ev in runs for ep in ev.episodes])
     pooled["seeds"] = [
         {"seed": s, "success_rate": ev.metrics["success_rate"], "episodes": ev.metrics["episodes"]} for s, ev in runs
     ]
@@ -508,7 +515,7 @@ def reproduction_stages(
     order): the demonstration sets; per row, each training seed's training and evaluation, the row's
     demonstrator (once per demonstrator) and the row's pooled entry; stalk: the ablation's evaluations and
     the billiard search."""
-    config = _config(domain, preset, "1.0" if domain == "stalk" else None)
+    config = _config(domain, preset)  # the stalk at its default k = 1.0
     seeds = training_seeds(preset, seed)
     logs = out / "logs"
 
@@ -522,7 +529,7 @@ def reproduction_stages(
     ]  # fmt: skip
     common = dict(out=out, preset=preset, config=config, loggers=loggers, progress=progress)
     demonstrator_stages = {}
-    for name in DOMAIN_ROWS[domain]:
+    for name in task_rows(domain):
         row = ROWS[name]
         for s in seeds:
             if row.trained_as is None:
@@ -572,7 +579,7 @@ def write_results(
     from beacon_rl.experiments import plots
 
     seeds = training_seeds(preset, seed)
-    results = {"domain": domain, "rows": {name: outputs[f"row_{name}"] for name in DOMAIN_ROWS[domain]}}
+    results = {"domain": domain, "rows": {name: outputs[f"row_{name}"] for name in task_rows(domain)}}
     figures = {}
     if domain == "stalk":
         per_k, results["ablation"] = {}, {}
@@ -636,8 +643,7 @@ def reproduce(
     """Run the domain's whole experiment into `out`; returns results.json's content. `backend` runs the
     stages and returns their outputs by name: None runs them in turn here (run_in_order), ray_backend's
     RayBackend as tasks on a Ray cluster (in other processes, elsewhere: they get `out` as an absolute path)."""
-    if domain not in DOMAIN_ROWS:
-        raise ValueError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAIN_ROWS)}")
+    get_task(domain)  # an unknown domain fails here
     out = Path(out) if backend is None else Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     loggers = RunLoggers(logger, out / "logs", f"reproduce_{domain}_{out.resolve().name}")

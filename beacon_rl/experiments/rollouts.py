@@ -83,8 +83,3 @@ def first_episodes(
         collector.shutdown()
     steps = torch.cat(pieces, 1)
     return [steps[b, : int(ends[b]) + 1].clone() for b in range(num_envs)]
-
-
-def episode_outcomes(episodes: Sequence[TensorDictBase]) -> TensorDictBase:
-    """The last ("next", ...) entries of each episode (final metrics, done flags, ...), stacked to [E]."""
-    return torch.stack([ep.get("next")[-1] for ep in episodes], 0)

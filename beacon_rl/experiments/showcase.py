@@ -11,16 +11,15 @@ from pathlib import Path
 
 from beacon_rl.experiments.evaluate import checkpoint_filter, evaluate_policy, format_table, save_videos
 from beacon_rl.files import write_json
-from beacon_rl.tasks import env_config, get_row
+from beacon_rl.tasks import get_row, get_task
 
 PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
-# the rows of the policies `beacon demo` shows (pretrained/README.md)
-BEACON_ROW = {"stalk": "beacon", "door": "PTHB"}
 
 
 def pretrained_checkpoint(domain: str) -> Path:
-    """The shipped BEACON checkpoint of `domain`, with a clear error if the package lacks it."""
-    path = PRETRAINED / f"{BEACON_ROW[domain]}_{domain}.pt"
+    """The shipped BEACON checkpoint of `domain` (its task's showcase_row, pretrained/README.md), with a clear
+    error if the package lacks it."""
+    path = PRETRAINED / f"{get_task(domain).showcase_row}_{domain}.pt"
     if not path.is_file():
         raise FileNotFoundError(f"no pretrained checkpoint at {path}; `beacon demo --train` trains one from scratch")
     return path
@@ -29,12 +28,13 @@ def pretrained_checkpoint(domain: str) -> Path:
 def showcase_pretrained(args: argparse.Namespace) -> int:
     from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 
-    row = get_row(BEACON_ROW[args.domain])
+    task = get_task(args.domain)
+    row = get_row(task.showcase_row)
     checkpoint = pretrained_checkpoint(args.domain)
     # DDIM-10: 10 network calls per chunk where DDPM-100 makes 100 (timings: docs/benchmarks.md)
     policy = load_policy(checkpoint, row=row.name, sampler="ddim", num_inference_steps=10)
-    stalk_filter = checkpoint_filter(read_checkpoint(checkpoint)) if args.domain == "stalk" else {}
-    config = env_config(args.domain, 1.0 if args.domain == "stalk" else None)
+    settings = task.recording_settings(**checkpoint_filter(read_checkpoint(checkpoint)))
+    config = task.env_config(task.k(None))
     print(
         f"beacon demo: the pretrained {row.name} policy ({row.label}) on {args.envs} {args.domain} episodes, seed {args.seed}"
     )
@@ -47,7 +47,7 @@ def showcase_pretrained(args: argparse.Namespace) -> int:
         num_envs=args.envs,
         showcase=args.videos,
         progress=True,
-        **stalk_filter,
+        **settings,
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,4 +1,4 @@
-"""Scripted demonstrators, registered by (domain, name) for `beacon collect`.
+"""Scripted demonstrators and scripted policies of the two domains, by name (each task carries its own: tasks/).
 
 Each factory takes the env config of the recording and a seed and returns a batched
 TensorDictModuleBase policy that writes "action". Imports are lazy, so naming one domain's
@@ -6,8 +6,6 @@ demonstrator does not load the other domain's code.
 """
 
 from __future__ import annotations
-
-from beacon_rl.files import UserError
 
 
 def _stalk_belief(config, seed: int):
@@ -40,13 +38,8 @@ def _door_oracle(config, seed: int):
     return OracleDoorExpert(config)  # deterministic: it reads the thresholds, the env's seed draws them
 
 
-DEMONSTRATORS = {
-    ("stalk", "belief"): _stalk_belief,
-    ("stalk", "belief_markov"): _stalk_belief_markov,
-    ("stalk", "privileged"): _stalk_privileged,
-    ("door", "belief"): _door_belief,
-    ("door", "oracle"): _door_oracle,
-}
+STALK_DEMONSTRATORS = {"belief": _stalk_belief, "belief_markov": _stalk_belief_markov, "privileged": _stalk_privileged}
+DOOR_DEMONSTRATORS = {"belief": _door_belief, "oracle": _door_oracle}
 
 
 def _stalk_billiard(config, seed: int):
@@ -68,32 +61,7 @@ def _door_probe(config, seed: int):
 
 
 # scripted policies that record no demonstrations: the entropy baseline and the filters' showcase probes
-SCRIPTED_POLICIES = {
-    ("stalk", "billiard"): _stalk_billiard,
-    ("stalk", "probe"): _stalk_probe,
-    ("door", "probe"): _door_probe,
-}
+STALK_SCRIPTED_POLICIES = {"billiard": _stalk_billiard, "probe": _stalk_probe}
+DOOR_SCRIPTED_POLICIES = {"probe": _door_probe}
 
-
-def _make(registry: dict, kind: str, domain: str, name: str, config, seed: int):
-    if (domain, name) not in registry:
-        known = ", ".join(f"{d}/{n}" for d, n in sorted(registry))
-        raise UserError(f"no {kind} {name!r} for domain {domain!r}; known: {known}")
-    return registry[domain, name](config, seed)
-
-
-def make_scripted_policy(domain: str, name: str, config, seed: int = 0):
-    """The (domain, name) scripted policy of SCRIPTED_POLICIES for an env built from `config`."""
-    return _make(SCRIPTED_POLICIES, "scripted policy", domain, name, config, seed)
-
-
-def demonstrator_names(domain: str) -> list[str]:
-    return sorted(name for d, name in DEMONSTRATORS if d == domain)
-
-
-def make_demonstrator(domain: str, name: str, config, seed: int = 0):
-    """The (domain, name) demonstrator for an env built from `config`, seeded where it draws anything."""
-    return _make(DEMONSTRATORS, "demonstrator", domain, name, config, seed)
-
-
-__all__ = ["DEMONSTRATORS", "SCRIPTED_POLICIES", "demonstrator_names", "make_demonstrator", "make_scripted_policy"]
+__all__ = ["DOOR_DEMONSTRATORS", "DOOR_SCRIPTED_POLICIES", "STALK_DEMONSTRATORS", "STALK_SCRIPTED_POLICIES"]

@@ -2,8 +2,8 @@
 
 The operator sees the gripper, the belief (particle capsules, alpha by weight, and a
 heatmap of the stalk centre; for the door the latch and handle histograms) and drives the
-recording stack of `beacon collect` (tasks.make_recording_env) with the keys of
-teleop_keys.py. Each step records the same keys as `beacon collect`. An episode the
+recording stack of `beacon collect` (Task.make_recording_env) with the keys of
+teleop_keys.py. A session takes the task object (tasks/: its view, keys, recording stack and keys). Each step records the same keys as `beacon collect`. An episode the
 operator ends (stalk: deploy; door: the door opens) shows its outcome in the status bar and,
 as in `beacon collect`, is kept only if it succeeded (a deploy that misses the stalk is not a
 demonstration) unless `keep_failed`. A kept episode is appended to the dataset at once with
@@ -36,11 +36,9 @@ from beacon_rl.envs.door_render import render_door
 from beacon_rl.envs.geometry import gripper_segments
 from beacon_rl.envs.latched_door import past_threshold
 from beacon_rl.envs.stalk_render import capsule_outlines
-from beacon_rl.experts.teleop_keys import DISCARD_KEYS, FINE_STEP, KEY_MAPS, QUIT_KEYS, TOGGLE_GRIP, key_table
+from beacon_rl.experts.teleop_keys import DISCARD_KEYS, FINE_STEP, QUIT_KEYS, TOGGLE_GRIP, key_table
 from beacon_rl.files import UserError
 from beacon_rl.seeding import DEMO_FILTER_STREAM, ENV_SEED_STREAM, derive_seed
-from beacon_rl.tasks import env_config, make_recording_env, parse_k, record_keys, record_next_keys
-from beacon_rl.tasks.stalk import DEFAULT_FILTER
 from beacon_rl.transforms.categorical_belief import CategoricalBelief
 
 SCENE = 560  # square scene, px
@@ -295,7 +293,6 @@ class DoorView:
         )
 
 
-VIEWS = {"stalk": StalkView, "door": DoorView}
 _MATCHED_FIELDS = ("source", "domain", "k", "particles", "belief_filter")
 
 
@@ -319,7 +316,7 @@ class TeleopSession:
     def __init__(
         self,
         env: EnvBase,
-        domain: str,
+        task,
         out: str | os.PathLike,
         info: dict,
         show_truth: bool = False,
@@ -329,20 +326,20 @@ class TeleopSession:
             raise ValueError(
                 f"teleop drives one env: the recording env must have batch_size [1], got {list(env.batch_size)}"
             )
-        if domain not in VIEWS:
-            raise ValueError(f"unknown domain {domain!r}; choose one of {', '.join(VIEWS)}")
-        self.env, self.domain, self.out, self.keep_failed = env, domain, Path(out), keep_failed
-        self.info = {**info, "domain": domain, "source": "human", "demonstrator": "teleop"}
+        if task.teleop_view is None:
+            raise ValueError(f"the {task.name} task has no teleop view")
+        self.env, self.domain, self.out, self.keep_failed = env, task.name, Path(out), keep_failed
+        self.info = {**info, "domain": task.name, "source": "human", "demonstrator": "teleop"}
         check_output_folder(self.out, self.info)
         pygame.display.init()
         pygame.font.init()
         self.font, self.small = pygame.font.Font(None, 20), pygame.font.Font(None, 17)
-        self.view = VIEWS[domain](env, show_truth)
-        self.bindings = {pygame.key.key_code(name): b.action for b in KEY_MAPS[domain] for name in b.keys}
+        self.view = task.teleop_view(env, show_truth)
+        self.bindings = {pygame.key.key_code(name): b.action for b in task.teleop_keys for name in b.keys}
         self.commands = {pygame.key.key_code(n): Command.DISCARD for n in DISCARD_KEYS}
         self.commands.update({pygame.key.key_code(n): Command.QUIT for n in QUIT_KEYS})
-        self.help = key_table(domain)
-        self.keys, self.next_keys = record_keys(domain), record_next_keys(domain)
+        self.help = key_table(task.teleop_keys)
+        self.keys, self.next_keys = task.record_keys(), task.record_next_keys()
         self.saved = self.failed = self.discarded = self._unreported_discards = 0
         self.message = f"recording into {self.out}"
         self._new_episode()
@@ -462,22 +459,22 @@ def pygame_events():
 
 
 def make_teleop_session(
-    domain: str,
+    task,
     out,
     seed: int = 0,
     k: str | None = None,
-    particles: int = 1000,
+    particles: int | None = None,
     show_truth: bool = False,
     keep_failed: bool = False,
 ):
-    """A TeleopSession on the recording stack of `beacon collect` (one env)."""
-    if particles < 1:
+    """A TeleopSession on the recording stack of `beacon collect` (one env) of `task` (a tasks.Task);
+    `particles`: the stalk filter's (None: the task's default)."""
+    if particles is not None and particles < 1:
         raise UserError(f"--particles must be >= 1, got {particles}")
-    config = env_config(domain, parse_k(k, domain))
-    env = make_recording_env(
-        domain, 1, config, derive_seed(seed, 0, ENV_SEED_STREAM), derive_seed(seed, 0, DEMO_FILTER_STREAM), particles
+    config = task.env_config(task.k(k))
+    settings = task.recording_settings(particles=particles)
+    env = task.make_recording_env(
+        1, config, derive_seed(seed, 0, ENV_SEED_STREAM), derive_seed(seed, 0, DEMO_FILTER_STREAM), **settings
     )
-    info = {"seed": seed, "k": None if domain == "door" else (k or "1.0")}
-    if domain == "stalk":
-        info["particles"], info["belief_filter"] = particles, DEFAULT_FILTER
-    return TeleopSession(env, domain, out, info, show_truth=show_truth, keep_failed=keep_failed)
+    info = {"seed": seed, "k": task.recorded_k(k), **settings}
+    return TeleopSession(env, task, out, info, show_truth=show_truth, keep_failed=keep_failed)

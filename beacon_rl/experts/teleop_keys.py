@@ -1,4 +1,4 @@
-"""The teleop key maps of both domains, as pygame key names (no pygame import, so `--help` can list them).
+"""The teleop key maps of both domains (each task carries its own: tasks/), as pygame key names (no pygame import, so `--help` can list them).
 
 A binding's `action` is in units of the env's largest step: the stalk's
 (dx_local, dy_local, dtheta, deploy) scaled by (max_translation, max_translation,
@@ -46,18 +46,17 @@ DOOR_KEYS = (
 
 DISCARD_KEYS = ("backspace",)
 QUIT_KEYS = ("escape",)
-KEY_MAPS = {"stalk": STALK_KEYS, "door": DOOR_KEYS}
 
 
-def key_table(domain: str) -> list[tuple[str, str]]:
-    """(keys, what they do) per binding of the domain, the session commands last."""
-    rows = [(" / ".join(k.upper() for k in b.keys), b.label) for b in KEY_MAPS[domain]]
+def key_table(bindings) -> list[tuple[str, str]]:
+    """(keys, what they do) per binding of a domain (its task's teleop_keys), the session commands last."""
+    rows = [(" / ".join(k.upper() for k in b.keys), b.label) for b in bindings]
     rows.append(("SHIFT + key", f"{FINE_STEP:g} of a step (fine)"))
     rows.append((" / ".join(k.upper() for k in DISCARD_KEYS), "discard episode, new one"))
     rows.append((" / ".join(k.upper() for k in QUIT_KEYS), "quit (running one is lost)"))
     return rows
 
 
-def key_help(domain: str) -> list[str]:
+def key_help(bindings) -> list[str]:
     """key_table as aligned text lines."""
-    return [f"{keys:<12} {label}" for keys, label in key_table(domain)]
+    return [f"{keys:<12} {label}" for keys, label in key_table(bindings)]

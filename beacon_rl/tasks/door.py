@@ -17,14 +17,25 @@ turned it to, so it is the robot's own record of the interaction, not hidden sta
 since it springs back to 0 when released. P stays the paper's proprioception-only baseline.
 Door rows re-plan on events (a grasp change, an attempt outcome: DoorEvents), so a chunk never
 carries an attempt on past the outcome that the belief has already taken in (docs/door_levers.md).
+
+TASK, the registered task, adds its demonstrators (experts/), the metrics of evaluated episodes and the
+frames of its episode videos (the scene beside the belief), and the teleop view.
 """
 
 from __future__ import annotations
 
+import numpy as np
+import torch
+from PIL import Image, ImageDraw, ImageFont
+from tensordict import TensorDictBase
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
+from beacon_rl import experts
 from beacon_rl.envs.latched_door import LatchedDoorConfig, LatchedDoorEnv
+from beacon_rl.experts.teleop_keys import DOOR_KEYS
 from beacon_rl.tasks.row_spec import DemoSet, RowSpec
+from beacon_rl.tasks.stats import episode_outcomes, rate_with_interval
+from beacon_rl.tasks.task import ENTROPY, FONT_PX, Task
 from beacon_rl.transforms.categorical_belief import CategoricalBelief
 from beacon_rl.transforms.contact_events import REPLAN_EVENT_KEY  # a task attribute: tasks.eval_stack reads it
 from beacon_rl.transforms.door_features import EVENT_SIZE, DoorAttemptHistory, DoorEvents, DoorTactile
@@ -90,3 +101,142 @@ def make_recording_env(num_envs: int, config: LatchedDoorConfig, seed: int, n_bi
     base = LatchedDoorEnv(config, num_envs=num_envs, seed=seed)
     transforms = [InitTracker(), *belief_transforms(config.epsilon, n_bins, window), DoorEvents(REPLAN_EVENT_KEY)]
     return TransformedEnv(base, Compose(*transforms))
+
+
+METRIC_NAMES = (
+    "episodes",
+    "success_rate",
+    "success_ci95",
+    "steps_mean",
+    "dtheta_H_mean",
+    "dtheta_L_mean",
+    "n_grasp_mean",
+    "success_per_episode",
+)
+
+
+def _mean(x: torch.Tensor) -> float:
+    return float(x.double().mean())
+
+
+def metrics(episodes: list, config=None) -> dict:
+    """METRIC_NAMES over the episodes (experiments/evaluate.py says what they are; `config` unused)."""
+    final = episode_outcomes(episodes).get("metrics")
+    success, success_ci = rate_with_interval(final.get("success"))
+    return {
+        "episodes": len(episodes),
+        "success_rate": success,
+        "success_ci95": success_ci,
+        "steps_mean": _mean(torch.tensor([ep.shape[0] for ep in episodes])),
+        "dtheta_H_mean": _mean(final.get("dtheta_H")),
+        "dtheta_L_mean": _mean(final.get("dtheta_L")),
+        "n_grasp_mean": _mean(final.get("n_grasp")),
+        "success_per_episode": final.get("success").reshape(-1).int().tolist(),
+    }
+
+
+def summary(m: dict) -> list[str]:
+    """The columns of a results table after the success rate."""
+    return [
+        f"T_exec {m['steps_mean']:6.1f}",
+        f"dH/dL {m['dtheta_H_mean']:.1f}/{m['dtheta_L_mean']:.1f} deg",
+        f"N_grasp {m['n_grasp_mean']:.2f}",
+    ]
+
+
+HELD = {0: "nothing", 1: "the latch", 2: "the handle"}
+LEGEND = "left: latch (green once unlocked), handle, gripper; right: the belief"
+
+
+def status_line(episode: TensorDictBase, t: int) -> str:
+    """The video's status at step t: the step, what the gripper holds and what its last attempt did, the entropy."""
+    entropy = f"belief entropy {float(episode.get(ENTROPY)[t].reshape(())):.2f} nats"
+    attempt = ""
+    for key, outcome, name in (("attempt_H", "o_H", "handle turn"), ("attempt_D", "o_D", "pull")):
+        if bool(episode.get(key)[t].reshape(())):
+            attempt = f", {name} {'worked' if bool(episode.get(outcome)[t].reshape(())) else 'failed'}"
+    return f"step {t} | holds {HELD[int(episode.get('grasp')[t].reshape(()))]}{attempt} | {entropy}"
+
+
+def outcome_line(episode: TensorDictBase) -> tuple[str, bool]:
+    """Why a finished episode ended, with its grasps, and whether that is a success."""
+    final, steps = episode.get("next")[-1], episode.shape[0]
+    outcome = final.get("metrics")
+    if bool(final.get("terminated").reshape(())):
+        n_grasp = int(outcome.get("n_grasp").reshape(()))
+        return f"door opened after {steps} steps, {n_grasp} grasps", bool(outcome.get("success").reshape(()))
+    return f"truncated at {steps} steps: the door is still closed", False
+
+
+def belief_panel(belief: torch.Tensor, n_bins: int, width: int, height: int) -> np.ndarray:
+    """Bar charts of the latch (top) and handle (bottom) histograms [2 n_bins], CW bins left of CCW ones."""
+    image = Image.new("RGB", (width, height), (255, 255, 255))
+    draw, font = ImageDraw.Draw(image), ImageFont.load_default(size=FONT_PX)
+    half, bar_w, label = height // 2, width / n_bins, FONT_PX + 6
+    for part, name in enumerate(("latch", "handle")):
+        top = part * half
+        draw.text((4, top + 2), f"{name} threshold: CW | CCW", fill=(0, 0, 0), font=font)
+        draw.line([(width / 2, top + label), (width / 2, top + half - 2)], fill=(180, 180, 180))
+        for k, p in enumerate(belief[part * n_bins : (part + 1) * n_bins].tolist()):
+            h = (half - label - 4) * p
+            x0 = k * bar_w + 1
+            draw.rectangle([x0, top + half - 2 - h, x0 + bar_w - 2, top + half - 2], fill=(40, 90, 200))
+    return np.asarray(image)
+
+
+def frames(episode: TensorDictBase, config, size: int, n_bins: int = 12) -> list[np.ndarray]:
+    """One RGB frame per step of an episode: the scene and, right of it, the belief."""
+    from beacon_rl.envs.door_render import render_door
+    from beacon_rl.envs.latched_door import past_threshold
+
+    proprio = episode.get("proprio")
+    door_angle = config.door_pull_step * episode.get("o_D").reshape(-1).float().cumsum(0)
+    latch, handle = episode.get("latch_angle").reshape(-1), episode.get("handle_angle").reshape(-1)
+    latch_threshold = episode.get(("truth", "thresholds"))[:, 0]
+    unlocked = past_threshold(latch, latch_threshold)
+    out = []
+    for t in range(episode.shape[0]):
+        scene = render_door(
+            config=config,
+            ee=proprio[t, :2].tolist(),
+            gripper_closed=bool(proprio[t, 3] > 0.5),
+            held=int(episode.get("grasp")[t, 0]),
+            latch_angle=float(latch[t]),
+            handle_angle=float(handle[t]),
+            door_angle=float(door_angle[t]),
+            latch_unlocked=bool(unlocked[t]),
+            size=size,
+        )
+        out.append(np.concatenate((scene, belief_panel(episode.get("belief")[t], n_bins, size, size)), 1))
+    return out
+
+
+def teleop_view(env, show_truth: bool):
+    from beacon_rl.experts.teleop import DoorView  # pygame: loaded by the teleop GUI only
+
+    return DoorView(env, show_truth)
+
+
+TASK = Task(
+    name="door",
+    env_config=lambda k=None: env_config(),
+    recording_stack=lambda num_envs, config, seed, filter_seed=0: make_recording_env(num_envs, config, seed),
+    own_rows=ROWS,
+    demo_sets=DEMO_SETS,
+    demonstrators=experts.DOOR_DEMONSTRATORS,
+    scripted_policies=experts.DOOR_SCRIPTED_POLICIES,
+    metrics=metrics,
+    metric_names=METRIC_NAMES,
+    extra_keys=EXTRA_KEYS,
+    extra_next_keys=EXTRA_NEXT_KEYS,
+    action_noise=ACTION_NOISE,
+    event_key=REPLAN_EVENT_KEY,
+    frames=frames,
+    status_line=status_line,
+    outcome_line=outcome_line,
+    legend=LEGEND,
+    summary=summary,
+    teleop_view=teleop_view,
+    teleop_keys=DOOR_KEYS,
+    showcase_row="PTHB",
+)

@@ -23,7 +23,7 @@ from torchrl.envs import CatFrames, CatTensors, DTypeCastTransform, TransformedE
 
 from beacon_rl.modules.action_chunks import chunk_executor_transforms, chunked_policy, observation_window_transforms
 from beacon_rl.seeding import Seeds
-from beacon_rl.tasks import make_recording_env, task
+from beacon_rl.tasks import get_task, make_recording_env
 from beacon_rl.tasks.row_spec import RowSpec
 from beacon_rl.tasks.stalk import DEFAULT_FILTER
 from beacon_rl.transforms.noise_keys import NoiseKeys
@@ -109,7 +109,7 @@ def eval_policy(policy, row: RowSpec) -> TensorDictModuleBase:
     c = policy.config
     event_key = None
     if c.replan_on_events:
-        event_key = getattr(task(row.domain), "REPLAN_EVENT_KEY", None)  # the domains that write one
+        event_key = get_task(row.domain).event_key  # the domains that write one
         if event_key is None:
             raise ValueError(f"replan_on_events: the {row.domain} domain writes no event key to re-plan on")
     return chunked_policy(PolicyInputs(policy, row.window_keys), c.action_horizon, c.pred_horizon, event_key)

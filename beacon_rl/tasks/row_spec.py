@@ -4,10 +4,13 @@ A row says which recorded keys form the policy's observation at training, which 
 it at evaluation (they differ only for `privileged_on_init_estimate`), which demonstration
 set trains it, and the paper's figures that results tables print beside ours. Demonstrations
 record every key any row of a domain needs, so all rows of a domain train from the same folders.
+A row may bring a belief of its own (`transforms`): the domain's recording stack then ends with them,
+in recordings and evaluations alike, so a new belief is one row (tasks.register_row).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 
@@ -25,6 +28,7 @@ class RowSpec:
     condition_kwargs: dict = field(default_factory=dict)  # the encoder's settings
     trained_as: str | None = None  # a row whose trained policy this row evaluates instead of training its own
     policy_defaults: dict = field(default_factory=dict)  # the row's policy settings over the config's defaults
+    transforms: Callable | None = None  # transforms(config) -> the row's own belief transforms (env transforms)
 
     @property
     def observation_keys_at_eval(self) -> tuple:

@@ -7,15 +7,26 @@ gripper, contact, the particle set, the 27D world-frame Gaussian "belief", ("pri
 ("truth", "state"), and their views relative to the gripper under "gripper_frame"; rows pick
 theirs by key. Every row reads the gripper-frame view by default (the actions act in that frame);
 `beacon_world` is BEACON on the paper's world-frame 27D summary, the ablation of that choice.
+
+TASK, the registered task, adds its demonstrators (experts/), the metrics of evaluated episodes and the
+frames of its episode videos (the particle cloud drawn), and the teleop view.
 """
 
 from __future__ import annotations
 
+import numpy as np
+import torch
+from tensordict import TensorDictBase
 from torchrl.envs import Compose, InitTracker, StepCounter, TransformedEnv
 
+from beacon_rl import experts
 from beacon_rl.envs.stalk_align import StalkAlignConfig, StalkAlignEnv
+from beacon_rl.experts.teleop_keys import STALK_KEYS
 from beacon_rl.files import UserError
+from beacon_rl.tasks.calibration import FAILURES, as_stalk_state, failure_classes
 from beacon_rl.tasks.row_spec import DemoSet, RowSpec
+from beacon_rl.tasks.stats import entropy_trace, episode_outcomes, rate_with_interval, running_mean_std
+from beacon_rl.tasks.task import ENTROPY, Task
 from beacon_rl.transforms.contact_events import REPLAN_EVENT_KEY, ContactEvents  # the key: a task attribute
 from beacon_rl.transforms.gaussian_summary import GaussianSummary
 from beacon_rl.transforms.gripper_frame import GRIPPER_FRAME, GripperFrameGaussian, GripperFrameState
@@ -129,3 +140,167 @@ def make_recording_env(
     transforms = [*beliefs, *representation_transforms()]
     # StepCounter: the step t (int64 [1]) the demonstrator's forced commit depends on, as a readable input
     return TransformedEnv(base, Compose(InitTracker(), StepCounter(), *transforms, ContactEvents(REPLAN_EVENT_KEY)))
+
+
+METRIC_NAMES = (
+    "episodes",
+    "success_rate",
+    "success_ci95",
+    "insertion_rate",
+    "insertion_ci95",
+    "steps_mean",
+    "dist_cm_mean",
+    "align_deg_mean",
+    "contacts_mean",
+    "entropy_per_step",
+    "entropy_final_mean",
+    "never_deployed_rate",
+    "belief_wrong_rate",
+    "motor_rate",
+    "success_per_episode",
+)
+# ("next", ...) keys an evaluation keeps besides the recorded ones, for the failure classes
+FINAL_KEYS = (GAUSSIAN, GRIPPER, TRUTH)
+
+
+def _mean(x: torch.Tensor) -> float:
+    return float(x.double().mean())
+
+
+def metrics(episodes: list, config=None) -> dict:
+    """METRIC_NAMES over the episodes (experiments/evaluate.py says what they are); `config` (default the
+    domain's) gives the success thresholds the failure classes test the belief mean against."""
+    final = episode_outcomes(episodes)
+    outcome = final.get("metrics")
+    gripper = final.get(GRIPPER)
+    pose = torch.stack((gripper[:, 0], gripper[:, 1], torch.atan2(gripper[:, 3], gripper[:, 2])), -1)
+    classes = failure_classes(
+        final.get(TRUTH),
+        as_stalk_state(final.get(GAUSSIAN)[:, :6]),
+        pose,
+        outcome.get("deployed").reshape(-1),
+        outcome.get("success").reshape(-1),
+        env_config() if config is None else config,
+    )
+    success, success_ci = rate_with_interval(outcome.get("success"))
+    inserted, inserted_ci = rate_with_interval(outcome.get("inserted"))
+    entropy_mean, _, _ = running_mean_std([entropy_trace(ep) for ep in episodes])
+    return {
+        "episodes": len(episodes),
+        "success_rate": success,
+        "success_ci95": success_ci,
+        "insertion_rate": inserted,
+        "insertion_ci95": inserted_ci,
+        "steps_mean": _mean(torch.tensor([ep.shape[0] for ep in episodes])),
+        "dist_cm_mean": _mean(outcome.get("dist_cm")),
+        "align_deg_mean": _mean(outcome.get("align_deg")),
+        "contacts_mean": _mean(final.get("contacts")),
+        "entropy_per_step": entropy_mean.tolist(),
+        "entropy_final_mean": _mean(final.get(ENTROPY)),
+        **{f"{name}_rate": _mean(classes[name]) for name in FAILURES},
+        "success_per_episode": outcome.get("success").reshape(-1).int().tolist(),
+    }
+
+
+def summary(m: dict) -> list[str]:
+    """The columns of a results table after the success rate."""
+    return [
+        f"Ins {m['insertion_rate']:6.1%}",
+        f"steps {m['steps_mean']:6.1f}",
+        f"dist {m['dist_cm_mean']:5.2f} cm",
+        f"align {m['align_deg_mean']:5.1f} deg",
+        f"contacts {m['contacts_mean']:5.2f}",
+        f"H_end {m['entropy_final_mean']:6.2f}",
+    ]
+
+
+CONTACTS = {-1: "none", 0: "left finger", 1: "palm", 2: "right finger"}
+LEGEND = "green: stalk, blue dashes: estimate, orange: particles"
+
+
+def status_line(episode: TensorDictBase, t: int) -> str:
+    """The video's status at step t: the step, the contact, the belief entropy."""
+    entropy = f"belief entropy {float(episode.get(ENTROPY)[t].reshape(())):.2f} nats"
+    return f"step {t} | contact: {CONTACTS[int(episode.get(CONTACT)[t].reshape(()))]} | {entropy}"
+
+
+def outcome_line(episode: TensorDictBase) -> tuple[str, bool]:
+    """Why a finished episode ended, with its final errors, and whether that is a success."""
+    final, steps = episode.get("next")[-1], episode.shape[0]
+    outcome = final.get("metrics")
+    success = bool(outcome.get("success").reshape(()))
+    if not bool(final.get("terminated").reshape(())):
+        return f"truncated at {steps} steps: never deployed", False
+    dist, align = float(outcome.get("dist_cm").reshape(())), float(outcome.get("align_deg").reshape(()))
+    errors = f"dist {dist:.1f} cm, align {align:.1f}\N{DEGREE SIGN}"
+    if success:
+        return f"success after {steps} steps: {errors}", True
+    missed = "missed" if bool(outcome.get("inserted").reshape(())) else "off the stalk"  # the sensor ray's end
+    return f"{missed} after {steps} steps: {errors}", False
+
+
+def frames(episode: TensorDictBase, config, size: int) -> list[np.ndarray]:
+    """One RGB frame per step of an episode recorded with its particle set."""
+    from beacon_rl.envs.stalk_render import render_stalk
+
+    g = episode.get(GRIPPER).double()
+    pose = torch.stack((g[:, 0], g[:, 1], torch.atan2(g[:, 3], g[:, 2])), -1)
+    # one view for the whole episode (the gripper's path and the stalk, 4 cm margin): a still background
+    # lets the GIF store only what changes between frames
+    points = torch.cat((pose[:, :2], episode.get(TRUTH)[:1, :2].double()))
+    low, high = points.amin(0), points.amax(0)
+    view_centre, view_half = ((low + high) / 2).tolist(), max(18.0, float((high - low).max()) / 2 + 4.0)
+    has_particles = PARTICLES[0] in episode.keys(True)
+    out = []
+    for t in range(episode.shape[0]):
+        out.append(
+            render_stalk(
+                pose=pose[t],
+                truth_state=episode.get(TRUTH)[t],
+                contact=int(episode.get(CONTACT)[t, 0]),
+                geometry=config.gripper,
+                estimate=episode.get(ESTIMATE)[t],
+                particles=episode.get(PARTICLES[0])[t] if has_particles else None,
+                weights=episode.get(PARTICLES[1])[t] if has_particles else None,
+                size=size,
+                view_half_size=view_half,
+                view_centre=view_centre,
+            )
+        )
+    return out
+
+
+def teleop_view(env, show_truth: bool):
+    from beacon_rl.experts.teleop import StalkView  # pygame: loaded by the teleop GUI only
+
+    return StalkView(env, show_truth)
+
+
+TASK = Task(
+    name="stalk",
+    env_config=env_config,
+    recording_stack=make_recording_env,
+    own_rows=ROWS,
+    demo_sets=DEMO_SETS,
+    demonstrators=experts.STALK_DEMONSTRATORS,
+    scripted_policies=experts.STALK_SCRIPTED_POLICIES,
+    metrics=metrics,
+    metric_names=METRIC_NAMES,
+    final_keys=FINAL_KEYS,
+    extra_keys=EXTRA_KEYS,
+    extra_next_keys=EXTRA_NEXT_KEYS,
+    action_noise=ACTION_NOISE,
+    event_key=REPLAN_EVENT_KEY,
+    parse_k=parse_k,
+    default_k="1.0",
+    settings={"particles": 1000, "belief_filter": DEFAULT_FILTER},
+    check_settings=lambda settings: check_belief_filter(settings["belief_filter"]),
+    frames=frames,
+    status_line=status_line,
+    outcome_line=outcome_line,
+    legend=LEGEND,
+    summary=summary,
+    teleop_view=teleop_view,
+    teleop_keys=STALK_KEYS,
+    showcase_row="beacon",
+)

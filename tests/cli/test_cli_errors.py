@@ -268,12 +268,12 @@ def test_ctrl_c_while_saving_a_checkpoint_keeps_the_last_good_one(synthetic_trai
 
 
 def test_collect_help_lists_every_registered_demonstrator(capsys):
-    from beacon_rl.experts import DEMONSTRATORS
+    from beacon_rl.tasks import get_task
 
     with pytest.raises(SystemExit):
         cli.main(["collect", "--help"])
     text = " ".join(capsys.readouterr().out.split())
-    assert all(name in text for _, name in DEMONSTRATORS)
+    assert all(name in text for domain in ("stalk", "door") for name in get_task(domain).demonstrators)
     assert "belief | oracle (door)" in text
 
 

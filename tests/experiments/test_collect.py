@@ -188,13 +188,12 @@ def test_broken_datasets_give_clear_errors(tmp_path):
 
 
 def test_every_registered_demonstrator_builds_for_its_domain():
-    from beacon_rl.experts import DEMONSTRATORS, demonstrator_names, make_demonstrator
-    from beacon_rl.tasks import env_config
+    from beacon_rl.tasks import env_config, get_task, make_demonstrator
 
-    assert demonstrator_names("stalk") == ["belief", "belief_markov", "privileged"] and demonstrator_names("door") == [
-        "belief",
-        "oracle",
-    ]
-    for domain, name in DEMONSTRATORS:
-        policy = make_demonstrator(domain, name, env_config(domain), seed=0)
-        assert "action" in policy.out_keys, (domain, name)
+    stalk, door = get_task("stalk"), get_task("door")
+    assert sorted(stalk.demonstrators) == ["belief", "belief_markov", "privileged"]
+    assert sorted(door.demonstrators) == ["belief", "oracle"]
+    for task in (stalk, door):
+        for name in task.demonstrators:
+            policy = make_demonstrator(task.name, name, env_config(task.name), seed=0)
+            assert "action" in policy.out_keys, (task.name, name)

@@ -12,21 +12,21 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from beacon_rl.experiments.evaluate import (
-    DOOR_METRICS,
     ENV_STREAM,
     FILTER_STREAM,
     NOISE_STREAM,
-    STALK_METRICS,
     eval_env_factory,
     evaluate_policy,
     run_first_episodes,
-    stalk_metrics,
 )
-from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
-from beacon_rl.experiments.stats import rate_with_interval, running_mean_std, wilson_interval
+from beacon_rl.experiments.rollouts import first_episodes
 from beacon_rl.experts.billiard import BilliardSearch
 from beacon_rl.seeding import derive_seed
 from beacon_rl.tasks import ROWS, env_config, make_recording_env
+from beacon_rl.tasks.door import METRIC_NAMES as DOOR_METRICS
+from beacon_rl.tasks.stalk import METRIC_NAMES as STALK_METRICS
+from beacon_rl.tasks.stalk import metrics as stalk_metrics
+from beacon_rl.tasks.stats import episode_outcomes, rate_with_interval, running_mean_std, wilson_interval
 
 
 def test_wilson_interval_matches_hand_computed_values():
@@ -374,11 +374,11 @@ def test_scripted_policies_give_the_same_episodes_whatever_the_batch_layout(doma
     """The billiard search and the demonstrators draw their random choices from the episode keys of the
     recording stack reproduce runs them on, so episode i depends on (seed, i) only, for any B."""
     from beacon_rl.experiments.reproduce import _recording_env_factory
-    from beacon_rl.experts import DEMONSTRATORS, make_demonstrator, make_scripted_policy
+    from beacon_rl.tasks import get_task, make_demonstrator, make_scripted_policy
 
     config = env_config(domain, 0.3 if domain == "stalk" else None)  # the belief demonstrator commits early at k 0.3
     config = config if max_steps is None else dataclasses.replace(config, max_steps=max_steps)
-    make = make_demonstrator if (domain, policy) in DEMONSTRATORS else make_scripted_policy
+    make = make_demonstrator if policy in get_task(domain).demonstrators else make_scripted_policy
     runs = [
         run_first_episodes(
             _recording_env_factory(domain, config, particles=32),

@@ -6,7 +6,8 @@ import json
 import pytest
 import torch
 
-from beacon_rl.experiments.showcase import BEACON_ROW, pretrained_checkpoint
+from beacon_rl.experiments.showcase import pretrained_checkpoint
+from beacon_rl.tasks import get_task
 from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 
 
@@ -15,8 +16,8 @@ def test_shipped_checkpoints_load_as_the_beacon_rows(domain):
     path = pretrained_checkpoint(domain)
     assert path.stat().st_size < 20 * 2**20
     state = read_checkpoint(path)
-    assert state["row"] == BEACON_ROW[domain] and "optimizer" not in state
-    policy = load_policy(path, row=BEACON_ROW[domain])
+    assert state["row"] == get_task(domain).showcase_row and "optimizer" not in state
+    policy = load_policy(path, row=get_task(domain).showcase_row)
     assert policy.action_normalizer.fitted
 
 

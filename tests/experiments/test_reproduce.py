@@ -8,9 +8,10 @@ import pytest
 from beacon_rl.cli import build_parser
 from beacon_rl.cli.reproduce import preset_from_args
 from beacon_rl.data.dataset_store import read_manifest
-from beacon_rl.experiments.evaluate import DOOR_METRICS, STALK_METRICS
 from beacon_rl.experiments.reproduce import PRESETS, collect_demos, reproduce
 from beacon_rl.tasks import DOOR_ROWS, ROWS, STALK_ROWS
+from beacon_rl.tasks.door import METRIC_NAMES as DOOR_METRICS
+from beacon_rl.tasks.stalk import METRIC_NAMES as STALK_METRICS
 
 DEMONSTRATOR_KEYS = ("demonstrator_success_rate", "demonstrator_success_ci95", "demonstrator_episodes")
 

@@ -7,10 +7,9 @@ import torch
 from beacon_rl.data.dataset_store import load_dataset
 from beacon_rl.data.row_dataset import load_row_dataset
 from beacon_rl.experiments.collect import NOISE_STREAM, collect
-from beacon_rl.experts import make_demonstrator
 from beacon_rl.experts.action_noise import EXECUTED_ACTION, MOTION_DIMS
 from beacon_rl.seeding import derive_seed
-from beacon_rl.tasks import ROWS, env_config
+from beacon_rl.tasks import ROWS, env_config, make_demonstrator
 from beacon_rl.tasks.eval_stack import make_eval_env
 
 SIGMA, PARTICLES, SEED = 0.3, 16, 5

@@ -6,10 +6,11 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
 from beacon_rl.envs.latched_door import HANDLE, LATCH, NONE, LatchedDoorConfig, past_threshold
-from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
+from beacon_rl.experiments.rollouts import first_episodes
 from beacon_rl.experts.door_belief import BeliefDoorExpert
 from beacon_rl.experts.door_oracle import OracleDoorExpert
 from beacon_rl.tasks import make_recording_env
+from beacon_rl.tasks.stats import episode_outcomes
 
 CONFIG = LatchedDoorConfig()
 H = 6  # bins per direction with the default 12: inner edges 60, 65, ..., 85, outer edges 65, ..., 90
@@ -233,17 +234,18 @@ def test_oracle_fails_an_attempt_only_through_a_slip():
 
 def test_scripted_policies_are_registered_and_unknown_names_are_clear():
     from beacon_rl.envs.stalk_align import StalkAlignConfig
-    from beacon_rl.experts import SCRIPTED_POLICIES, make_scripted_policy
     from beacon_rl.experts.billiard import BilliardSearch
     from beacon_rl.experts.door_probe import DoorProbe
     from beacon_rl.experts.stalk_probe import ProbeScript
     from beacon_rl.files import UserError
+    from beacon_rl.tasks import get_task, make_scripted_policy
 
-    assert sorted(SCRIPTED_POLICIES) == [("door", "probe"), ("stalk", "billiard"), ("stalk", "probe")]
+    scripted = [(d, name) for d in ("door", "stalk") for name in sorted(get_task(d).scripted_policies)]
+    assert scripted == [("door", "probe"), ("stalk", "billiard"), ("stalk", "probe")]
     stalk = StalkAlignConfig()
     billiard = make_scripted_policy("stalk", "billiard", stalk, seed=3)
     assert isinstance(billiard, BilliardSearch) and billiard.speed == stalk.max_translation
     assert isinstance(make_scripted_policy("stalk", "probe", stalk), ProbeScript)
     assert isinstance(make_scripted_policy("door", "probe", CONFIG), DoorProbe)
-    with pytest.raises(UserError, match="no scripted policy 'billiard' for domain 'door'; known: door/probe"):
+    with pytest.raises(UserError, match="no scripted policy 'billiard' for domain 'door'; known: probe"):
         make_scripted_policy("door", "billiard", CONFIG)

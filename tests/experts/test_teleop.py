@@ -16,7 +16,7 @@ from beacon_rl.cli import COMMANDS, build_parser, main  # noqa: E402
 from beacon_rl.data.dataset_store import load_dataset, write_dataset  # noqa: E402
 from beacon_rl.experts.teleop import WINDOW_SIZE, Command, belief_heatmap  # noqa: E402
 from beacon_rl.experts.teleop import make_teleop_session as make_session  # noqa: E402
-from beacon_rl.tasks import record_keys  # noqa: E402
+from beacon_rl.tasks import get_task, record_keys  # noqa: E402
 
 PARTICLES = 32
 
@@ -29,7 +29,7 @@ def key_event(name: str, mod: int = 0) -> pygame.event.Event:
 def _stalk(out, **kwargs):
     """A stalk session that keeps every ended episode: these tests drive the recording, not the outcome."""
     kwargs.setdefault("keep_failed", True)
-    return make_session("stalk", out, seed=kwargs.pop("seed", 0), particles=PARTICLES, **kwargs)
+    return make_session(get_task("stalk"), out, seed=kwargs.pop("seed", 0), particles=PARTICLES, **kwargs)
 
 
 def _screenshot(session, path):
@@ -126,15 +126,15 @@ def test_refuses_to_append_to_another_kind_of_dataset(tmp_path):
     with pytest.raises(ValueError, match="k='1.0'.*k='0:1'"):
         _stalk(tmp_path / "human", k="0:1")
     with pytest.raises(ValueError, match="domain='stalk'"):
-        make_session("door", tmp_path / "human")
+        make_session(get_task("door"), tmp_path / "human")
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "notes.txt").write_text("x")
     with pytest.raises(ValueError, match="not a beacon_rl dataset"):
         _stalk(tmp_path / "other")
     with pytest.raises(ValueError, match="--particles must be >= 1"):
-        make_session("stalk", tmp_path / "new", particles=0)
+        make_session(get_task("stalk"), tmp_path / "new", particles=0)
     with pytest.raises(ValueError, match="stalk setting"):
-        make_session("door", tmp_path / "new", k="0.5")
+        make_session(get_task("door"), tmp_path / "new", k="0.5")
 
 
 def test_stalk_screenshot_and_hidden_truth(tmp_path):
@@ -148,7 +148,7 @@ def test_stalk_screenshot_and_hidden_truth(tmp_path):
 
 
 def test_door_episode_opens_the_door_and_is_saved(tmp_path):
-    session = make_session("door", tmp_path / "door", seed=3)
+    session = make_session(get_task("door"), tmp_path / "door", seed=3)
     base = session.env.base_env
     latch_sign, handle_sign = torch.sign(base.thresholds[0]).tolist()
     pressed = []
@@ -221,7 +221,7 @@ def test_truncated_episode_is_not_saved_and_counts_as_discarded(tmp_path):
 
     env = make_recording_env("stalk", 1, StalkAlignConfig(max_steps=3), seed=0, particles=PARTICLES)
     info = {"seed": 0, "k": "1.0", "particles": PARTICLES}
-    session = TeleopSession(env, "stalk", tmp_path / "demos", info, keep_failed=True)
+    session = TeleopSession(env, get_task("stalk"), tmp_path / "demos", info, keep_failed=True)
     session.run([key_event("down")] * 3)
     assert not (tmp_path / "demos").exists() and session.discarded == 1 and "truncated" in session.message
     session.run([key_event("space")])
@@ -230,8 +230,7 @@ def test_truncated_episode_is_not_saved_and_counts_as_discarded(tmp_path):
 
 
 def test_a_failed_deploy_is_shown_and_not_stored_unless_keep_failed(tmp_path):
-    from beacon_rl.experts import make_demonstrator
-    from beacon_rl.tasks import env_config
+    from beacon_rl.tasks import env_config, make_demonstrator
 
     out = tmp_path / "demos"
     session = _stalk(out, keep_failed=False)

@@ -7,7 +7,7 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 import beacon_rl
-from beacon_rl.tasks import env_config, make_recording_env, task
+from beacon_rl.tasks import env_config, get_task, make_recording_env
 from beacon_rl.transforms.contact_events import REPLAN_EVENT_KEY, ContactEvents
 from beacon_rl.transforms.door_features import DoorEvents
 
@@ -39,4 +39,4 @@ def test_the_event_key_is_spelled_once_in_the_package():
     ]
     assert literals == ["contact_events.py"]
     assert ContactEvents().out_key == DoorEvents().out_key == REPLAN_EVENT_KEY
-    assert task("stalk").REPLAN_EVENT_KEY == task("door").REPLAN_EVENT_KEY == REPLAN_EVENT_KEY
+    assert get_task("stalk").event_key == get_task("door").event_key == REPLAN_EVENT_KEY

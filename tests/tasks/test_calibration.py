@@ -5,7 +5,7 @@ import torch
 
 from beacon_rl.envs.geometry import GripperGeometry
 from beacon_rl.envs.stalk_align import StalkAlignConfig
-from beacon_rl.experiments.calibration import CHI2_95, CHI2_99, failure_classes, nees, over_bounds, truth_beaten
+from beacon_rl.tasks.calibration import CHI2_95, CHI2_99, failure_classes, nees, over_bounds, truth_beaten
 from beacon_rl.transforms import ParticleFilter
 
 

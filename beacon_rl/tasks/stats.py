@@ -1,4 +1,4 @@
-"""Statistics of evaluation episodes: Wilson intervals for rates, means over episodes still running.
+"""Statistics of evaluation episodes: Wilson intervals for rates, means over episodes still running, final steps.
 
 Rates over a few dozen trials are reported with the Wilson score interval, which (unlike the
 normal approximation p +- z sqrt(p(1-p)/n)) stays inside [0, 1] and is not degenerate at 0 or
@@ -13,6 +13,9 @@ import math
 from collections.abc import Sequence
 
 import torch
+from tensordict import TensorDictBase
+
+from beacon_rl.tasks.task import ENTROPY
 
 Z95 = 1.959963984540054  # two-sided 95% standard normal quantile
 
@@ -52,3 +55,13 @@ def running_mean_std(traces: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torc
     mean = (padded * running).sum(0) / count
     var = (((padded - mean) * running) ** 2).sum(0) / count
     return mean, var.sqrt(), count
+
+
+def episode_outcomes(episodes: Sequence[TensorDictBase]) -> TensorDictBase:
+    """The last ("next", ...) entries of each episode (final metrics, done flags, ...), stacked to [E]."""
+    return torch.stack([ep.get("next")[-1] for ep in episodes], 0)
+
+
+def entropy_trace(episode) -> torch.Tensor:
+    """The belief entropy [T + 1] of an episode: at reset, then after each of its T steps."""
+    return torch.cat((episode.get(ENTROPY)[:1, 0], episode.get(("next", *ENTROPY))[:, 0]))
