@@ -67,6 +67,7 @@ from beacon_rl.tasks import (
     task_rows,
 )
 from beacon_rl.tasks.stats import entropy_trace, episode_outcomes, rate_with_interval
+from beacon_rl.tasks.tables import rows_table
 from beacon_rl.tasks.task import ENTROPY
 from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 from beacon_rl.trainers.loggers import finish, log_run, make_logger
@@ -159,13 +160,10 @@ def collect_demo_set(domain: str, out: Path, preset: Preset, seed: int, name: st
     store writes a set whole, so a folder with a manifest is complete)."""
     demo_set = DEMO_SETS[name]
     folder = out / "demos" / name
-    demonstrator = demo_set.demonstrator
-    if (demo_set.domain, demonstrator) == ("stalk", "belief"):
-        demonstrator = preset.stalk_demonstrator
     if not (folder / MANIFEST).exists():
         collect(
             domain,
-            demonstrator,
+            set_demonstrator(name, preset),
             preset.demos,
             seed + 1000 * list(DEMO_SETS).index(name),
             folder,
@@ -224,10 +222,17 @@ def billiard_traces(preset: Preset, seed: int, progress: bool) -> list[torch.Ten
     return [entropy_trace(ep) for ep in run]
 
 
+def set_demonstrator(name: str, preset: Preset) -> str:
+    """The demonstrator that records demonstration set `name` under this preset (its stalk_demonstrator
+    stands in for the stalk's belief reader)."""
+    demo_set = DEMO_SETS[name]
+    stalk_belief = (demo_set.domain, demo_set.demonstrator) == ("stalk", "belief")
+    return preset.stalk_demonstrator if stalk_belief else demo_set.demonstrator
+
+
 def row_demonstrator(row, preset: Preset) -> str:
     """The demonstrator that recorded the row's demonstrations under this preset."""
-    demonstrator = DEMO_SETS[row.demos].demonstrator
-    return preset.stalk_demonstrator if (row.domain, demonstrator) == ("stalk", "belief") else demonstrator
+    return set_demonstrator(row.demos, preset)
 
 
 def demonstrator_success(row, preset: Preset, config, seed: int, progress: bool) -> dict:
@@ -259,25 +264,9 @@ def pooled_metrics(domain: str, runs: list[tuple[int, Evaluation]]) -> dict:
     return pooled
 
 
-def _cell(ours: float, paper, fmt: str = "{:.1f}") -> str:
-    return f"{fmt.format(ours)} ({'-' if paper is None else paper})"
-
-
-def _rate(m: dict, rate: str, ci: str, paper) -> str:
-    lo, hi = m[ci]
-    return f"{100 * m[rate]:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] n={m['episodes']} ({paper})"
-
-
-def _seeds(m: dict) -> str:
-    """The between-seed spread: each seed's success rate (%), and the row's demonstrator on the same episodes."""
-    spread = " / ".join(f"{100 * e['success_rate']:.0f}" for e in m["seeds"])
-    demo = m.get("demonstrator_success_rate")
-    return f"{spread} | {'-' if demo is None else f'{100 * demo:.0f}'}"
-
-
 def results_markdown(domain: str, results: dict, preset_name: str) -> str:
-    """results.md: the paper's table with our figures, each cell 'ours (paper)'."""
-    rows = results["rows"]
+    """results.md: the task's table of rows with our figures, each cell 'ours (paper)' (Task.results_table),
+    then the domain's extra results (PAPER_EXTRAS)."""
     lines = [
         f"# BEACON reproduction: {domain} ({preset_name} preset)",
         "",
@@ -286,56 +275,40 @@ def results_markdown(domain: str, results: dict, preset_name: str) -> str:
         "test episodes.",
         "",
     ]
-    if domain == "stalk":
-        lines += [
-            "| Train -> Infer | SR % | SR by seed | Demo SR | Ins % | Steps | Dist (cm) | Align (deg) |",
-            "|---|---|---|---|---|---|---|---|",
+    lines += (get_task(domain).results_table or rows_table)(results["rows"])
+    extras = PAPER_EXTRAS.get(domain)
+    return "\n".join(lines + (extras.markdown(results) if extras else [])) + "\n"
+
+
+def stalk_markdown(results: dict) -> list[str]:
+    """The stalk's sections after Table 1: the k ablation and the belief entropy against the billiard search."""
+    lines = [
+        "",
+        "## Ablation: the BEACON policy at initial belief spread k",
+        "",
+        "| k | episodes | steps (mean) | contacts (mean) | steps by seed | contacts by seed |",
+        "|---|---|---|---|---|---|",
+    ]
+    for k, a in results["ablation"].items():
+        by_seed = [
+            " / ".join(f"{e[key]:.{d}f}" for e in a["seeds"]) for key, d in (("steps_mean", 1), ("contacts_mean", 2))
         ]
-        for name, m in rows.items():
-            p = ROWS[name].paper
-            lines.append(
-                f"| {ROWS[name].label} (`{name}`) | {_rate(m, 'success_rate', 'success_ci95', p['SR'])} | "
-                f"{_seeds(m)} | {_rate(m, 'insertion_rate', 'insertion_ci95', p['Ins'])} | {_cell(m['steps_mean'], p['Steps'])} | "
-                f"{_cell(m['dist_cm_mean'], p['Dist'], '{:.2f}')} | {_cell(m['align_deg_mean'], p['Align'])} |"
-            )
-        lines += [
-            "",
-            "## Ablation: the BEACON policy at initial belief spread k",
-            "",
-            "| k | episodes | steps (mean) | contacts (mean) | steps by seed | contacts by seed |",
-            "|---|---|---|---|---|---|",
-        ]
-        for k, a in results["ablation"].items():
-            by_seed = [
-                " / ".join(f"{e[key]:.{d}f}" for e in a["seeds"])
-                for key, d in (("steps_mean", 1), ("contacts_mean", 2))
-            ]
-            lines.append(
-                f"| {k} | {a['episodes']} | {a['steps_mean']:.1f} | {a['contacts_mean']:.2f} | {by_seed[0]} | {by_seed[1]} |"
-            )
-        e = results["entropy"]
-        lines += [
-            "",
-            "## Belief entropy at the episode end (k = 1.0), nats",
-            "",
-            f"BEACON: {e['beacon_final_mean']:.2f}; billiard random search: {e['billiard_final_mean']:.2f}",
-            "",
-            "Figures: ablation.png, entropy.png; videos/ holds GIFs with the particle belief drawn.",
-        ]
-    else:
-        lines += [
-            "| Model | Features | SR % | SR by seed | Demo SR | T_exec | dtheta_H / dtheta_L (deg) | N_grasp |",
-            "|---|---|---|---|---|---|---|---|",
-        ]
-        for name, m in rows.items():
-            p = ROWS[name].paper
-            lines.append(
-                f"| {ROWS[name].label} | {name} | {_rate(m, 'success_rate', 'success_ci95', p['SR'])} | "
-                f"{_seeds(m)} | {_cell(m['steps_mean'], p['T_exec'])} | {m['dtheta_H_mean']:.1f} / {m['dtheta_L_mean']:.1f} "
-                f"({p['dtheta_H']} / {p['dtheta_L']}) | {_cell(m['n_grasp_mean'], p['N_grasp'], '{:.2f}')} |"
-            )
-        lines += ["", "Figure: door_belief.png (latch and handle beliefs over a PTHB episode); videos/ holds GIFs."]
-    return "\n".join(lines) + "\n"
+        lines.append(
+            f"| {k} | {a['episodes']} | {a['steps_mean']:.1f} | {a['contacts_mean']:.2f} | {by_seed[0]} | {by_seed[1]} |"
+        )
+    e = results["entropy"]
+    return lines + [
+        "",
+        "## Belief entropy at the episode end (k = 1.0), nats",
+        "",
+        f"BEACON: {e['beacon_final_mean']:.2f}; billiard random search: {e['billiard_final_mean']:.2f}",
+        "",
+        "Figures: ablation.png, entropy.png; videos/ holds GIFs with the particle belief drawn.",
+    ]
+
+
+def door_markdown(results: dict) -> list[str]:
+    return ["", "Figure: door_belief.png (latch and handle beliefs over a PTHB episode); videos/ holds GIFs."]
 
 
 def run_name(name: str, training_seed: int) -> str:
@@ -553,15 +526,22 @@ def reproduction_stages(
             "demonstrator": demonstrator_stages[demonstrator],
         }
         stages.append(stage(f"row_{name}", "rows", row_stage, inputs, out=out, name=name, preset=preset, seeds=seeds))
-    if domain == "stalk":
-        for k in ABLATION_K[:-1]:  # k = 1.0: the BEACON row's own evaluations
-            for s in seeds:
-                stages.append(
-                    stage(f"ablation_k{k}_seed{s}", "eval", ablation_stage, {"checkpoint": f"train_beacon_seed{s}"},
-                          k=k, preset=preset, seed=seed, progress=progress)
-                )  # fmt: skip
-        stages.append(stage("billiard", "eval", billiard_traces, preset=preset, seed=seed, progress=progress))
+    extras = PAPER_EXTRAS.get(domain)
+    if extras is not None and extras.stages is not None:
+        stages += extras.stages(stage, preset, seed, seeds, progress)
     return stages
+
+
+def stalk_stages(stage: Callable, preset: Preset, seed: int, seeds: list[int], progress: bool) -> list[Stage]:
+    """The stalk's stages besides the rows': the BEACON policies at k = 0.1 and 0.5 (k = 1.0: the BEACON row's
+    own evaluations) and the billiard search."""
+    stages = [
+        stage(f"ablation_k{k}_seed{s}", "eval", ablation_stage, {"checkpoint": f"train_beacon_seed{s}"},
+              k=k, preset=preset, seed=seed, progress=progress)
+        for k in ABLATION_K[:-1]
+        for s in seeds
+    ]  # fmt: skip
+    return stages + [stage("billiard", "eval", billiard_traces, preset=preset, seed=seed, progress=progress)]
 
 
 def run_in_order(stages: list[Stage]) -> dict:
@@ -572,56 +552,84 @@ def run_in_order(stages: list[Stage]) -> dict:
     return outputs
 
 
+def stalk_results(results: dict, out: Path, preset: Preset, seeds: list[int], outputs: dict) -> dict:
+    """results["ablation"] and results["entropy"] from the stalk's extra stages; their figures by name."""
+    from beacon_rl.experiments import plots
+
+    per_k, results["ablation"] = {}, {}
+    beacon = [outputs[f"eval_beacon_seed{s}"] for s in seeds]
+    for k in ABLATION_K:
+        runs = list(zip(seeds, beacon if k == "1.0" else [outputs[f"ablation_k{k}_seed{s}"] for s in seeds]))
+        episodes = [ep for _, ev in runs for ep in ev.episodes]
+        per_k[k] = {
+            "steps": torch.tensor([ep.shape[0] for ep in episodes]),
+            "contacts": torch.stack([ep.get(("next", "contacts"))[-1, 0] for ep in episodes]),
+        }
+        results["ablation"][k] = {
+            "steps_mean": float(per_k[k]["steps"].double().mean()),
+            "contacts_mean": float(per_k[k]["contacts"].double().mean()),
+            "episodes": len(episodes),
+            "seeds": [
+                {"seed": s, "steps_mean": ev.metrics["steps_mean"], "contacts_mean": ev.metrics["contacts_mean"]}
+                for s, ev in runs
+            ],
+        }
+    beacon_traces = [entropy_trace(ep) for ev in beacon for ep in ev.episodes]
+    billiard = outputs["billiard"]
+    results["entropy"] = {
+        "beacon_final_mean": results["rows"]["beacon"]["entropy_final_mean"],
+        "billiard_final_mean": float(torch.stack([t[-1] for t in billiard]).double().mean()),
+    }
+    curves = {"BEACON": beacon_traces, "billiard search": billiard}
+    return {
+        "ablation": publish(out / "ablation.png", lambda path: plots.ablation_bars(per_k, path)),
+        "entropy": publish(out / "entropy.png", lambda path: plots.entropy_curves(curves, path)),
+    }
+
+
+def door_results(results: dict, out: Path, preset: Preset, seeds: list[int], outputs: dict) -> dict:
+    """The latch and handle beliefs over the first PTHB showcase episode (door_belief.png), when there is one."""
+    from beacon_rl.experiments import plots
+    from beacon_rl.transforms.categorical_belief import CategoricalBelief
+
+    pthb = outputs[f"eval_PTHB_seed{seeds[0]}"]
+    if not pthb.showcase:
+        return {}
+    episode = pthb.showcase[0]
+    centres = CategoricalBelief(episode.get("belief").shape[-1] // 2, _config("door", preset).epsilon).bin_centres
+    thresholds = episode.get(("truth", "thresholds"))[0]
+    path = publish(
+        out / "door_belief.png", lambda path: plots.door_belief(episode.get("belief"), centres, thresholds, path)
+    )
+    return {"door_belief": path}
+
+
+@dataclass(frozen=True)
+class PaperExtras:
+    """What the paper reports for a domain besides its table of rows: stages(stage, preset, seed, seeds,
+    progress) -> more stages; results(results, out, preset, seeds, outputs) adds to results.json and returns
+    the figures by name; markdown(results) -> the lines results.md gives them."""
+
+    stages: Callable | None = None
+    results: Callable | None = None
+    markdown: Callable = lambda results: []
+
+
+# Table 1's k ablation and entropy figure, Table 2's belief figure; any other task reproduces its rows only
+PAPER_EXTRAS = {
+    "stalk": PaperExtras(stalk_stages, stalk_results, stalk_markdown),
+    "door": PaperExtras(results=door_results, markdown=door_markdown),
+}
+
+
 def write_results(
     domain: str, out: Path, preset: Preset, preset_name: str, seed: int, loggers: RunLoggers, outputs: dict
 ) -> dict:
     """results.json, results.md and the figures from the stages' outputs; returns results.json's content."""
-    from beacon_rl.experiments import plots
-
     seeds = training_seeds(preset, seed)
     results = {"domain": domain, "rows": {name: outputs[f"row_{name}"] for name in task_rows(domain)}}
-    figures = {}
-    if domain == "stalk":
-        per_k, results["ablation"] = {}, {}
-        beacon = [outputs[f"eval_beacon_seed{s}"] for s in seeds]
-        for k in ABLATION_K:
-            runs = list(zip(seeds, beacon if k == "1.0" else [outputs[f"ablation_k{k}_seed{s}"] for s in seeds]))
-            episodes = [ep for _, ev in runs for ep in ev.episodes]
-            per_k[k] = {
-                "steps": torch.tensor([ep.shape[0] for ep in episodes]),
-                "contacts": torch.stack([ep.get(("next", "contacts"))[-1, 0] for ep in episodes]),
-            }
-            results["ablation"][k] = {
-                "steps_mean": float(per_k[k]["steps"].double().mean()),
-                "contacts_mean": float(per_k[k]["contacts"].double().mean()),
-                "episodes": len(episodes),
-                "seeds": [
-                    {"seed": s, "steps_mean": ev.metrics["steps_mean"], "contacts_mean": ev.metrics["contacts_mean"]}
-                    for s, ev in runs
-                ],
-            }
-        beacon_traces = [entropy_trace(ep) for ev in beacon for ep in ev.episodes]
-        billiard = outputs["billiard"]
-        results["entropy"] = {
-            "beacon_final_mean": results["rows"]["beacon"]["entropy_final_mean"],
-            "billiard_final_mean": float(torch.stack([t[-1] for t in billiard]).double().mean()),
-        }
-        figures["ablation"] = publish(out / "ablation.png", lambda path: plots.ablation_bars(per_k, path))
-        curves = {"BEACON": beacon_traces, "billiard search": billiard}
-        figures["entropy"] = publish(out / "entropy.png", lambda path: plots.entropy_curves(curves, path))
-    else:
-        from beacon_rl.transforms.categorical_belief import CategoricalBelief
-
-        pthb = outputs[f"eval_PTHB_seed{seeds[0]}"]
-        if pthb.showcase:
-            episode = pthb.showcase[0]
-            config = _config(domain, preset)
-            centres = CategoricalBelief(episode.get("belief").shape[-1] // 2, config.epsilon).bin_centres
-            thresholds = episode.get(("truth", "thresholds"))[0]
-            figures["door_belief"] = publish(
-                out / "door_belief.png",
-                lambda path: plots.door_belief(episode.get("belief"), centres, thresholds, path),
-            )
+    extras = PAPER_EXTRAS.get(domain)
+    figures = extras.results(results, out, preset, seeds, outputs) if extras and extras.results else {}
     write_json(out / "results.json", results)
     publish(out / "results.md", lambda path: path.write_text(results_markdown(domain, results, preset_name)))
     log_run(loggers.get("figures"), {"domain": domain, "preset": preset_name, "seed": seed}, {}, figures)

@@ -35,7 +35,8 @@ from beacon_rl.envs.latched_door import LatchedDoorConfig, LatchedDoorEnv
 from beacon_rl.experts.teleop_keys import DOOR_KEYS
 from beacon_rl.tasks.row_spec import DemoSet, RowSpec
 from beacon_rl.tasks.stats import episode_outcomes, rate_with_interval
-from beacon_rl.tasks.task import ENTROPY, FONT_PX, Task
+from beacon_rl.tasks.tables import figure_cell, rate_cell, seeds_cell
+from beacon_rl.tasks.task import ENTROPY, FONT_PX, Task, get_row
 from beacon_rl.transforms.categorical_belief import CategoricalBelief
 from beacon_rl.transforms.contact_events import REPLAN_EVENT_KEY  # a task attribute: tasks.eval_stack reads it
 from beacon_rl.transforms.door_features import EVENT_SIZE, DoorAttemptHistory, DoorEvents, DoorTactile
@@ -144,6 +145,23 @@ def summary(m: dict) -> list[str]:
     ]
 
 
+def results_table(rows: dict) -> list[str]:
+    """Table 2 in results.md: each cell 'ours (paper)'."""
+    lines = [
+        "| Model | Features | SR % | SR by seed | Demo SR | T_exec | dtheta_H / dtheta_L (deg) | N_grasp |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, m in rows.items():
+        row, p = get_row(name), get_row(name).paper
+        lines.append(
+            f"| {row.label} | {name} | {rate_cell(m, 'success_rate', 'success_ci95', p['SR'])} | "
+            f"{seeds_cell(m)} | {figure_cell(m['steps_mean'], p['T_exec'])} | {m['dtheta_H_mean']:.1f} / "
+            f"{m['dtheta_L_mean']:.1f} ({p['dtheta_H']} / {p['dtheta_L']}) | "
+            f"{figure_cell(m['n_grasp_mean'], p['N_grasp'], '{:.2f}')} |"
+        )
+    return lines
+
+
 HELD = {0: "nothing", 1: "the latch", 2: "the handle"}
 LEGEND = "left: latch (green once unlocked), handle, gripper; right: the belief"
 
@@ -236,6 +254,7 @@ TASK = Task(
     outcome_line=outcome_line,
     legend=LEGEND,
     summary=summary,
+    results_table=results_table,
     teleop_view=teleop_view,
     teleop_keys=DOOR_KEYS,
     showcase_row="PTHB",

@@ -26,7 +26,8 @@ from beacon_rl.files import UserError
 from beacon_rl.tasks.calibration import FAILURES, as_stalk_state, failure_classes
 from beacon_rl.tasks.row_spec import DemoSet, RowSpec
 from beacon_rl.tasks.stats import entropy_trace, episode_outcomes, rate_with_interval, running_mean_std
-from beacon_rl.tasks.task import ENTROPY, Task
+from beacon_rl.tasks.tables import figure_cell, rate_cell, seeds_cell
+from beacon_rl.tasks.task import ENTROPY, Task, get_row
 from beacon_rl.transforms.contact_events import REPLAN_EVENT_KEY, ContactEvents  # the key: a task attribute
 from beacon_rl.transforms.gaussian_summary import GaussianSummary
 from beacon_rl.transforms.gripper_frame import GRIPPER_FRAME, GripperFrameGaussian, GripperFrameState
@@ -214,6 +215,23 @@ def summary(m: dict) -> list[str]:
     ]
 
 
+def results_table(rows: dict) -> list[str]:
+    """Table 1 in results.md: each cell 'ours (paper)'."""
+    lines = [
+        "| Train -> Infer | SR % | SR by seed | Demo SR | Ins % | Steps | Dist (cm) | Align (deg) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, m in rows.items():
+        row, p = get_row(name), get_row(name).paper
+        lines.append(
+            f"| {row.label} (`{name}`) | {rate_cell(m, 'success_rate', 'success_ci95', p['SR'])} | "
+            f"{seeds_cell(m)} | {rate_cell(m, 'insertion_rate', 'insertion_ci95', p['Ins'])} | "
+            f"{figure_cell(m['steps_mean'], p['Steps'])} | {figure_cell(m['dist_cm_mean'], p['Dist'], '{:.2f}')} | "
+            f"{figure_cell(m['align_deg_mean'], p['Align'])} |"
+        )
+    return lines
+
+
 CONTACTS = {-1: "none", 0: "left finger", 1: "palm", 2: "right finger"}
 LEGEND = "green: stalk, blue dashes: estimate, orange: particles"
 
@@ -300,6 +318,7 @@ TASK = Task(
     outcome_line=outcome_line,
     legend=LEGEND,
     summary=summary,
+    results_table=results_table,
     teleop_view=teleop_view,
     teleop_keys=STALK_KEYS,
     showcase_row="beacon",

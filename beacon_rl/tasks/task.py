@@ -60,6 +60,7 @@ class Task:
     outcome_line: Callable | None = None
     legend: str = ""  # what the frames draw, under each video frame's status
     summary: Callable | None = None  # summary(metrics) -> the columns results tables print after the success rate
+    results_table: Callable | None = None  # results_table(rows' metrics by name) -> results.md's table lines
     teleop_view: Callable | None = None
     teleop_keys: tuple = ()
     showcase_row: str | None = None  # the row whose shipped policy `beacon demo` shows
