@@ -52,3 +52,29 @@ def running_mean_std(traces: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torc
     mean = (padded * running).sum(0) / count
     var = (((padded - mean) * running) ** 2).sum(0) / count
     return mean, var.sqrt(), count
+
+
+def paired_difference(a: Sequence[int], b: Sequence[int], z: float = Z95) -> dict:
+    """Success of row a minus row b on the same episodes (0 / 1 outcomes in the same order), paired.
+
+    With n episodes of which n10 a alone and n01 b alone succeeded: the difference d = (n10 - n01) / n, its
+    Wald interval for paired proportions d +- z sqrt(n10 + n01 - n d^2) / n (clipped to [-1, 1]), and McNemar's
+    exact two-sided p-value: twice the binomial(n10 + n01, 1/2) tail at min(n10, n01), at most 1.
+    """
+    if len(a) != len(b) or not a:
+        raise ValueError(f"paired outcomes need the same episodes (and at least one), got {len(a)} and {len(b)}")
+    n = len(a)
+    n10 = sum(1 for x, y in zip(a, b) if x and not y)
+    n01 = sum(1 for x, y in zip(a, b) if y and not x)
+    d = (n10 - n01) / n
+    half = z * math.sqrt(max(n10 + n01 - n * d * d, 0.0)) / n
+    discordant = n10 + n01
+    tail = sum(math.comb(discordant, i) for i in range(min(n10, n01) + 1)) / 2**discordant
+    return {
+        "difference": d,
+        "difference_ci95": [max(-1.0, d - half), min(1.0, d + half)],
+        "only_first": n10,
+        "only_second": n01,
+        "episodes": n,
+        "mcnemar_p": min(1.0, 2 * tail),
+    }

@@ -23,7 +23,7 @@ from beacon_rl.experiments.evaluate import (
     stalk_metrics,
 )
 from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
-from beacon_rl.experiments.stats import rate_with_interval, running_mean_std, wilson_interval
+from beacon_rl.experiments.stats import paired_difference, rate_with_interval, running_mean_std, wilson_interval
 from beacon_rl.experts.billiard import BilliardSearch
 from beacon_rl.seeding import derive_seed
 from beacon_rl.tasks import ROWS, env_config, make_recording_env
@@ -291,10 +291,22 @@ def test_beacon_eval_writes_the_listed_metrics(tmp_path, capsys):
     metrics = json.loads((out / "metrics.json").read_text())
     assert (
         list(metrics)
-        == ["episodes", "success_rate", "success_ci95", "steps_mean", "dtheta_H_mean", "dtheta_L_mean", "n_grasp_mean"]
+        == [
+            "episodes",
+            "success_rate",
+            "success_ci95",
+            "steps_mean",
+            "dtheta_H_mean",
+            "dtheta_L_mean",
+            "n_grasp_mean",
+            "success_per_episode",
+        ]
         == list(DOOR_METRICS)
     )
     assert metrics["episodes"] == 3 and len(metrics["success_ci95"]) == 2 and metrics["steps_mean"] <= 12
+    assert (
+        len(metrics["success_per_episode"]) == 3 and sum(metrics["success_per_episode"]) / 3 == metrics["success_rate"]
+    )
     assert (out / "videos" / "PTHB_episode0.gif").stat().st_size > 0
     assert main(["eval", "--checkpoint", str(best), "--k", "0.5", "--out", str(out)]) == 2
     assert "k (the initial-estimate noise scale) is a stalk setting" in capsys.readouterr().err
@@ -394,3 +406,19 @@ def test_scripted_policies_give_the_same_episodes_whatever_the_batch_layout(doma
     assert not torch.equal(reference[0][:5], reference[1][:5])  # different episodes
     for run in runs[1:]:
         assert all(torch.equal(ep["action"], ref) for ep, ref in zip(run, reference))
+
+
+def test_paired_difference_by_hand():
+    # 10 episodes: both succeed on 4, only a on 3, only b on 1, neither on 2
+    a = [1, 1, 1, 1, 1, 1, 1, 0, 0, 0]
+    b = [1, 1, 1, 1, 0, 0, 0, 1, 0, 0]
+    p = paired_difference(a, b)
+    assert (p["only_first"], p["only_second"], p["episodes"]) == (3, 1, 10)
+    assert p["difference"] == pytest.approx(0.2)
+    # half width 1.96 sqrt(3 + 1 - 10 * 0.04) / 10 = 1.96 * 1.897367 / 10 = 0.371884
+    assert p["difference_ci95"] == pytest.approx([0.2 - 0.371884, 0.2 + 0.371884], abs=1e-5)
+    # McNemar exact: 2 * P(Binomial(4, 1/2) <= 1) = 2 * 5 / 16
+    assert p["mcnemar_p"] == pytest.approx(0.625)
+    assert paired_difference([1, 0], [1, 0])["mcnemar_p"] == 1.0
+    with pytest.raises(ValueError, match="same episodes"):
+        paired_difference([1], [1, 0])
