@@ -56,7 +56,7 @@ from beacon_rl.experiments.evaluate import (
     save_videos,
 )
 from beacon_rl.experiments.rollouts import episode_outcomes
-from beacon_rl.experiments.stats import rate_with_interval
+from beacon_rl.experiments.stats import paired_difference, rate_with_interval
 from beacon_rl.experiments.training import RolloutSelection, train_row
 from beacon_rl.experts import make_demonstrator, make_scripted_policy
 from beacon_rl.files import write_json
@@ -66,6 +66,15 @@ from beacon_rl.trainers.loggers import finish, log_run, make_logger
 from beacon_rl.transforms.noise_keys import NoiseKeys
 
 ABLATION_K = ("0.1", "0.5", "1.0")
+# the stalk's test protocol: k drawn per episode in [0, 1], the same episodes for every row (the paper does not
+# state its test k; its figures match this one: docs/results.md); every row is also evaluated at k = 1
+TEST_K = "0:1"
+PROTOCOLS = {"stalk": {"": TEST_K, "_k1": "1.0"}, "door": {"": None}}  # stage-name suffix -> test k
+# row pairs compared on the same episodes (stats.paired_difference), in results.json's "paired"
+PAIRED_ROWS = {
+    "stalk": (("beacon", "belief_k1"), ("beacon", "init_estimate")),
+    "door": (("PTHB", "PTH"), ("PTHB", "P")),
+}
 STALK_BELIEF_DEMONSTRATORS = ("belief", "belief_markov")  # the phase machine, the Markovian one
 
 
@@ -281,15 +290,23 @@ def results_markdown(domain: str, results: dict, preset_name: str) -> str:
     ]
     if domain == "stalk":
         lines += [
-            "| Train -> Infer | SR % | SR by seed | Demo SR | Ins % | Steps | Dist (cm) | Align (deg) |",
-            "|---|---|---|---|---|---|---|---|",
+            f"Test protocol: k drawn per episode in [{results['test_k'].replace(':', ', ')}]; 'SR at k = 1': the same",
+            "policies on the same episodes at k = 1 (rows_at_k1). Failures, as shares of all episodes: never",
+            "deployed / deployed on a wrong belief / deployed off its own belief (docs/belief.md).",
+            "",
+            "| Train -> Infer | SR % | SR by seed | Demo SR | SR at k = 1 | Ins % | Steps | Dist (cm) | Align (deg) | "
+            "Failures % |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name, m in rows.items():
-            p = ROWS[name].paper
+            p, k1 = ROWS[name].paper, results["rows_at_k1"][name]
+            failures = " / ".join(f"{100 * m[f'{c}_rate']:.0f}" for c in ("never_deployed", "belief_wrong", "motor"))
             lines.append(
                 f"| {ROWS[name].label} (`{name}`) | {_rate(m, 'success_rate', 'success_ci95', p['SR'])} | "
-                f"{_seeds(m)} | {_rate(m, 'insertion_rate', 'insertion_ci95', p['Ins'])} | {_cell(m['steps_mean'], p['Steps'])} | "
-                f"{_cell(m['dist_cm_mean'], p['Dist'], '{:.2f}')} | {_cell(m['align_deg_mean'], p['Align'])} |"
+                f"{_seeds(m)} | {_rate(k1, 'success_rate', 'success_ci95', p['SR'])} | "
+                f"{_rate(m, 'insertion_rate', 'insertion_ci95', p['Ins'])} | {_cell(m['steps_mean'], p['Steps'])} | "
+                f"{_cell(m['dist_cm_mean'], p['Dist'], '{:.2f}')} | {_cell(m['align_deg_mean'], p['Align'])} | "
+                f"{failures} |"
             )
         lines += [
             "",
@@ -328,6 +345,20 @@ def results_markdown(domain: str, results: dict, preset_name: str) -> str:
                 f"({p['dtheta_H']} / {p['dtheta_L']}) | {_cell(m['n_grasp_mean'], p['N_grasp'], '{:.2f}')} |"
             )
         lines += ["", "Figure: door_belief.png (latch and handle beliefs over a PTHB episode); videos/ holds GIFs."]
+    lines += [
+        "",
+        "## Paired comparisons (the same episodes, seeds pooled)",
+        "",
+        "| rows | protocol | difference (points) | 95% interval | only the first / only the second | McNemar p |",
+        "|---|---|---|---|---|---|",
+    ]
+    for pair, by_protocol in results["paired"].items():
+        for protocol, d in by_protocol.items():
+            lo, hi = d["difference_ci95"]
+            lines.append(
+                f"| {pair.replace('_vs_', ' vs ')} | {protocol} | {100 * d['difference']:+.1f} | "
+                f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {d['only_first']} / {d['only_second']} | {d['mcnemar_p']:.3g} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -418,11 +449,15 @@ def evaluate_stage(
     showcase: int,
     loggers: RunLoggers,
     progress: bool,
+    tag: str = "",
 ) -> Evaluation:
     """Evaluate a (row, training seed)'s checkpoint on the test episodes of `seed` (every row and training
-    seed meets the same): DIR/rows/ROW/seedS/metrics.json, GIFs of `showcase` episodes, its logger run."""
+    seed meets the same) under the base env `config` of one test protocol (`tag`: "" the main one, "_k1"):
+    DIR/rows/ROW/seedS/metrics{tag}.json, GIFs of `showcase` episodes, its logger run (the training's for the
+    main protocol, NAME{tag}_seedS for another)."""
     row = ROWS[name]
-    run_logger = loggers.get(run_name(name, training_seed))
+    logged_as = run_name(f"{name}{tag}", training_seed)
+    run_logger = loggers.get(logged_as)
     policy = load_policy(checkpoint, row=row.trained_as or name)
     ev = evaluate_policy(
         row,
@@ -437,15 +472,16 @@ def evaluate_stage(
     )
     seed_dir = out / "rows" / name / f"seed{training_seed}"
     seed_dir.mkdir(parents=True, exist_ok=True)
-    write_json(seed_dir / "metrics.json", ev.metrics)
+    write_json(seed_dir / f"metrics{tag}.json", ev.metrics)
     videos = publish_videos(row, ev.showcase, out / "videos", config)
     log_run(
         run_logger,
-        {"row": name, "demos": row.demos, "seed": training_seed, **dataclasses.asdict(preset)},
+        {"row": name, "demos": row.demos, "seed": training_seed, "test_k": getattr(config, "k", None),
+         **dataclasses.asdict(preset)},
         ev.metrics,
         {p.stem: p for p in videos},
-    )
-    loggers.finish(run_name(name, training_seed))
+    )  # fmt: skip
+    loggers.finish(logged_as)
     return ev
 
 
@@ -463,8 +499,15 @@ def ablation_stage(checkpoint: Path, k: str, preset: Preset, seed: int, progress
     )
 
 
-def row_stage(out: Path, name: str, preset: Preset, seeds: list[int], evaluations: list, demonstrator: dict) -> dict:
-    """The row's entry of results.json, also written to DIR/rows/ROW/metrics.json: its seeds' episodes
+def rows_key(tag: str) -> str:
+    """results.json's entry of a test protocol's rows: "rows" (the main one), "rows_at_k1", ..."""
+    return f"rows_at_{tag[1:]}" if tag else "rows"
+
+
+def row_stage(
+    out: Path, name: str, preset: Preset, seeds: list[int], evaluations: list, demonstrator: dict, tag: str = ""
+) -> dict:
+    """The row's entry of results.json, also written to DIR/rows/ROW/metrics{tag}.json: its seeds' episodes
     pooled, its demonstrator's success on the same test episodes."""
     row = ROWS[name]
     result = {
@@ -472,7 +515,7 @@ def row_stage(out: Path, name: str, preset: Preset, seeds: list[int], evaluation
         "demonstrator": row_demonstrator(row, preset),
     }
     result.update(demonstrator)
-    write_json(out / "rows" / name / "metrics.json", result)
+    write_json(out / "rows" / name / f"metrics{tag}.json", result)
     return result
 
 
@@ -508,7 +551,8 @@ def reproduction_stages(
     order): the demonstration sets; per row, each training seed's training and evaluation, the row's
     demonstrator (once per demonstrator) and the row's pooled entry; stalk: the ablation's evaluations and
     the billiard search."""
-    config = _config(domain, preset, "1.0" if domain == "stalk" else None)
+    configs = {tag: _config(domain, preset, k) for tag, k in PROTOCOLS[domain].items()}
+    config = configs[""]
     seeds = training_seeds(preset, seed)
     logs = out / "logs"
 
@@ -520,7 +564,7 @@ def reproduction_stages(
               name=name, progress=progress)
         for name in domain_demo_sets(domain)
     ]  # fmt: skip
-    common = dict(out=out, preset=preset, config=config, loggers=loggers, progress=progress)
+    common = dict(out=out, preset=preset, loggers=loggers, progress=progress)
     demonstrator_stages = {}
     for name in DOMAIN_ROWS[domain]:
         row = ROWS[name]
@@ -528,26 +572,31 @@ def reproduction_stages(
             if row.trained_as is None:
                 stages.append(
                     stage(f"train_{name}_seed{s}", "train", train_stage, {"demos": f"demos_{row.demos}"},
-                          name=name, training_seed=s, **common)
+                          name=name, training_seed=s, config=config, **common)
                 )  # fmt: skip
-            stages.append(
-                stage(f"eval_{name}_seed{s}", "eval", evaluate_stage, {"checkpoint": f"train_{row.trained_as or name}_seed{s}"},
-                      name=name, training_seed=s, seed=seed, showcase=preset.showcase if s == seeds[0] else 0, **common)
-            )  # fmt: skip
         demonstrator = row_demonstrator(row, preset)
-        if demonstrator not in demonstrator_stages:  # on the config of the first row it recorded
-            demonstrator_stages[demonstrator] = f"demonstrator_{demonstrator}"
+        for tag, test_config in configs.items():  # each test protocol: the seeds' evaluations, the row's entry
+            for s in seeds:
+                showcase = preset.showcase if s == seeds[0] and not tag else 0
+                stages.append(
+                    stage(f"eval{tag}_{name}_seed{s}", "eval", evaluate_stage, {"checkpoint": f"train_{row.trained_as or name}_seed{s}"},
+                          name=name, training_seed=s, seed=seed, showcase=showcase, config=test_config, tag=tag, **common)
+                )  # fmt: skip
+            if (demonstrator, tag) not in demonstrator_stages:  # on the config of the first row it recorded
+                demonstrator_stages[demonstrator, tag] = f"demonstrator{tag}_{demonstrator}"
+                stages.append(
+                    stage(demonstrator_stages[demonstrator, tag], "eval", demonstrator_success, row=row, preset=preset,
+                          config=test_config, seed=seed, progress=progress)
+                )  # fmt: skip
+            inputs = {
+                "evaluations": tuple(f"eval{tag}_{name}_seed{s}" for s in seeds),
+                "demonstrator": demonstrator_stages[demonstrator, tag],
+            }
             stages.append(
-                stage(demonstrator_stages[demonstrator], "eval", demonstrator_success, row=row, preset=preset,
-                      config=config, seed=seed, progress=progress)
+                stage(f"row{tag}_{name}", "rows", row_stage, inputs, out=out, name=name, preset=preset, seeds=seeds, tag=tag)
             )  # fmt: skip
-        inputs = {
-            "evaluations": tuple(f"eval_{name}_seed{s}" for s in seeds),
-            "demonstrator": demonstrator_stages[demonstrator],
-        }
-        stages.append(stage(f"row_{name}", "rows", row_stage, inputs, out=out, name=name, preset=preset, seeds=seeds))
     if domain == "stalk":
-        for k in ABLATION_K[:-1]:  # k = 1.0: the BEACON row's own evaluations
+        for k in ABLATION_K[:-1]:  # k = 1.0: the BEACON row's own evaluations at k = 1
             for s in seeds:
                 stages.append(
                     stage(f"ablation_k{k}_seed{s}", "eval", ablation_stage, {"checkpoint": f"train_beacon_seed{s}"},
@@ -572,11 +621,22 @@ def write_results(
     from beacon_rl.experiments import plots
 
     seeds = training_seeds(preset, seed)
-    results = {"domain": domain, "rows": {name: outputs[f"row_{name}"] for name in DOMAIN_ROWS[domain]}}
+    results = {"domain": domain, "test_k": PROTOCOLS[domain][""]}
+    for tag in PROTOCOLS[domain]:
+        results[rows_key(tag)] = {name: outputs[f"row{tag}_{name}"] for name in DOMAIN_ROWS[domain]}
+    results["paired"] = {
+        f"{a}_vs_{b}": {
+            rows_key(tag): paired_difference(
+                results[rows_key(tag)][a]["success_per_episode"], results[rows_key(tag)][b]["success_per_episode"]
+            )
+            for tag in PROTOCOLS[domain]
+        }
+        for a, b in PAIRED_ROWS[domain]
+    }
     figures = {}
     if domain == "stalk":
         per_k, results["ablation"] = {}, {}
-        beacon = [outputs[f"eval_beacon_seed{s}"] for s in seeds]
+        beacon = [outputs[f"eval_k1_beacon_seed{s}"] for s in seeds]
         for k in ABLATION_K:
             runs = list(zip(seeds, beacon if k == "1.0" else [outputs[f"ablation_k{k}_seed{s}"] for s in seeds]))
             episodes = [ep for _, ev in runs for ep in ev.episodes]
@@ -596,7 +656,7 @@ def write_results(
         beacon_traces = [entropy_trace(ep) for ev in beacon for ep in ev.episodes]
         billiard = outputs["billiard"]
         results["entropy"] = {
-            "beacon_final_mean": results["rows"]["beacon"]["entropy_final_mean"],
+            "beacon_final_mean": results["rows_at_k1"]["beacon"]["entropy_final_mean"],
             "billiard_final_mean": float(torch.stack([t[-1] for t in billiard]).double().mean()),
         }
         figures["ablation"] = publish(out / "ablation.png", lambda path: plots.ablation_bars(per_k, path))

@@ -40,15 +40,28 @@ def test_tiny_reproduction_writes_every_row_and_the_schema(tmp_path, domain, see
     for name in rows:
         assert ROWS[name].label in table and f"n={tiny.seeds * tiny.episodes}" in table
         assert f"({ROWS[name].paper['SR']})" in table  # the paper's figure beside ours
+    protocols = ["rows", "rows_at_k1"] if domain == "stalk" else ["rows"]
+    assert results["test_k"] == ("0:1" if domain == "stalk" else None)
+    for protocol in protocols:  # every row at every protocol, on the same episodes: paired comparisons
+        assert list(results[protocol]) == list(rows)
+        assert all(len(m["success_per_episode"]) == m["episodes"] for m in results[protocol].values())
+    pairs = ("beacon_vs_belief_k1", "beacon_vs_init_estimate") if domain == "stalk" else ("PTHB_vs_PTH", "PTHB_vs_P")
+    assert list(results["paired"]) == list(pairs)
+    for by_protocol in results["paired"].values():
+        assert list(by_protocol) == protocols
+        assert all(d["episodes"] == tiny.seeds * tiny.episodes for d in by_protocol.values())
+    assert "## Paired comparisons" in table
     if domain == "stalk":
-        assert list(results) == ["domain", "rows", "ablation", "entropy"]
+        assert list(results) == ["domain", "test_k", "rows", "rows_at_k1", "paired", "ablation", "entropy"]
+        assert all((tmp_path / "logs" / f"{name}_k1_seed0").is_dir() for name in rows)
+        assert "SR at k = 1" in table
         assert list(results["ablation"]) == ["0.1", "0.5", "1.0"]
         for entry in results["ablation"].values():
             assert list(entry) == ["steps_mean", "contacts_mean", "episodes", "seeds"]
         assert list(results["entropy"]) == ["beacon_final_mean", "billiard_final_mean"]
         assert (tmp_path / "ablation.png").stat().st_size > 0 and (tmp_path / "entropy.png").stat().st_size > 0
     else:
-        assert list(results) == ["domain", "rows"]
+        assert list(results) == ["domain", "test_k", "rows", "paired"]
         assert (tmp_path / "door_belief.png").stat().st_size > 0
     assert any((tmp_path / "videos").glob("*.gif"))
 
