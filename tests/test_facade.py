@@ -7,6 +7,7 @@ import io
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 import torch
@@ -21,6 +22,11 @@ def example() -> str:
     """The indented block after "::" in beacon_rl's docstring (the README shows the same lines)."""
     block = beacon_rl.__doc__.split("::\n\n", 1)[1]
     return textwrap.dedent(block)
+
+
+def test_the_readme_shows_the_example_that_runs():
+    readme = (Path(beacon_rl.__file__).resolve().parents[1] / "README.md").read_text()
+    assert example().strip() in readme
 
 
 @pytest.mark.slow
