@@ -15,6 +15,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from beacon_rl.data.dataset_store import DatasetError, episode_bounds, load_dataset
+from beacon_rl.files import UserError
 
 
 def flat_features(steps: TensorDictBase, keys: Sequence) -> torch.Tensor:
@@ -35,8 +36,6 @@ class RowDataset:
         obs_horizon: int = 2,
         pred_horizon: int = 4,
     ):
-        if obs_horizon < 1 or pred_horizon < 1:
-            raise ValueError(f"obs_horizon and pred_horizon must be >= 1, got {obs_horizon}, {pred_horizon}")
         missing = [k for k in [*observation_keys, *window_keys, "action"] if k not in steps.keys(True)]
         if missing:
             raise DatasetError(f"dataset has no key(s) {missing} needed by row {row!r}")
@@ -48,6 +47,10 @@ class RowDataset:
         self._action = steps.get("action").to(torch.float32)
         self.episode_index = steps.get("episode").clone()
         first, last = episode_bounds(self.episode_index)
+        longest = int((last - first).max()) + 1
+        for name, value in (("obs_horizon", obs_horizon), ("pred_horizon", pred_horizon)):
+            if not 1 <= value <= longest:  # a longer window only repeats the episode's first or last step
+                raise UserError(f"{name} must be in [1, {longest}] (the longest episode of the dataset), got {value}")
         t = torch.arange(steps.shape[0])
         self._obs_idx = torch.maximum(t[:, None] - torch.arange(obs_horizon - 1, -1, -1), first[:, None])
         self._act_idx = torch.minimum(t[:, None] + torch.arange(pred_horizon), last[:, None])

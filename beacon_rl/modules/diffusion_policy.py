@@ -10,6 +10,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from beacon_rl.files import UserError
 from beacon_rl.modules.condition_encoder import CONDITION_ENCODERS
 from beacon_rl.modules.noise_schedules import DDIMSchedule, DDPMSchedule
 from beacon_rl.modules.normalizer import MinMaxNormalizer
@@ -21,6 +22,9 @@ SAMPLERS = ("ddpm", "ddim")
 # rows per denoiser call when sampling with noise keys (see sample_chunk): a query of m rows runs in
 # blocks of the largest size, the rest padded up to the next size (the default B = 50 in one call of 64)
 KEYED_BLOCKS = (16, 32, 64)
+# the longest T_o / T_p a config takes: one training step (batch 256) at T_p = 32 peaks at 1.6 GB and 2.8 s
+# on one CPU thread, at T_p = 64 at 5.1 GB and 20 s, at T_p = 128 at 19 GB (the fast path's dense convs grow as L^2)
+MAX_HORIZON = 32
 
 
 def keyed_blocks(rows: int) -> list[int]:
@@ -61,19 +65,28 @@ class DiffusionPolicyConfig:
     replan_on_events: bool = False
 
     def __post_init__(self):
+        """Settings come from users (flags, checkpoints): a bad one is a UserError, before any tensor is made."""
         self.down_dims = tuple(int(d) for d in self.down_dims)
         self.action_low = tuple(float(v) for v in self.action_low)
         self.action_high = tuple(float(v) for v in self.action_high)
         if self.sampler not in SAMPLERS:
-            raise ValueError(f"sampler must be one of {SAMPLERS}, got {self.sampler!r}")
+            raise UserError(f"sampler must be one of {SAMPLERS}, got {self.sampler!r}")
         if self.condition not in CONDITION_ENCODERS:
-            raise ValueError(f"unknown condition encoder {self.condition!r}; known: {sorted(CONDITION_ENCODERS)}")
+            raise UserError(f"unknown condition encoder {self.condition!r}; known: {sorted(CONDITION_ENCODERS)}")
+        for name in ("obs_horizon", "pred_horizon"):
+            if not 1 <= getattr(self, name) <= MAX_HORIZON:
+                raise UserError(f"{name} must be in [1, {MAX_HORIZON}], got {getattr(self, name)}")
         if not 1 <= self.action_horizon <= self.pred_horizon:
-            raise ValueError(
+            raise UserError(
                 f"action_horizon must be in [1, pred_horizon={self.pred_horizon}], got {self.action_horizon}"
             )
+        if not 1 <= self.num_inference_steps <= self.num_train_steps:
+            raise UserError(
+                f"num_inference_steps must be in [1, num_train_steps={self.num_train_steps}], "
+                f"got {self.num_inference_steps}"
+            )
         if len(self.action_low) != len(self.action_high) or len(self.action_low) not in (0, self.action_dim):
-            raise ValueError(
+            raise UserError(
                 f"action_low/action_high must both be empty or both have action_dim={self.action_dim} entries, "
                 f"got {len(self.action_low)} and {len(self.action_high)}"
             )
@@ -86,7 +99,7 @@ class DiffusionPolicyConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
-            raise ValueError(f"unknown DiffusionPolicyConfig fields: {unknown}")
+            raise UserError(f"unknown DiffusionPolicyConfig fields: {unknown}")
         return cls(**d)
 
 

@@ -88,6 +88,37 @@ def test_user_errors_are_one_line_and_exit_2(argv, cause, capsys, tmp_path, monk
     assert list(tmp_path.iterdir()) == []  # nothing written
 
 
+@pytest.mark.parametrize(
+    "flags, cause",
+    [
+        (["--pred-horizon", "1000"], "(the longest episode of the dataset), got 1000"),
+        (["--obs-horizon", "1000"], "(the longest episode of the dataset), got 1000"),
+        (["--action-horizon", "5"], "action_horizon must be in [1, pred_horizon=4], got 5"),
+        (["--num-inference-steps", "100000"], "num_inference_steps must be in [1, num_train_steps=100]"),
+    ],
+)
+def test_train_refuses_horizons_and_step_counts_out_of_bounds(flags, cause, stalk_dataset, tmp_path, capsys):
+    """A T_p of 1000 on a dataset of short episodes took 23.5 GB and was OOM-killed, leaving config.json."""
+    argv = ["train", "--data", str(stalk_dataset[0]), "--row", "privileged", "--out", str(tmp_path / "run")]
+    assert cli.main([*argv, "--steps", "2", "--logger", "none", "--no-progress", *flags]) == 2
+    assert cause in _one_line_error(capsys, "train")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "flags, cause",
+    [
+        (["--action-horizon", "9"], "action_horizon must be in [1, pred_horizon=4], got 9"),
+        (["--sampler", "ddim", "--inference-steps", "100000"], "num_inference_steps must be in [1, num_train_steps"),
+    ],
+)
+def test_eval_refuses_horizons_and_step_counts_out_of_bounds(flags, cause, tmp_path, capsys, no_episodes):
+    argv = ["eval", "--checkpoint", str(PRETRAINED), "--out", str(tmp_path / "e"), "--logger", "none"]
+    assert cli.main([*argv, *flags]) == 2
+    assert cause in _one_line_error(capsys, "eval")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_debug_shows_the_traceback(monkeypatch):
     argv = ["train", "--data", "d", "--row", "nope", "--out", "r"]
     with pytest.raises(ValueError, match="unknown row"):

@@ -9,7 +9,8 @@ from tensordict import TensorDict
 
 import beacon_rl
 from beacon_rl.data.synthetic import synthetic_row_dataset
-from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig, keyed_blocks
+from beacon_rl.files import UserError
+from beacon_rl.modules.diffusion_policy import MAX_HORIZON, DiffusionPolicy, DiffusionPolicyConfig, keyed_blocks
 from beacon_rl.modules.noise_schedules import DDIMSchedule, DDPMSchedule, squaredcos_cap_v2_betas
 from beacon_rl.modules.normalizer import MinMaxNormalizer
 from beacon_rl.seeding import env_keys
@@ -122,6 +123,11 @@ def test_config_errors_name_the_field():
         DiffusionPolicyConfig(obs_dim=2, action_dim=2, action_low=(0.0,), action_high=(1.0,))
     with pytest.raises(ValueError, match="action_horizon"):
         DiffusionPolicyConfig(obs_dim=2, action_dim=2, action_horizon=5)
+    for name in ("obs_horizon", "pred_horizon"):  # the fast path's dense convs grow as T_p^2: capped
+        with pytest.raises(UserError, match=f"{name} must be in \\[1, {MAX_HORIZON}\\]"):
+            DiffusionPolicyConfig(obs_dim=2, action_dim=2, **{name: MAX_HORIZON + 1})
+    with pytest.raises(UserError, match="num_inference_steps must be in"):  # whatever the stored sampler
+        DiffusionPolicyConfig(obs_dim=2, action_dim=2, num_inference_steps=101)
 
 
 def test_wrong_observation_window_is_a_clear_error():
