@@ -41,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         parser,
         TrainerConfig,
         TRAINER_FLAGS,
-        helps={"warmup_steps": "at most steps / 10"},
+        helps={"warmup_steps": "lr warm-up, at most --steps; when not given, min(this, steps / 10)"},
         types={"seed": non_negative_int, "warmup_steps": non_negative_int},
     )
     add_config_arguments(

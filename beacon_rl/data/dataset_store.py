@@ -218,6 +218,8 @@ def write_dataset(folder: str | os.PathLike, episodes: list[TensorDictBase], inf
 def read_manifest(folder: str | os.PathLike) -> dict:
     """The manifest of a dataset folder, checked for existence, format and the fields loading needs."""
     folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise DatasetError(f"{folder} is a file, not a dataset folder")
     if not folder.is_dir():
         raise DatasetError(f"dataset folder {folder} does not exist")
     path = folder / MANIFEST

@@ -24,7 +24,7 @@ from typing import Any
 
 from beacon_rl.data.row_dataset import load_row_dataset
 from beacon_rl.experiments.evaluate import checkpoint_particles, evaluate_policy
-from beacon_rl.files import write_json
+from beacon_rl.files import UserError, write_json
 from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
 from beacon_rl.seeding import derive_seed
 from beacon_rl.tasks import RowSpec, env_config
@@ -79,6 +79,8 @@ def build_configs(row: RowSpec, dataset, overrides: dict | None = None) -> tuple
     steps = trainer.get("steps", TrainerConfig.steps)
     for name, fraction in _PERIODS.items():
         trainer.setdefault(name, max(1, min(getattr(TrainerConfig, name), int(steps * fraction))))
+    if trainer["warmup_steps"] > steps:  # the lr would never reach its peak nor decay
+        raise UserError(f"warmup_steps {trainer['warmup_steps']} is longer than the run (steps {steps})")
     sample = dataset[dataset.episode_index.new_zeros(1)]
     dims = {"obs_dim": sample["observation"].shape[-1], "action_dim": sample["action"].shape[-1]}
     policy_config = DiffusionPolicyConfig(**dims, **policy)

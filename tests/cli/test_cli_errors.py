@@ -95,6 +95,7 @@ def test_user_errors_are_one_line_and_exit_2(argv, cause, capsys, tmp_path, monk
         (["--obs-horizon", "1000"], "(the longest episode of the dataset), got 1000"),
         (["--action-horizon", "5"], "action_horizon must be in [1, pred_horizon=4], got 5"),
         (["--num-inference-steps", "100000"], "num_inference_steps must be in [1, num_train_steps=100]"),
+        (["--warmup-steps", "100"], "warmup_steps 100 is longer than the run (steps 2)"),
     ],
 )
 def test_train_refuses_horizons_and_step_counts_out_of_bounds(flags, cause, stalk_dataset, tmp_path, capsys):

@@ -57,6 +57,9 @@ def test_missing_folder_and_manifest(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(DatasetError, match="no manifest.json"):
         load_dataset(tmp_path / "empty")
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(DatasetError, match="afile is a file, not a dataset folder"):
+        load_dataset(tmp_path / "afile")
 
 
 def test_wrong_format_version(tmp_path):
