@@ -10,11 +10,12 @@ at once and a folder holding someone else's files is never written into or repla
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import math
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -97,5 +98,38 @@ def holds_json(name: str, *keys: str) -> Callable[[Path], bool]:
         except (OSError, ValueError):
             return False
         return isinstance(data, dict) and all(k in data for k in keys)
+
+    return check
+
+
+def holds_only(patterns: Iterable[str], marker: tuple[str, str] | None = None) -> Callable[[Path], bool]:
+    """is_ours for `check_output_folder`: every file below the folder is one we write, i.e. its path
+    relative to the folder matches one of `patterns` (fnmatch: * also crosses /), and with `marker`
+    (name, format) the JSON file `name` says {"format": format}. A sub-folder holding that marker is
+    checked the same way (a run's eval/ folder), so a user's file anywhere in the tree makes it not ours."""
+    patterns = tuple(patterns)
+
+    def marked(folder: Path) -> bool:
+        try:
+            data = json.loads((folder / marker[0]).read_text())
+        except (OSError, ValueError):
+            return False
+        return isinstance(data, dict) and data.get("format") == marker[1]
+
+    def check(folder: Path) -> bool:
+        if marker is not None and not marked(folder):
+            return False
+        for root, dirs, files in os.walk(folder):
+            root = Path(root)
+            for sub in [d for d in dirs if marker is not None and marked(root / d)]:
+                dirs.remove(sub)  # a nested folder of ours, checked on its own
+                if not check(root / sub):
+                    return False
+            links = [d for d in dirs if (root / d).is_symlink()]  # os.walk does not enter them
+            for name in files + links:
+                rel = (root / name).relative_to(folder).as_posix()
+                if not any(fnmatch.fnmatchcase(rel, pattern) for pattern in patterns):
+                    return False
+        return True
 
     return check

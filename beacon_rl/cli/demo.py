@@ -4,19 +4,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
-from pathlib import Path
 
 from beacon_rl.cli.arg_types import non_negative_int, positive_int
+from beacon_rl.cli.outputs import is_demo_folder
 from beacon_rl.files import check_output_folder, holds_json
 
 HELP = "evaluate the shipped pretrained BEACON policy (default), or --probe: the belief filter on a scripted probe"
 
 _PROBES = {"stalk": "probe_stalk", "door": "probe_door"}  # functions of experiments/filter_probe.py
-
-
-def _is_demo_folder(folder: Path) -> bool:
-    """What the showcase and the probes write: metrics.json, GIFs and PNGs, nothing else."""
-    return all(p.is_file() and (p.name == "metrics.json" or p.suffix in (".gif", ".png")) for p in folder.iterdir())
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
 
         reproduce(args.domain, args.out, PRESETS["quick"], seed=args.seed, preset_name="quick")
         return 0
-    check_output_folder(args.out, _is_demo_folder, "demo output")
+    check_output_folder(args.out, is_demo_folder, "demo output")
     if args.probe:
         return getattr(importlib.import_module("beacon_rl.experiments.filter_probe"), _PROBES[args.domain])(args)
     return importlib.import_module("beacon_rl.experiments.showcase").showcase_pretrained(args)

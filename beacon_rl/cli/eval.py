@@ -6,8 +6,9 @@ import argparse
 import dataclasses
 
 from beacon_rl.cli.arg_types import k_spec, non_negative_int, positive_int
+from beacon_rl.cli.outputs import RUN_FORMAT, is_run_folder
 from beacon_rl.experiments.evaluate import checkpoint_particles, evaluate_policy, format_table, save_videos
-from beacon_rl.files import UserError, check_output_folder, holds_json, write_json
+from beacon_rl.files import UserError, check_output_folder, write_json
 from beacon_rl.tasks import env_config, get_row, parse_k
 from beacon_rl.trainers.loggers import LOGGERS, log_run, make_logger
 
@@ -70,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     """Evaluate; the checkpoint, the options that apply to it and --out are checked before any episode."""
     if args.envs % args.workers:
         raise UserError(f"--workers {args.workers} must divide --envs {args.envs} (each worker runs B / W envs)")
-    out = check_output_folder(args.out, holds_json("config.json", "row"), "run")
+    out = check_output_folder(args.out, is_run_folder, "run")
     state = read_checkpoint(args.checkpoint)
     row = get_row(state["row"])
     k = parse_k(args.k, row.domain)
@@ -107,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
     metrics = result.metrics
     out.mkdir(parents=True, exist_ok=True)
     run_config = {
+        "format": RUN_FORMAT,
         "checkpoint": str(args.checkpoint),
         "row": row.name,
         "episodes": args.episodes,

@@ -6,9 +6,10 @@ import argparse
 
 from beacon_rl.cli.arg_types import non_negative_int, positive_int
 from beacon_rl.cli.config_args import add_config_arguments, overrides
+from beacon_rl.cli.outputs import RUN_FORMAT, is_run_folder
 from beacon_rl.data import row_dataset
 from beacon_rl.experiments.training import build_configs
-from beacon_rl.files import UserError, check_output_folder, holds_json, to_json, write_json
+from beacon_rl.files import UserError, check_output_folder, to_json, write_json
 from beacon_rl.modules.diffusion_policy import SAMPLERS, DiffusionPolicyConfig
 from beacon_rl.tasks import get_row
 from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer, TrainerConfig
@@ -58,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     """Train; every check (row, --out, --resume, data, configs) runs before the first step, and a
     refused --resume leaves latest.pt and config.json as they were."""
     row = get_row(args.row)
-    out = check_output_folder(args.out, holds_json("config.json", "row"), "run")
+    out = check_output_folder(args.out, is_run_folder, "run")
     latest = out / "latest.pt"
     if latest.exists() and not args.resume:
         raise UserError(f"{latest} exists: pass --resume to continue that run or choose another --out")
@@ -73,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     trainer.logger = make_logger(args.logger, out, exp_name=f"{args.row}_seed{trainer_config.seed}")
     config = {
+        "format": RUN_FORMAT,
         "row": dataset.row,
         "policy": policy_config.to_dict(),
         "trainer": trainer_config.to_dict(),

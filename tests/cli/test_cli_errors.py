@@ -172,6 +172,55 @@ def _episode(length):
     return TensorDict({"obs": torch.arange(length, dtype=torch.float32)[:, None]}, [length])
 
 
+def test_a_run_folder_is_ours_only_when_every_file_in_it_is_one_we_write(tmp_path, capsys, stalk_dataset, no_episodes):
+    """A user's config.json (with a "row") beside thesis.tex was taken for a run: overwritten and written beside."""
+    user = tmp_path / "thesis"
+    user.mkdir()
+    (user / "config.json").write_text('{"row": "beacon"}')
+    (user / "thesis.tex").write_text("x")
+    train = ["train", "--data", str(stalk_dataset[0]), "--row", "privileged", "--steps", "2", "--logger", "none"]
+    for argv, command in ((train, "train"), (["eval", "--checkpoint", str(PRETRAINED)], "eval")):
+        assert cli.main([*argv, "--out", str(user)]) == 2
+        assert "holds files that are not a beacon_rl run" in _one_line_error(capsys, command)
+    (user / "thesis.tex").unlink()  # config.json alone, without our format marker, is not ours either
+    assert cli.main([*argv, "--out", str(user)]) == 2
+    _one_line_error(capsys, "eval")
+    assert sorted(p.name for p in user.iterdir()) == ["config.json"]
+
+
+def test_what_train_and_eval_write_is_a_run_of_ours(tmp_path):
+    from beacon_rl.cli.outputs import RUN_FORMAT, is_run_folder
+
+    run = tmp_path / "run"
+    for name in (
+        "latest.pt",
+        "best.pt",
+        "latest.pt.tmp",
+        "beacon_seed0/scalars/loss.csv",
+        "eval/metrics.json",
+        "eval/videos/beacon_episode0.gif",
+        "eval/eval_beacon/texts/hparams0.txt",
+        "wandb/run-1/x.log",
+    ):
+        (run / name).parent.mkdir(parents=True, exist_ok=True)
+        (run / name).write_text("")
+    for folder in (run, run / "eval"):
+        write_json(folder / "config.json", {"format": RUN_FORMAT, "row": "beacon"})
+    assert is_run_folder(run)
+    (run / "eval" / "notes.md").write_text("mine")  # a user's file in the nested eval folder
+    assert not is_run_folder(run)
+
+
+def test_demo_refuses_a_folder_of_someone_elses_pictures(tmp_path, capsys, monkeypatch):
+    from beacon_rl.experiments import filter_probe
+
+    monkeypatch.setattr(filter_probe, "probe_stalk", _no_work)
+    (tmp_path / "holiday.png").write_bytes(b"png")
+    assert cli.main(["demo", "--probe", "--out", str(tmp_path)]) == 2
+    assert "holds files that are not a beacon_rl demo output" in _one_line_error(capsys, "demo")
+    assert [p.name for p in tmp_path.iterdir()] == ["holiday.png"]
+
+
 def test_replacing_a_dataset_keeps_other_folders_and_files(tmp_path):
     out = tmp_path / "demos"
     write_dataset(out, [_episode(3)], {"domain": "stalk"})
