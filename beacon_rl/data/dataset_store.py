@@ -8,19 +8,24 @@ counts, the key shapes and a checksum of the stored bytes.
 
 Datasets are shared, so loading one never runs code: `load_dataset` reads the raw memmap files
 the manifest lists (no unpickling, no TensorDict.load_memmap, which unpickles non-tensor leaves)
-and refuses any file a dataset does not hold. The legacy `prefetch.pkl` that TorchRL's `dumps`
-writes is never opened, and no longer written. A folder is only ever replaced when it holds a
-dataset and nothing else.
+and refuses, naming the cause, any entry a dataset does not hold: a link, a file that is not a
+regular file (a FIFO would block the reader), a memmap the manifest does not list, or the
+`prefetch.pkl` pickle that TorchRL's `dumps` writes (removed before a dataset is swapped in). A
+folder is only ever replaced when it holds a dataset and nothing else.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
+import logging
+import math
 import os
 import re
+import secrets
 import shutil
-import tempfile
 from pathlib import Path
 
 import torch
@@ -32,8 +37,9 @@ from beacon_rl.files import UserError, check_output_folder, to_json
 FORMAT = "beacon_rl.demos"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
-LEGACY_PICKLE = "prefetch.pkl"  # written by TorchRL's ReplayBuffer.dumps before; never read
-_TOP_FILES = {MANIFEST, "buffer_metadata.json", LEGACY_PICKLE, "writer/metadata.json", "storage/storage_metadata.json"}
+TORCHRL_PICKLE = "prefetch.pkl"  # written by TorchRL's ReplayBuffer.dumps; never read, never kept
+_TOP_FILES = {MANIFEST, "buffer_metadata.json", "writer/metadata.json", "storage/storage_metadata.json"}
+_INDEX = "storage/index.memmap"  # TorchRL's, not a key of the manifest
 _MANIFEST_FIELDS = {"format": str, "format_version": int, "episodes": int, "steps": int, "keys": dict, "checksum": str}
 _SUMMED = ("discarded", "successful", "failed")  # episode counts that add up over appends
 _KEY_PART = re.compile(r"[A-Za-z0-9_]+")
@@ -59,11 +65,14 @@ def _key_shapes(td: TensorDictBase) -> dict[str, dict]:
     }
 
 
-def _storage_checksum(folder: Path) -> str:
+def _key_path(folder: Path, name: str) -> Path:
+    return folder / "storage" / f"{name}.memmap"
+
+
+def _storage_checksum(folder: Path, names) -> str:
+    """sha256 of the memmap files of the keys `names` (their paths and bytes, in path order)."""
     digest = hashlib.sha256()
-    for path in sorted((folder / "storage").rglob("*.memmap")):
-        if path.name == "index.memmap":
-            continue
+    for path in sorted(_key_path(folder, name) for name in names):
         digest.update(str(path.relative_to(folder)).encode())
         with open(path, "rb") as f:
             for block in iter(lambda: f.read(1 << 22), b""):
@@ -81,28 +90,34 @@ def _is_dataset_file(rel: str) -> bool:
     return name == "meta.json" or name.endswith(".memmap")
 
 
-def foreign_files(folder: Path) -> list[str]:
-    """The entries of `folder` a dataset does not hold (extra pickles included), links and all."""
+def foreign_files(folder: Path, manifest: dict) -> list[str]:
+    """The entries of `folder` a dataset with this manifest does not hold, each with its cause when
+    the name alone does not say it (a link, not a regular file, a memmap the manifest does not list)."""
+    listed = {_key_path(folder, name).relative_to(folder).as_posix() for name in manifest["keys"]} | {_INDEX}
     found = []
     for path in sorted(folder.rglob("*")):
         rel = path.relative_to(folder).as_posix()
         if path.is_symlink():
-            found.append(rel)
+            found.append(f"{rel} (a symbolic link)")
         elif path.is_dir():
             if rel not in ("storage", "writer") and not rel.startswith("storage/"):
                 found.append(rel)
         elif not _is_dataset_file(rel):
             found.append(rel)
+        elif not path.is_file():
+            found.append(f"{rel} (not a regular file)")
+        elif rel.endswith(".memmap") and rel not in listed:
+            found.append(f"{rel} (not in the manifest)")
     return found
 
 
 def is_dataset_folder(folder: str | os.PathLike) -> bool:
     """Whether `folder` holds a dataset of ours and nothing else (so it may be replaced)."""
     try:
-        read_manifest(folder)
+        manifest = read_manifest(folder)
     except DatasetError:
         return False
-    return not foreign_files(Path(folder))
+    return not foreign_files(Path(folder), manifest)
 
 
 def _key_files(folder: Path, manifest: dict) -> dict[str, tuple[Path, torch.dtype, list[int]]]:
@@ -114,9 +129,16 @@ def _key_files(folder: Path, manifest: dict) -> dict[str, tuple[Path, torch.dtyp
         dtype = DTYPES.get(meta.get("dtype")) if isinstance(meta, dict) else None
         if not all(_KEY_PART.fullmatch(p) for p in parts) or dtype is None:
             raise DatasetError(f"{folder / MANIFEST}: key {name!r} has an invalid name or dtype ({meta!r})")
-        if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
+        if not isinstance(shape, list) or not all(
+            isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape
+        ):
             raise DatasetError(f"{folder / MANIFEST}: key {name!r} has an invalid shape {shape!r}")
-        files[name] = (folder / "storage" / f"{name}.memmap", dtype, shape)
+        files[name] = (_key_path(folder, name), dtype, shape)
+    for name in ("episode", "step"):  # the numbering every reader relies on
+        if manifest["keys"].get(name) != {"shape": [], "dtype": "int64"}:
+            raise DatasetError(
+                f"{folder / MANIFEST}: key {name!r} must be one int64 per step, got {manifest['keys'].get(name)!r}"
+            )
     return files
 
 
@@ -126,7 +148,7 @@ def _check_sizes(folder: Path, manifest: dict) -> None:
         if not path.is_file():
             raise DatasetError(f"{folder} is truncated: {path.relative_to(folder)} is missing")
         itemsize = torch.empty((), dtype=dtype).element_size()
-        expected = manifest["steps"] * itemsize * int(torch.tensor(shape, dtype=torch.int64).prod())
+        expected = manifest["steps"] * itemsize * math.prod(shape)  # Python ints: no overflow
         if path.stat().st_size != expected:
             raise DatasetError(
                 f"{folder} is truncated or corrupted: {path.relative_to(folder)} has "
@@ -157,17 +179,81 @@ def check_dataset_output(folder: str | os.PathLike, replace: bool = False, optio
     return folder
 
 
-def write_dataset(folder: str | os.PathLike, episodes: list[TensorDictBase], info: dict, append: bool = False) -> dict:
+def destination_state(folder: str | os.PathLike) -> tuple[int, int] | None:
+    """What `folder` is now (its device and inode; None: absent). A folder is only replaced by a swap, so a
+    writer that finds another state at its own swap knows another process wrote there meanwhile."""
+    try:
+        st = os.stat(folder)
+    except FileNotFoundError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+@contextlib.contextmanager
+def _locked(directory: Path):
+    """An exclusive flock on `directory` (released on close), so two swaps beside each other do not interleave."""
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def _new_sibling(folder: Path, tag: str) -> Path:
+    """A new empty folder FOLDER.tag-XXXXXXXX beside `folder`, made under the user's umask (mkdtemp's is 0700)."""
+    while True:
+        path = folder.with_name(f"{folder.name}.{tag}-{secrets.token_hex(4)}")
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            continue
+
+
+def _check_free_space(folder: Path, steps: TensorDictBase) -> None:
+    """Refuse a write the disk cannot hold: memmap writes to a full disk end the process with SIGBUS."""
+    needed = sum(v.numel() * v.element_size() for v in steps.values(True, True)) + 8 * steps.shape[0] + (1 << 20)
+    free = shutil.disk_usage(folder.parent).free
+    if free < needed:
+        raise DatasetError(
+            f"not enough space for {folder}: {needed / 2**20:.1f} MiB needed, {free / 2**20:.1f} MiB free "
+            f"in {folder.parent} (nothing was changed)"
+        )
+
+
+@contextlib.contextmanager
+def _quiet_torchrl():
+    """TorchRL logs an INFO line for every storage it initializes; a dataset write is not worth one."""
+    log = logging.getLogger("torchrl")
+    level = log.level
+    log.setLevel(max(level, logging.WARNING))
+    try:
+        yield
+    finally:
+        log.setLevel(level)
+
+
+_NOW = object()  # write_dataset's `seen` default: the destination as write_dataset finds it
+
+
+def write_dataset(
+    folder: str | os.PathLike, episodes: list[TensorDictBase], info: dict, append: bool = False, seen=_NOW
+) -> dict:
     """Write (or append) episodes to a dataset folder and return its manifest.
 
     `info` holds the descriptive fields (domain, demonstrator, seed, k, source, ...). With
     `append`, the existing steps are kept and the new episodes numbered after them (the counts
     of _SUMMED add up), so a teleop session that crashes loses no episode written before. The folder is written beside
     its destination under a fresh name, then swapped in: an interrupted write (Ctrl-C included)
-    leaves the previous dataset as it was. Only a new or empty folder, or one holding a dataset
-    of ours and nothing else, is ever replaced.
+    leaves the previous dataset as it was, and so does a write that fails (a full disk: refused
+    beforehand when the free space is short). Only a new or empty folder, or one holding a dataset
+    of ours and nothing else, is ever replaced, and only if it is still what it was when the caller
+    checked it (`seen`, from `destination_state`; default: when this call starts): a dataset another
+    process wrote meanwhile is kept and this write refused.
     """
     folder = check_output_folder(folder, is_dataset_folder, "dataset")
+    seen = destination_state(folder) if seen is _NOW else seen
     old, old_manifest = None, None
     if append and (folder / MANIFEST).exists():
         old, old_manifest = load_dataset(folder)
@@ -179,13 +265,16 @@ def write_dataset(folder: str | os.PathLike, episodes: list[TensorDictBase], inf
             raise DatasetError(f"{folder}: the new episodes have other keys than the stored ones")
         steps = torch.cat([old, steps], 0)
     folder.parent.mkdir(parents=True, exist_ok=True)
-    partial = Path(tempfile.mkdtemp(prefix=f"{folder.name}.partial-", dir=folder.parent))
+    _check_free_space(folder, steps)
+    partial = _new_sibling(folder, "partial")
     retired = None
     try:
-        buffer = TensorDictReplayBuffer(storage=LazyMemmapStorage(steps.shape[0]), batch_size=1)
-        buffer.extend(steps)
-        buffer.dumps(partial)
-        (partial / LEGACY_PICKLE).unlink(missing_ok=True)  # nothing a dataset needs lives in a pickle
+        with _quiet_torchrl():
+            buffer = TensorDictReplayBuffer(storage=LazyMemmapStorage(steps.shape[0]), batch_size=1)
+            buffer.extend(steps)
+            buffer.dumps(partial)
+        (partial / TORCHRL_PICKLE).unlink(missing_ok=True)  # nothing a dataset needs lives in a pickle
+        keys = _key_shapes(steps)
         manifest = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -193,21 +282,29 @@ def write_dataset(folder: str | os.PathLike, episodes: list[TensorDictBase], inf
             **info,
             "episodes": int(steps["episode"].max()) + 1,
             "steps": int(steps.shape[0]),
-            "keys": _key_shapes(steps),
-            "checksum": _storage_checksum(partial),
+            "keys": keys,
+            "checksum": _storage_checksum(partial, keys),
         }
         for count in _SUMMED if old_manifest is not None else ():
             if count in old_manifest or count in info:
                 manifest[count] = old_manifest.get(count, 0) + info.get(count, 0)
         (partial / MANIFEST).write_text(to_json(manifest, sort_keys=True))
-        if folder.exists():
-            retired = Path(tempfile.mkdtemp(prefix=f"{folder.name}.old-", dir=folder.parent))
-            os.replace(folder, retired)  # onto the fresh empty folder
-        os.replace(partial, folder)
-    except BaseException:
+        with _locked(folder.parent):
+            if destination_state(folder) != seen:
+                raise DatasetError(
+                    f"{folder} was written by another process while this one ran; it is kept and these "
+                    "episodes are not stored (run again with another --out)"
+                )
+            if folder.exists():
+                retired = _new_sibling(folder, "old")
+                os.replace(folder, retired)  # onto the fresh empty folder
+            os.replace(partial, folder)
+    except BaseException as err:
         if retired is not None and not folder.exists():
             os.replace(retired, folder)  # put the previous dataset back
         shutil.rmtree(partial, ignore_errors=True)
+        if isinstance(err, OSError):
+            raise DatasetError(f"cannot write {folder}: {err.strerror or err} (nothing was changed)") from err
         raise
     finally:
         if retired is not None and retired.exists():
@@ -229,6 +326,8 @@ def read_manifest(folder: str | os.PathLike) -> dict:
         manifest = json.loads(path.read_bytes().decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise DatasetError(f"{path} is not valid JSON ({err})") from err
+    except RecursionError as err:
+        raise DatasetError(f"{path} nests its JSON too deeply to be a manifest") from err
     if not isinstance(manifest, dict):
         raise DatasetError(f"{path} holds a JSON {type(manifest).__name__}, not a manifest object")
     if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
@@ -243,6 +342,8 @@ def read_manifest(folder: str | os.PathLike) -> dict:
     ]
     if wrong:
         raise DatasetError(f"{path} lacks or mistypes the field(s) {', '.join(wrong)}")
+    if manifest["steps"] < 1 or manifest["episodes"] < 1:
+        raise DatasetError(f"{path} records {manifest['episodes']} episodes of {manifest['steps']} steps: no data")
     return manifest
 
 
@@ -256,7 +357,7 @@ def load_dataset(folder: str | os.PathLike, verify: bool = True) -> tuple[Tensor
     """
     folder = Path(folder)
     manifest = read_manifest(folder)
-    foreign = foreign_files(folder)
+    foreign = foreign_files(folder, manifest)
     if foreign:
         raise DatasetError(
             f"{folder} holds file(s) a beacon_rl dataset does not: {', '.join(foreign)}; "
@@ -265,14 +366,29 @@ def load_dataset(folder: str | os.PathLike, verify: bool = True) -> tuple[Tensor
     if not (folder / "storage").is_dir():
         raise DatasetError(f"{folder} has a manifest but no storage/ folder: the buffer is missing")
     _check_sizes(folder, manifest)
-    if verify and _storage_checksum(folder) != manifest["checksum"]:
+    if verify and _storage_checksum(folder, manifest["keys"]) != manifest["checksum"]:
         raise DatasetError(f"{folder}: stored data does not match the manifest checksum (corrupted or modified)")
-    if "episode" not in manifest["keys"] or "step" not in manifest["keys"]:
-        raise DatasetError(f"{folder}: the manifest lists no 'episode' / 'step' keys")
     steps = TensorDict(batch_size=[manifest["steps"]])
     for name, (path, dtype, shape) in _key_files(folder, manifest).items():
         steps.set(tuple(name.split("/")), MemoryMappedTensor.from_filename(path, dtype, [manifest["steps"], *shape]))
+    _check_numbering(folder, steps, manifest)
     return steps, manifest
+
+
+def _check_numbering(folder: Path, steps: TensorDictBase, manifest: dict) -> None:
+    """ "episode" numbers the episodes 0..E-1 in order, "step" counts 0, 1, ... within each, and E is the
+    manifest's count: windows and splits by episode rely on it."""
+    episode, step = steps.get("episode"), steps.get("step")
+    gaps = episode[1:] - episode[:-1]
+    if int(episode[0]) != 0 or bool(((gaps != 0) & (gaps != 1)).any()):
+        raise DatasetError(f"{folder}: the episode ids do not number the episodes 0, 1, ... in order")
+    first, _ = episode_bounds(episode)
+    if not torch.equal(step, torch.arange(episode.shape[0]) - first):
+        raise DatasetError(f"{folder}: the step ids do not count 0, 1, ... within each episode")
+    if int(episode[-1]) + 1 != manifest["episodes"]:
+        raise DatasetError(
+            f"{folder}: the manifest records {manifest['episodes']} episodes, the steps hold {int(episode[-1]) + 1}"
+        )
 
 
 def episode_bounds(episode: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -292,6 +408,7 @@ __all__ = [
     "MANIFEST",
     "check_dataset_output",
     "concat_episodes",
+    "destination_state",
     "episode_bounds",
     "is_dataset_folder",
     "load_dataset",

@@ -45,6 +45,9 @@ class RowDataset:
         self._steps = steps
         self._observation = flat_features(steps, observation_keys)
         self._action = steps.get("action").to(torch.float32)
+        for name, values in (("observation", self._observation), ("action", self._action)):
+            if not bool(torch.isfinite(values).all()):  # one NaN makes every loss and normalizer NaN
+                raise DatasetError(f"the dataset's {name} keys of row {row!r} hold NaN or infinite values")
         self.episode_index = steps.get("episode").clone()
         first, last = episode_bounds(self.episode_index)
         longest = int((last - first).max()) + 1

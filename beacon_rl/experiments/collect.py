@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from beacon_rl.data.dataset_store import check_dataset_output, write_dataset
+from beacon_rl.data.dataset_store import check_dataset_output, destination_state, write_dataset
 from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
 from beacon_rl.experts import make_demonstrator
 from beacon_rl.experts.action_noise import EXPERT_ACTION, ActionNoise, as_labelled
@@ -65,6 +65,7 @@ def collect(
     if episodes < 1 or envs < 1 or particles < 1:
         raise UserError(f"--episodes, --envs and --particles must be >= 1, got {episodes}, {envs}, {particles}")
     out = check_dataset_output(out, replace=overwrite)
+    seen = destination_state(out)  # another collect that writes `out` before this one ends wins, this one refuses
     action_noise = task(domain).ACTION_NOISE if action_noise is None else action_noise
     if not action_noise >= 0:
         raise UserError(f"--action-noise must be >= 0, got {action_noise}")
@@ -126,7 +127,7 @@ def collect(
         **({"particles": particles} if domain == "stalk" else {}),
         "expert": stats,
     }
-    return write_dataset(out, kept, info)
+    return write_dataset(out, kept, info, seen=seen)
 
 
 def run_statistics(outcomes, lengths: torch.Tensor) -> dict:

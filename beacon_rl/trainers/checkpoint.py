@@ -19,6 +19,8 @@ from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyC
 
 FORMAT = "beacon_rl.diffusion_checkpoint"
 FORMAT_VERSION = 1
+# what every checkpoint holds, exported ones (export_policy) included; resuming reads more (DiffusionTrainer.resume)
+_FIELDS = {"row": str, "step": int, "policy_config": dict, "trainer_config": dict, "manifest": dict, "ema": dict}
 
 
 def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
@@ -46,6 +48,15 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
         raise UserError(
             f"{path} has checkpoint format version {state.get('format_version')}, this code reads {FORMAT_VERSION}"
         )
+    wrong = [
+        f"{field} ({kind.__name__})"
+        for field, kind in _FIELDS.items()
+        if not isinstance(state.get(field), kind) or isinstance(state.get(field), bool)
+    ]
+    if not wrong and not isinstance(state["ema"].get("model"), dict):
+        wrong = ["ema.model (dict)"]
+    if wrong:
+        raise UserError(f"{path} lacks or mistypes the checkpoint field(s) {', '.join(wrong)}")
     return state
 
 

@@ -4,6 +4,7 @@ Every refusal here happens before any work: the commands that would compute are 
 functions that fail the test if called.
 """
 
+import errno
 import json
 import os
 import subprocess
@@ -258,6 +259,59 @@ def test_ctrl_c_while_writing_keeps_the_last_good_dataset(tmp_path, monkeypatch,
     assert cli.main(COLLECT + ["--out", str(out), "--overwrite"]) == 130
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("beacon collect: interrupted")
+    assert load_dataset(out)[1]["steps"] == 3 and sorted(p.name for p in tmp_path.iterdir()) == ["demos"]
+
+
+@pytest.fixture
+def collect_writes(monkeypatch):
+    """`beacon collect` writes 7 steps at once, without running episodes."""
+    from beacon_rl.cli import collect as collect_cli
+
+    def write(domain, demonstrator, episodes, seed, folder, **kwargs):
+        return write_dataset(folder, [_episode(7)], {})
+
+    monkeypatch.setattr(collect_cli, "collect", write)
+
+
+@pytest.mark.parametrize("how", ["short of space", "ENOSPC"])
+def test_a_full_disk_while_collecting_is_one_line_and_keeps_the_last_dataset(
+    how, tmp_path, capsys, monkeypatch, collect_writes
+):
+    """A full disk ended `collect --overwrite` with SIGBUS (memmap writes) and left d.partial-* behind."""
+    import shutil
+
+    from beacon_rl.data import dataset_store
+
+    out = tmp_path / "demos"
+    write_dataset(out, [_episode(3)], {"domain": "stalk"})
+    if how == "short of space":  # what the writer would meet: refused before the first memmap byte
+        monkeypatch.setattr(shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(10**9, 10**9 - 4096, 4096))
+    else:  # the disk fills up while the buffer is dumped
+
+        def full(self, path):
+            (Path(path) / "storage").mkdir()
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+        monkeypatch.setattr(dataset_store.TensorDictReplayBuffer, "dumps", full)
+    assert cli.main(COLLECT + ["--out", str(out), "--overwrite"]) == 2
+    err = _one_line_error(capsys, "collect")
+    assert ("MiB needed, 0.0 MiB free" if how == "short of space" else "No space left on device") in err
+    assert load_dataset(out)[1]["steps"] == 3 and sorted(p.name for p in tmp_path.iterdir()) == ["demos"]
+
+
+def test_two_collects_into_one_folder_never_replace_each_other_silently(tmp_path, capsys, monkeypatch):
+    """Both exited 0 and the second dataset silently replaced the first."""
+    out = tmp_path / "demos"
+    real = collect_module.make_demonstrator
+
+    def meanwhile(domain, name, config, *seed):  # another collect into --out finishes while this one runs
+        if not out.exists():
+            write_dataset(out, [_episode(3)], {"domain": "stalk"})
+        return real(domain, name, config, *seed)
+
+    monkeypatch.setattr(collect_module, "make_demonstrator", meanwhile)
+    assert cli.main(COLLECT + ["--out", str(out), "--no-progress"]) == 2
+    assert "was written by another process while this one ran" in _one_line_error(capsys, "collect")
     assert load_dataset(out)[1]["steps"] == 3 and sorted(p.name for p in tmp_path.iterdir()) == ["demos"]
 
 

@@ -1,12 +1,15 @@
 """Dataset folders: round trip, padding of windows at episode ends, clear errors for broken folders."""
 
 import json
+import logging
+import os
+import stat
 
 import pytest
 import torch
 from tensordict import TensorDict
 
-from beacon_rl.data.dataset_store import DatasetError, load_dataset, read_manifest, write_dataset
+from beacon_rl.data.dataset_store import DatasetError, destination_state, load_dataset, read_manifest, write_dataset
 from beacon_rl.data.row_dataset import RowDataset
 
 
@@ -107,3 +110,36 @@ def test_row_needs_its_keys(tmp_path):
     steps, manifest = load_dataset(tmp_path / "d")
     with pytest.raises(DatasetError, match="belief"):
         RowDataset(steps, manifest, "beacon", ["obs", "belief"])
+
+
+def test_a_dataset_folder_gets_the_users_umask(tmp_path):
+    """Every collect made its folder drwx------ (tempfile.mkdtemp's mode)."""
+    umask = os.umask(0o027)
+    try:
+        write_dataset(tmp_path / "d", [_episode(3, 0)], INFO)
+    finally:
+        os.umask(umask)
+    assert stat.S_IMODE((tmp_path / "d").stat().st_mode) == 0o750
+
+
+def test_a_write_that_another_one_overtook_is_refused(tmp_path):
+    seen = destination_state(tmp_path / "d")  # absent when this writer checked it
+    write_dataset(tmp_path / "d", [_episode(3, 0)], INFO)  # another writer, meanwhile
+    with pytest.raises(DatasetError, match="written by another process"):
+        write_dataset(tmp_path / "d", [_episode(5, 0)], INFO, seen=seen)
+    assert load_dataset(tmp_path / "d")[1]["steps"] == 3 and [p.name for p in tmp_path.iterdir()] == ["d"]
+
+
+def test_writing_a_dataset_logs_nothing(tmp_path):
+    """TorchRL logged a coloured "Initialized LazyMemmapStorage" line on every collect (its handler
+    writes to the stdout it found at import, so the record itself is what the test watches)."""
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    torchrl_log = logging.getLogger("torchrl")
+    torchrl_log.addHandler(handler)
+    try:
+        write_dataset(tmp_path / "d", [_episode(3, 0)], INFO)
+    finally:
+        torchrl_log.removeHandler(handler)
+    assert [r.getMessage() for r in records] == []
