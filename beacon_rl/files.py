@@ -10,6 +10,7 @@ at once and a folder holding someone else's files is never written into or repla
 
 from __future__ import annotations
 
+import contextlib
 import fnmatch
 import json
 import math
@@ -40,14 +41,29 @@ def to_json(value: Any, indent: int | None = 2, sort_keys: bool = False) -> str:
     return json.dumps(strict(value), indent=indent, sort_keys=sort_keys, allow_nan=False)
 
 
-def write_json(path: str | os.PathLike, value: Any, sort_keys: bool = False) -> Path:
-    """Write strict JSON to `path` through a temporary file, so a reader never sees half a file."""
+@contextlib.contextmanager
+def replacing(path: str | os.PathLike):
+    """Yield PATH.tmp to write; when the block ends it replaces `path` (so a reader never sees half a file),
+    or, when the block fails, it is removed. An OSError (a full disk, a read-only mount) becomes a UserError
+    naming `path`: the user's environment, not a bug."""
     path = Path(path)
-    text = to_json(value, sort_keys=sort_keys)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text + "\n")
-    os.replace(tmp, path)
-    return path
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException as err:
+        tmp.unlink(missing_ok=True)
+        if isinstance(err, OSError):
+            raise UserError(f"cannot write {path}: {err.strerror or err}") from err
+        raise
+
+
+def write_json(path: str | os.PathLike, value: Any, sort_keys: bool = False) -> Path:
+    """Write strict JSON to `path` through `replacing`."""
+    text = to_json(value, sort_keys=sort_keys)
+    with replacing(path) as tmp:
+        tmp.write_text(text + "\n")
+    return Path(path)
 
 
 def _nearest_existing(path: Path) -> Path:

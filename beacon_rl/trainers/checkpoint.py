@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from beacon_rl.files import UserError
+from beacon_rl.files import UserError, replacing
 from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 
 FORMAT = "beacon_rl.diffusion_checkpoint"
@@ -27,9 +27,9 @@ def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
     """Atomically write `state` (see `DiffusionTrainer.checkpoint_state`) to `path`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save({"format": FORMAT, "format_version": FORMAT_VERSION, **state}, tmp)
-    os.replace(tmp, path)
+    # through a Python file, so a full disk raises OSError(ENOSPC) (torch.save on a path raises a bare RuntimeError)
+    with replacing(path) as tmp, open(tmp, "wb") as f:
+        torch.save({"format": FORMAT, "format_version": FORMAT_VERSION, **state}, f)
     return path
 
 

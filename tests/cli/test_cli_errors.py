@@ -390,8 +390,8 @@ def test_ctrl_c_while_saving_a_checkpoint_keeps_the_last_good_one(synthetic_trai
     assert cli.main(argv + ["--stop-at", "2"]) == 0
     before = {name: (out / name).read_bytes() for name in ("latest.pt", "best.pt")}
 
-    def interrupted_save(obj, path):  # half a file, then Ctrl-C
-        Path(path).write_bytes(b"half")
+    def interrupted_save(obj, f):  # half a file, then Ctrl-C
+        f.write(b"half")
         raise KeyboardInterrupt
 
     monkeypatch.setattr(torch, "save", interrupted_save)
@@ -400,6 +400,30 @@ def test_ctrl_c_while_saving_a_checkpoint_keeps_the_last_good_one(synthetic_trai
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("beacon train: interrupted")
     assert {name: (out / name).read_bytes() for name in before} == before
+
+
+@pytest.mark.parametrize("target", ["config.json", "best.pt"])
+def test_a_full_disk_while_training_is_one_line_and_leaves_no_temporary_file(
+    target, synthetic_train, capsys, monkeypatch
+):
+    """An OSError traceback, and an empty config.json.tmp left behind."""
+    import pathlib
+
+    out, argv = synthetic_train
+
+    def full(*args):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    if target == "config.json":
+        real = pathlib.Path.write_text
+        monkeypatch.setattr(
+            pathlib.Path, "write_text", lambda p, *a, **k: full() if p.name.endswith(".tmp") else real(p, *a, **k)
+        )
+    else:
+        monkeypatch.setattr(torch, "save", lambda obj, f: (f.write(b"half"), full()))
+    assert cli.main(argv + ["--steps", "2"]) == 2
+    assert f"cannot write {out / target}: No space left on device" in _one_line_error(capsys, "train")
+    assert not list(out.rglob("*.tmp")) and not (out / target).exists()
 
 
 def test_collect_help_lists_every_registered_demonstrator(capsys):
