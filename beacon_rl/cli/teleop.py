@@ -6,6 +6,8 @@ pygame is imported only when the command runs, so the other commands never load 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 
 from beacon_rl.cli.arg_types import k_spec, non_negative_int, positive_int
 from beacon_rl.experts.teleop_keys import key_help
@@ -41,6 +43,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def check_display() -> None:
+    """Refuse to start without a display: SDL then falls back to an offscreen window that no key ever
+    reaches, and the session would wait for ever. A driver the user chose (SDL_VIDEODRIVER) is theirs."""
+    import pygame
+
+    if os.environ.get("SDL_VIDEODRIVER"):
+        return
+    absent = sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    if not absent:
+        pygame.display.init()
+        absent = pygame.display.get_driver() in ("offscreen", "dummy")
+    if absent:
+        pygame.display.quit()
+        raise UserError("no display to open the teleop window on: run it in a desktop session (or ssh -X)")
+
+
 def run(args: argparse.Namespace) -> int:
     import pygame
 
@@ -48,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.domain == "door" and args.particles is not None:
         raise UserError("--particles sets the stalk's particle filter; the door's belief has none")
+    check_display()
     particles = 1000 if args.particles is None else args.particles
     session = make_teleop_session(
         args.domain, args.out, args.seed, args.k, particles, args.show_truth, keep_failed=args.keep_failed

@@ -121,6 +121,23 @@ def test_eval_refuses_horizons_and_step_counts_out_of_bounds(flags, cause, tmp_p
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize("display", [None, ":99"])  # none at all; one no X server answers (SDL goes offscreen)
+def test_teleop_without_a_display_is_one_line(display, tmp_path, capsys, monkeypatch):
+    """It printed an SDL error, then waited for keys for ever in an offscreen window."""
+    from beacon_rl.experts import teleop
+
+    monkeypatch.delenv("SDL_VIDEODRIVER", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    if display is None:
+        monkeypatch.delenv("DISPLAY", raising=False)
+    else:
+        monkeypatch.setenv("DISPLAY", display)
+    monkeypatch.setattr(teleop.TeleopSession, "run", _no_work)
+    assert cli.main(["teleop", "--domain", "stalk", "--particles", "16", "--out", str(tmp_path / "h")]) == 2
+    assert "no display to open the teleop window on" in _one_line_error(capsys, "teleop")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_debug_shows_the_traceback(monkeypatch):
     argv = ["train", "--data", "d", "--row", "nope", "--out", "r"]
     with pytest.raises(ValueError, match="unknown row"):
