@@ -125,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     }
     write_json(out / "config.json", run_config)
     write_json(out / "metrics.json", metrics)
-    videos = save_videos(row, result.showcase, out / "videos", config)
+    videos = save_videos(row, result.showcase, out / "videos", config, progress=not args.no_progress)
     log_run(make_logger(args.logger, out, f"eval_{row.name}"), run_config, metrics, {p.stem: p for p in videos})
     print(format_table({row.name: metrics}))
     print(f"wrote {out / 'metrics.json'}" + (f" and {len(videos)} GIF(s) in {out / 'videos'}" if videos else ""))

@@ -250,26 +250,38 @@ def evaluate_policy(
             derive_seed(seed, 0, SHOWCASE_STREAM),
             keys=None,
             next_keys=next_keys,
-            progress=False,
+            desc=f"videos {row.name}",
+            progress=progress,
         )
     return Evaluation(METRICS[row.domain](run), run, shown)
 
 
-def save_videos(row: RowSpec, episodes: list, out, config) -> list[Path]:
-    """One GIF per episode (stalk: particles drawn; door: with its belief panel; a status bar, the outcome held)."""
+def save_videos(row: RowSpec, episodes: list, out, config, progress: bool = True) -> list[Path]:
+    """One GIF per episode (stalk: particles drawn; door: with its belief panel; a status bar, the outcome held).
+
+    The row's GIFs of an earlier (or killed) run in `out` are removed first, so the folder never mixes
+    two runs' GIFs; a bar counts the frames drawn (a long stalk episode takes a minute)."""
     from beacon_rl.experiments.episode_videos import save_episode_gif
 
-    return [
-        save_episode_gif(ep, row.domain, config, Path(out) / f"{row.name}_episode{i}.gif")
-        for i, ep in enumerate(episodes)
-    ]
+    for stale in Path(out).glob(f"{row.name}_episode*.gif"):
+        stale.unlink()
+    bar = tqdm(
+        total=sum(ep.shape[0] for ep in episodes), desc="GIFs", unit="frame", disable=not progress or not episodes
+    )
+    paths = []
+    for i, ep in enumerate(episodes):
+        paths.append(save_episode_gif(ep, row.domain, config, Path(out) / f"{row.name}_episode{i}.gif"))
+        bar.update(ep.shape[0])
+    bar.close()
+    return paths
 
 
 def format_table(rows: dict[str, dict]) -> str:
     """A short fixed-width table of rows -> metrics (rates with their 95% interval and trial count)."""
     lines = []
     for name, m in rows.items():
-        parts = [f"{name:<28}", f"SR {m['success_rate']:6.1%} [{m['success_ci95'][0]:.2f}, {m['success_ci95'][1]:.2f}]"]
+        low, high = m["success_ci95"]
+        parts = [f"{name:<28}", f"SR {m['success_rate']:6.1%} [{low:.1%}, {high:.1%}]"]
         if "insertion_rate" in m:
             parts += [
                 f"Ins {m['insertion_rate']:6.1%}",

@@ -373,12 +373,12 @@ def publish(path: Path, write: Callable[[Path], object]) -> Path:
     return path
 
 
-def publish_videos(row, episodes: list, folder: Path, config) -> list[Path]:
+def publish_videos(row, episodes: list, folder: Path, config, progress: bool = True) -> list[Path]:
     """save_videos through a partial folder of the row's own, each GIF renamed into `folder` when written."""
     partial = folder / f".{row.name}.partial"
     shutil.rmtree(partial, ignore_errors=True)  # left by a killed attempt
     paths = []
-    for written in save_videos(row, episodes, partial, config):
+    for written in save_videos(row, episodes, partial, config, progress):
         paths.append(folder / written.name)
         os.replace(written, paths[-1])
     shutil.rmtree(partial, ignore_errors=True)
@@ -437,7 +437,7 @@ def evaluate_stage(
     seed_dir = out / "rows" / name / f"seed{training_seed}"
     seed_dir.mkdir(parents=True, exist_ok=True)
     write_json(seed_dir / "metrics.json", ev.metrics)
-    videos = publish_videos(row, ev.showcase, out / "videos", config)
+    videos = publish_videos(row, ev.showcase, out / "videos", config, progress)
     log_run(
         run_logger,
         {"row": name, "demos": row.demos, "seed": training_seed, **dataclasses.asdict(preset)},

@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import re
 
 import pytest
 import torch
@@ -24,12 +25,17 @@ def test_shipped_checkpoints_load_as_the_beacon_rows(domain):
 def test_demo_runs_the_pretrained_door_policy(tmp_path, capsys):
     from beacon_rl.cli import demo
 
+    (tmp_path / "PTHB_episode3.gif").write_bytes(b"GIF89a")  # left by an earlier run with --videos 4
     args = argparse.Namespace(domain="door", envs=4, seed=0, out=str(tmp_path), videos=1, probe=False, train=False)
     assert demo.run(args) == 0
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["episodes"] == 4
-    assert list(tmp_path.glob("*.gif"))
-    assert "PTHB" in capsys.readouterr().out
+    assert sorted(p.name for p in tmp_path.glob("*.gif")) == ["PTHB_episode0.gif"]  # the stale one is gone
+    out, err = capsys.readouterr()
+    assert "PTHB" in out
+    # the rate and its interval in one unit; progress while the showcase episodes run and the GIFs are drawn
+    assert re.search(r"SR +\d+\.\d% \[\d+\.\d%, \d+\.\d%\]", out), out
+    assert "videos PTHB" in err and "GIFs" in err
 
 
 def test_export_keeps_the_actions(tmp_path):
