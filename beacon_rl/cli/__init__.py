@@ -14,7 +14,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
+import threading
+
+from tqdm import tqdm
 
 from beacon_rl.files import UserError
 
@@ -52,10 +56,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; `argv` None: the program itself (sys.argv), which after the command ignores Ctrl-C:
+    what is left is the interpreter's shutdown (atexit hooks, imports libraries make there), and an
+    interrupt there only garbled a finished run (rc 130 and no message, or a traceback)."""
     args = build_parser().parse_args(argv)
     debug = args.debug or os.environ.get("BEACON_DEBUG", "") not in ("", "0")
+    # tqdm's default lock is a multiprocessing one: a run killed while a bar was shown left "leaked semaphore
+    # objects" warnings; the bars live in this process only
+    tqdm.set_lock(threading.RLock())
     try:
-        return int(args._run(args) or 0)
+        code = int(args._run(args) or 0)
+        if argv is None:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        return code
     except UserError as err:
         if debug:
             raise

@@ -270,7 +270,10 @@ def write_dataset(
     retired = None
     try:
         with _quiet_torchrl():
-            buffer = TensorDictReplayBuffer(storage=LazyMemmapStorage(steps.shape[0]), batch_size=1)
+            # auto_cleanup=False: the scratch storage is anonymous memory, and TorchRL's clean-up would install
+            # process-wide SIGINT / SIGTERM handlers (a Ctrl-C after the write then killed the process silently)
+            storage = LazyMemmapStorage(steps.shape[0], auto_cleanup=False)
+            buffer = TensorDictReplayBuffer(storage=storage, batch_size=1)
             buffer.extend(steps)
             buffer.dumps(partial)
         (partial / TORCHRL_PICKLE).unlink(missing_ok=True)  # nothing a dataset needs lives in a pickle

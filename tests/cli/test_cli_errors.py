@@ -7,6 +7,7 @@ functions that fail the test if called.
 import errno
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -161,6 +162,48 @@ def test_the_beacon_executable_prints_one_line(tmp_path):
     )
     assert run.returncode == 2 and run.stderr.count("\n") == 1, run.stderr
     assert run.stderr.startswith("beacon collect: error: argument --k:") and "Traceback" not in run.stderr
+
+
+LATE_CTRL_C = """
+import atexit, os, signal, sys, time
+from beacon_rl.cli import main
+
+def late_interrupt():  # Ctrl-C while the interpreter shuts down, the dataset complete
+    os.kill(os.getpid(), signal.SIGINT)
+    time.sleep(0.5)
+
+atexit.register(late_interrupt)
+sys.argv = ["beacon", *sys.argv[1:]]
+sys.exit(main())
+"""
+AS_IN_A_TERMINAL = {"preexec_fn": lambda: signal.signal(signal.SIGINT, signal.SIG_DFL), "text": True}
+
+
+def test_a_late_ctrl_c_after_collect_is_ignored(tmp_path):
+    """A Ctrl-C in the shutdown after a complete dataset gave rc 130 and no message: TorchRL's storage had
+    put its own SIGINT handler in place."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    argv = [sys.executable, "-c", LATE_CTRL_C, *COLLECT, "--out", str(tmp_path / "d"), "--no-progress"]
+    run = subprocess.run(argv, capture_output=True, env=env, **AS_IN_A_TERMINAL)
+    assert run.returncode == 0 and run.stderr == "", run.stderr[-2000:]
+    assert load_dataset(tmp_path / "d")[1]["episodes"] == 2
+
+
+def test_a_killed_collect_leaves_no_semaphore_warning(tmp_path):
+    """Killed while its bar ran, collect left "resource_tracker: ... leaked semaphore objects" (tqdm's lock)."""
+    beacon = Path(sys.executable).with_name("beacon")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    argv = [str(beacon), *COLLECT, "--episodes", "400", "--out", str(tmp_path / "d")]
+    process = subprocess.Popen(argv, stderr=subprocess.PIPE, env=env, **AS_IN_A_TERMINAL)
+    err = ""
+    while "collect stalk/privileged" not in err:  # the bar is up: episodes are running
+        err += process.stderr.read(1)
+        assert process.poll() is None, err
+    process.terminate()
+    err = process.stderr.read()
+    assert process.wait() == -signal.SIGTERM
+    assert "leaked semaphore" not in err, err[-2000:]
+    assert not (tmp_path / "d").exists()
 
 
 # ---- data loss and wrong writes -----------------------------------------------------------------------
