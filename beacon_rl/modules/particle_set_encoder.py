@@ -17,6 +17,7 @@ from torch import nn
 
 from beacon_rl.modules.condition_encoder import CONDITION_ENCODERS, ObservationWindowEncoder
 from beacon_rl.modules.normalizer import MinMaxNormalizer
+from beacon_rl.transforms.gripper_frame import to_gripper_frame
 from beacon_rl.transforms.resampling import systematic_draw
 
 STATES, WEIGHTS = ("particles", "states"), ("particles", "weights")
@@ -34,6 +35,9 @@ class ParticleSetEncoder(ObservationWindowEncoder):
     The full set gives an output invariant to the particle order; a drawn subset depends on the order
     only through which copies the K positions land on (invariant in distribution).
     Set `encoder.num_particles = None` on a trained policy to evaluate it on the full set.
+    gripper_frame: read each particle relative to the gripper of its window step (transforms.gripper_frame:
+    the frame the actions act in, as the Gaussian rows read their summary; the observation must start with
+    the world-frame "gripper" (x, y, cos, sin)); False reads world-frame particles (checkpoints made before).
     Particle states are min-max normalized with statistics of the training split's weighted particles.
     """
 
@@ -48,6 +52,7 @@ class ParticleSetEncoder(ObservationWindowEncoder):
         state_dim: int = 6,
         eval_seed: int = 0,
         key: NestedKey = "observation",
+        gripper_frame: bool = False,
     ):
         super().__init__(obs_dim, obs_horizon, key)
         if num_particles is not None and (isinstance(num_particles, bool) or int(num_particles) < 1):
@@ -56,7 +61,7 @@ class ParticleSetEncoder(ObservationWindowEncoder):
             raise ValueError(f"embed_dim ({embed_dim}) must be divisible by num_heads ({num_heads})")
         self.in_keys = [key, STATES, WEIGHTS]
         self.latent_dim, self.state_dim, self.num_heads = latent_dim, state_dim, num_heads
-        self.num_particles, self.eval_seed = num_particles, eval_seed
+        self.num_particles, self.eval_seed, self.gripper_frame = num_particles, eval_seed, gripper_frame
         self.out_dim = obs_horizon * (obs_dim + latent_dim)
         self.state_normalizer = MinMaxNormalizer(state_dim)
         self.particle_embedding = nn.Sequential(
@@ -84,6 +89,8 @@ class ParticleSetEncoder(ObservationWindowEncoder):
             )
         if b and not bool((weights.sum(-1) > 0).all() and (weights >= 0).all()):
             raise ValueError(f"{WEIGHTS} must be >= 0 with a positive sum in every particle set")
+        if self.gripper_frame:  # each window step's particles seen from that step's gripper
+            states = to_gripper_frame(states, self._window(td)[..., None, :4].to(states.dtype))
         return states, weights
 
     def fit(self, td: TensorDictBase) -> None:

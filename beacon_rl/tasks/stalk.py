@@ -44,7 +44,7 @@ ROWS = (
             {"SR": 80, "Ins": 100, "Steps": 139, "Dist": 1.4, "Align": 11.9}),
     RowSpec("belief_transformer", "stalk", (GRIPPER, CONTACT), "stalk_belief_mixed", "Belief (transformer) -> Belief (128D)",
             {"SR": 80, "Ins": 90, "Steps": 137, "Dist": 2.3, "Align": 17.5}, window_keys=PARTICLES,
-            condition="particle_set", condition_kwargs={"num_particles": 64}),
+            condition="particle_set", condition_kwargs={"num_particles": 64, "gripper_frame": True}),
     RowSpec("privileged", "stalk", (GRIPPER, CONTACT, G_TRUTH), "stalk_privileged", "Privileged -> Privileged (6D)",
             {"SR": 100, "Ins": 100, "Steps": 73, "Dist": 1.2, "Align": 4.1}),
     RowSpec("privileged_on_init_estimate", "stalk", (GRIPPER, CONTACT, G_TRUTH), "stalk_privileged",

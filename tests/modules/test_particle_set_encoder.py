@@ -1,5 +1,7 @@
 """Particle-set encoder: systematic draw, set invariances, end-to-end gradients, shape vs moments, `beacon train`."""
 
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -249,3 +251,31 @@ def test_beacon_train_belief_transformer_end_to_end(tmp_path):
     )
     action = policy.set_seed(0)(td)["action"]
     assert action.shape == (3, 4) and bool(torch.isfinite(action).all())
+
+
+def _moved(td: TensorDict, shift=(3.0, -2.0), turn=0.7) -> TensorDict:
+    """The same scene with the world moved: every gripper and particle translated by `shift` and turned by `turn`."""
+    from beacon_rl.transforms.gripper_frame import frame_map
+
+    # the frame of a gripper at the origin with heading -turn: R(turn) on (x, y), R(2 turn) on the angle pair
+    a, _ = frame_map(torch.tensor([0.0, 0.0, math.cos(turn), -math.sin(turn)]))
+    moved = td.clone()
+    states = (a @ td[STATES][..., None])[..., 0]
+    states[..., :2] += torch.tensor(shift)
+    moved[STATES] = states
+    obs = td["observation"].clone()
+    xy = (a[:2, :2] @ obs[..., :2, None])[..., 0] + torch.tensor(shift)
+    heading = torch.atan2(obs[..., 3], obs[..., 2]) + turn
+    moved["observation"] = torch.cat((xy, heading.cos()[..., None], heading.sin()[..., None], obs[..., 4:]), -1)
+    return moved
+
+
+def test_in_the_gripper_frame_the_latent_is_the_same_wherever_the_scene_is():
+    td = _sets(n=30)
+    td["observation"][..., 2:4] = torch.nn.functional.normalize(td["observation"][..., 2:4], dim=-1)  # a gripper pose
+    td[STATES][..., 3:5] = torch.nn.functional.normalize(td[STATES][..., 3:5], dim=-1)
+    moved = _moved(td)
+    for gripper_frame, same in ((True, True), (False, False)):
+        encoder = _encoder(td, num_particles=None, gripper_frame=gripper_frame)
+        a, b = encoder._particles(td)[0], encoder._particles(moved)[0]
+        assert torch.allclose(a, b, atol=1e-4) is same
