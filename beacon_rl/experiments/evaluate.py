@@ -5,8 +5,8 @@ Collector; every env contributes its first episode, whatever its length (rollout
 so the rates are over all N episodes, not over the first ones to finish. Episode i's scene, its
 particle filter's draws and the policy's sampling noise come from seeds of (seed, i) on streams of
 their own (one per env of its batch: seeding.env_seeds), so one seed gives every row the same N
-episodes whatever the batch size B and the number of worker processes (up to float summation
-order, which may depend on torch's thread count), never those of the demonstrations recorded with
+episodes whatever the batch size B, the number of worker processes and the caller's thread count (rollouts run
+on one intra-op thread: rollouts.ROLLOUT_THREADS), never those of the demonstrations recorded with
 that seed.
 
 Metrics (metrics.json), over the N episodes, at each one's last step:

@@ -4,13 +4,19 @@ A TorchRL `Collector` steps the batched env in chunks of `chunk` steps per env. 
 first N episodes to finish would over-represent short episodes (the evaluation trap), so
 every env contributes exactly its first episode, whatever its length, and the collector
 stops as soon as the last of them ends: at most `chunk - 1` steps per env are run past it.
+
+Rollouts run on ROLLOUT_THREADS intra-op threads, here and in every worker process: CPU BLAS
+picks its summation order by thread count (the policy's small GEMMs differ in the last float
+bits between 1 and 2 threads), so an episode would otherwise depend on the caller's thread
+count and on whether it ran in a worker. Parallelism across envs comes from worker processes.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import pickle
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -19,7 +25,21 @@ from torchrl.envs import EnvBase
 
 from beacon_rl.tasks import OUTCOME_KEYS
 
+ROLLOUT_THREADS = 1
 
+
+@contextlib.contextmanager
+def rollout_threads() -> Iterator[None]:
+    """torch's intra-op thread count at ROLLOUT_THREADS inside, the caller's restored after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(ROLLOUT_THREADS)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@rollout_threads()
 def first_episodes(
     env: EnvBase | Sequence[Callable[[], EnvBase]],
     policy,
@@ -39,7 +59,7 @@ def first_episodes(
     so large t + 1 observations (particle clouds) are not stored twice. `progress` (a
     tqdm bar, optional) is advanced by one per finished episode. The collectors append the
     env transforms the policy declares (its state's primer, experts/policy_state.py) when
-    the env lacks them.
+    the env lacks them. Runs on ROLLOUT_THREADS threads (see the module docstring).
     """
     if chunk < 1:
         raise ValueError(f"chunk (steps per env per collector batch) must be >= 1, got {chunk}")
@@ -63,6 +83,7 @@ def first_episodes(
             total_frames=-1,
             cat_results="stack",
             auto_register_policy_transforms=True,
+            num_sub_threads=ROLLOUT_THREADS,
         )
     pieces, ends, elapsed = [], torch.full((num_envs,), -1, dtype=torch.long), 0
     try:

@@ -22,11 +22,20 @@ from beacon_rl.experiments.evaluate import (
     run_first_episodes,
     stalk_metrics,
 )
-from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
+from beacon_rl.experiments.rollouts import ROLLOUT_THREADS, episode_outcomes, first_episodes
 from beacon_rl.experiments.stats import rate_with_interval, running_mean_std, wilson_interval
 from beacon_rl.experts.billiard import BilliardSearch
 from beacon_rl.seeding import derive_seed
 from beacon_rl.tasks import ROWS, env_config, make_recording_env
+
+
+@pytest.fixture
+def two_threads():
+    """torch's intra-op threads at 2 for the test (the suite may run with OMP_NUM_THREADS=1), then restored."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
 
 
 def test_wilson_interval_matches_hand_computed_values():
@@ -145,6 +154,27 @@ def test_every_episode_counts_once_whatever_its_length():
     assert len(m["entropy_per_step"]) == 22
     assert m["entropy_per_step"][0] == 0.0 and m["entropy_per_step"][2] == pytest.approx(-2.0)
     assert m["entropy_per_step"][21] == pytest.approx(-21.0)
+
+
+def test_rollouts_run_on_one_thread_and_give_the_caller_its_own_back(two_threads):
+    seen = []
+
+    def make_policy(seed):
+        def policy(td):
+            seen.append(torch.get_num_threads())
+            return td.set("action", torch.zeros(*td.batch_size, 1))
+
+        return policy
+
+    def make_env(env_seeds, filter_seeds, noise_seeds):
+        return LengthsEnv([2] * len(env_seeds))
+
+    run_first_episodes(make_env, make_policy, 3, 2, seed=0, next_keys=("done",), progress=False)
+    assert seen and set(seen) == {ROLLOUT_THREADS} == {1}
+    assert torch.get_num_threads() == 2
+    with pytest.raises(ValueError, match="chunk"):
+        first_episodes(LengthsEnv([2]), make_policy(0), chunk=0)
+    assert torch.get_num_threads() == 2  # restored after an error too
 
 
 def test_more_episodes_than_envs_run_in_seeded_batches():
@@ -321,29 +351,38 @@ def test_worker_processes_give_the_episodes_of_their_seeded_envs():
 
 
 def _per_episode(evaluation) -> list:
-    """Each episode's actions and final door metrics."""
+    """Each episode's actions and final metrics."""
     finals = episode_outcomes(evaluation.episodes).get("metrics")
     return [(ep["action"], finals[i].to_dict()) for i, ep in enumerate(evaluation.episodes)]
 
 
 @pytest.mark.slow
-def test_the_same_episodes_whatever_the_batch_layout():
-    """Episode i depends on (seed, i) only: its scene, its events and the policy's noise, for any B and W."""
+@pytest.mark.parametrize(
+    "row_name, checkpoint, max_steps, particles, metric",
+    [("PTHB", "PTHB_door.pt", 40, None, "dtheta_L"), ("beacon", "beacon_stalk.pt", 30, 64, "dist_cm")],
+)
+def test_the_same_episodes_whatever_the_batch_layout(two_threads, row_name, checkpoint, max_steps, particles, metric):
+    """Episode i depends on (seed, i) only: its scene, its events and the policy's noise, for any B and W,
+    whatever torch's thread count in the caller (2 here: --workers processes run one thread each)."""
     from beacon_rl.trainers.checkpoint import load_policy
 
-    row = ROWS["PTHB"]
-    policy = load_policy(Path("beacon_rl/pretrained/PTHB_door.pt"), sampler="ddim", num_inference_steps=5)
-    config = dataclasses.replace(env_config("door"), max_steps=40)
+    row = ROWS[row_name]
+    policy = load_policy(Path("beacon_rl/pretrained") / checkpoint, sampler="ddim", num_inference_steps=5)
+    config = dataclasses.replace(env_config(row.domain), max_steps=max_steps)
+    kwargs = {} if particles is None else {"particles": particles}
     runs = [
-        _per_episode(evaluate_policy(row, policy, 3, 5, config=config, num_envs=envs, progress=False, workers=workers))
+        _per_episode(
+            evaluate_policy(row, policy, 3, 5, config=config, num_envs=envs, progress=False, workers=workers, **kwargs)
+        )
         for envs, workers in ((2, 1), (4, 1), (4, 2))
     ]
     reference = runs[0]
-    assert len({float(ep[1]["dtheta_L"]) for ep in reference}) == 3  # three different episodes
+    assert len({float(ep[1][metric]) for ep in reference}) == 3  # three different episodes
     for run in runs[1:]:
         for (actions, metrics), (ref_actions, ref_metrics) in zip(run, reference):
             assert torch.equal(actions, ref_actions)
             assert all(torch.equal(metrics[k], ref_metrics[k]) for k in ref_metrics)
+    assert torch.get_num_threads() == 2  # the caller's count, restored
 
 
 @pytest.mark.parametrize(
