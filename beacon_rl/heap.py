@@ -5,6 +5,10 @@ Why: torch's CPU allocator keeps no cache; each tensor is a malloc and a free. O
 mapped fresh and the heap's top is trimmed back, so every update touched ~1200 new pages: page faults cost
 ~1.3 ms of a ~6.5 ms update on the development machine (docs/benchmarks.md). Blocks up to `megabytes` then
 come from the heap, and up to `megabytes` of free heap stay mapped. The numbers computed do not change.
+
+It is a setting of the whole process, so importing beacon_rl leaves malloc alone: the `beacon` command
+applies it (cli.main), as do the benchmarks; a library user may call keep_freed_memory() in their own
+program. Rollout worker processes apply what their parent applied (applied_megabytes).
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import sys
 
 M_TOP_PAD, M_MMAP_THRESHOLD = -2, -3  # mallopt parameters, malloc.h
 DEFAULT_MEGABYTES = 32
+_applied = 0  # the megabytes keep_freed_memory set in this process: glibc has no getter for them
 
 
 def keep_freed_memory(megabytes: int | None = None) -> bool:
@@ -31,4 +36,13 @@ def keep_freed_memory(megabytes: int | None = None) -> bool:
     except (OSError, AttributeError):
         return False
     size = megabytes * 1024 * 1024
-    return bool(mallopt(M_MMAP_THRESHOLD, size)) and bool(mallopt(M_TOP_PAD, size))
+    if not (mallopt(M_MMAP_THRESHOLD, size) and mallopt(M_TOP_PAD, size)):
+        return False
+    global _applied
+    _applied = megabytes
+    return True
+
+
+def applied_megabytes() -> int:
+    """What keep_freed_memory set in this process (0: glibc's defaults)."""
+    return _applied

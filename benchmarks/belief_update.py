@@ -32,7 +32,7 @@ from timing import cpu_model, median_seconds  # benchmarks/timing.py (run as scr
 
 from beacon_rl.envs import StalkAlignConfig
 from beacon_rl.envs.geometry import capsule_touching_segment, gripper_segments, stalk_params, stalk_state
-from beacon_rl.heap import DEFAULT_MEGABYTES
+from beacon_rl.heap import applied_megabytes, keep_freed_memory
 from beacon_rl.seeding import env_generators
 from beacon_rl.transforms import ParticleFilter, fused_filter
 from beacon_rl.transforms.particle_belief import FilterDraws
@@ -262,6 +262,7 @@ def main(argv=None) -> None:
     parser.add_argument("--compile", action="store_true", help="also time ParticleFilter(compile=True)")
     parser.add_argument("--no-scaling", action="store_true", help="skip the B x N scaling table")
     args = parser.parse_args(argv)
+    keep_freed_memory()  # as the `beacon` command does (beacon_rl/heap.py)
 
     print(
         f"machine: {cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}, "
@@ -273,7 +274,7 @@ def main(argv=None) -> None:
     kernel = fused_filter.usable(states)
     print(
         f"default path: {'the fused C++ kernel' if kernel else 'torch (the kernel is not built or not used)'}; "
-        f"heap slack {os.environ.get('BEACON_HEAP_SLACK_MB', DEFAULT_MEGABYTES)} MB (BEACON_HEAP_SLACK_MB)"
+        f"heap slack {applied_megabytes()} MB (BEACON_HEAP_SLACK_MB)"
     )
 
     def update():

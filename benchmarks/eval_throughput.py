@@ -21,6 +21,7 @@ from timing import cpu_model  # benchmarks/timing.py (run as scripts)
 
 from beacon_rl.experiments.evaluate import checkpoint_particles, eval_env_factory, evaluate_policy
 from beacon_rl.experiments.showcase import BEACON_ROW, pretrained_checkpoint
+from beacon_rl.heap import keep_freed_memory
 from beacon_rl.seeding import env_seeds
 from beacon_rl.tasks import env_config, get_row
 from beacon_rl.tasks.eval_stack import eval_policy
@@ -73,6 +74,7 @@ def time_evaluation(domain: str, fast: bool, episodes: int, envs: int, seed: int
 
 
 def main() -> None:
+    keep_freed_memory()  # as the `beacon` command does (beacon_rl/heap.py)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--domain", choices=sorted(BEACON_ROW), default="stalk")
     parser.add_argument("--envs", type=int, default=50, help="batch size B of the eval env")

@@ -28,6 +28,7 @@ from beacon_rl.experiments.collect import collect
 from beacon_rl.experiments.evaluate import evaluate_policy
 from beacon_rl.experiments.training import build_configs, validation_seed
 from beacon_rl.experts import DEMONSTRATORS
+from beacon_rl.heap import keep_freed_memory
 from beacon_rl.tasks import ROWS, env_config, stalk
 from beacon_rl.tasks.row_spec import RowSpec
 from beacon_rl.trainers.checkpoint import load_policy
@@ -112,6 +113,7 @@ def evaluate(out: Path, name: str, row: RowSpec, checkpoint: str = "latest.pt", 
 
 if __name__ == "__main__":
     torch.set_num_threads(1)
+    keep_freed_memory()  # as the `beacon` command does (beacon_rl/heap.py)
     out, stage, *rest = Path(sys.argv[1]), sys.argv[2], *sys.argv[3:]
     if stage == "demos":
         demos(out, rest[0])

@@ -31,6 +31,7 @@ from tensordict import TensorDict
 from timing import cpu_model, median_seconds  # benchmarks/timing.py (run as scripts)
 
 from beacon_rl.data.synthetic import synthetic_row_dataset
+from beacon_rl.heap import keep_freed_memory
 from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from beacon_rl.modules.noise_schedules import DDIMSchedule
 from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer, TrainerConfig
@@ -149,6 +150,7 @@ def time_reference(reps: int, train_reps: int) -> dict[str, float]:
 
 
 def main() -> None:
+    keep_freed_memory()  # as the `beacon` command does (beacon_rl/heap.py)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--reps", type=int, default=5, help="timed repetitions per query (median)")

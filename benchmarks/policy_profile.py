@@ -24,6 +24,7 @@ from timing import cpu_model
 from torch.profiler import ProfilerActivity, profile
 
 from beacon_rl.data.synthetic import synthetic_row_dataset
+from beacon_rl.heap import keep_freed_memory
 from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
 from beacon_rl.modules.noise_schedules import DDIMSchedule
 from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer, TrainerConfig
@@ -108,6 +109,7 @@ def print_stages(title: str, medians: dict[str, dict[str, float]]) -> None:
 
 
 def main() -> None:
+    keep_freed_memory()  # as the `beacon` command does (beacon_rl/heap.py)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reps", type=int, default=10)
     parser.add_argument("--ops", type=int, default=6, help="top operators listed per path")

@@ -21,6 +21,7 @@ from beacon_rl.envs.stalk_align import StalkAlignConfig, StalkAlignEnv
 from beacon_rl.experts.stalk_belief import BeliefStalkExpert
 from beacon_rl.experts.stalk_belief_markov import MarkovianBeliefStalkExpert
 from beacon_rl.experts.stalk_privileged import PrivilegedStalkExpert
+from beacon_rl.heap import keep_freed_memory
 from beacon_rl.transforms.gaussian_summary import GaussianSummary
 from beacon_rl.transforms.particle_belief import ParticleBelief
 
@@ -56,6 +57,7 @@ def first_episodes(env: TransformedEnv, expert, max_steps: int) -> dict[str, tor
 
 
 def main() -> None:
+    keep_freed_memory()  # as the `beacon` command does (beacon_rl/heap.py)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", type=int, default=200)
     parser.add_argument("--particles", type=int, default=1000)

@@ -7,6 +7,9 @@ One error contract for every command:
 - Ctrl-C prints one line and exits 130; datasets and checkpoints are swapped in whole, so the last
   good one stays on disk;
 - any other exception is a bug and keeps its traceback.
+
+Every command keeps freed memory in its process's heap (heap.keep_freed_memory; BEACON_HEAP_SLACK_MB=0
+leaves glibc's defaults): importing beacon_rl never does.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import os
 import sys
 
 from beacon_rl.files import UserError
+from beacon_rl.heap import keep_freed_memory
 
 # subcommand -> module with `HELP: str`, `add_arguments(parser)` and `run(args) -> int | None`
 COMMANDS = {
@@ -53,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    keep_freed_memory()  # the command's choice for its process (heap.py): the filter's temporaries stay mapped
     debug = args.debug or os.environ.get("BEACON_DEBUG", "") not in ("", "0")
     try:
         return int(args._run(args) or 0)

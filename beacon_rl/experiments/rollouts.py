@@ -8,7 +8,8 @@ stops as soon as the last of them ends: at most `chunk - 1` steps per env are ru
 Rollouts run on ROLLOUT_THREADS intra-op threads, here and in every worker process: CPU BLAS
 picks its summation order by thread count (the policy's small GEMMs differ in the last float
 bits between 1 and 2 threads), so an episode would otherwise depend on the caller's thread
-count and on whether it ran in a worker. Parallelism across envs comes from worker processes.
+count and on whether it ran in a worker. Parallelism across envs comes from worker processes,
+which also keep freed memory as their parent does (heap.py).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase
 
+from beacon_rl.heap import applied_megabytes, keep_freed_memory
 from beacon_rl.tasks import OUTCOME_KEYS
 
 ROLLOUT_THREADS = 1
@@ -37,6 +39,12 @@ def rollout_threads() -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def _worker_env(heap_megabytes: int, make_env: Callable[[], EnvBase]) -> EnvBase:
+    """A worker process's env, built after applying its parent's heap setting (heap.applied_megabytes)."""
+    keep_freed_memory(heap_megabytes)
+    return make_env()
 
 
 @rollout_threads()
@@ -77,7 +85,7 @@ def first_episodes(
         # each worker unpickles its own copy of the policy: sent as an object, a torch.Generator in it travels
         # as a temporary shared-memory tensor, freed before a spawned worker maps it ("unable to resize file")
         collector = MultiSyncCollector(
-            list(env),
+            [functools.partial(_worker_env, applied_megabytes(), make_env) for make_env in env],
             policy_factory=functools.partial(pickle.loads, pickle.dumps(policy)),
             frames_per_batch=num_envs * chunk,
             total_frames=-1,

@@ -1,6 +1,7 @@
 """Evaluation: Wilson intervals, every episode counted once, seeded initial states, metrics.json, billiard."""
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 from types import SimpleNamespace
@@ -348,6 +349,31 @@ def test_worker_processes_give_the_episodes_of_their_seeded_envs():
     assert all(torch.equal(a, b) for a, b in zip(thresholds, alone))
     with pytest.raises(ValueError, match="divide"):
         run_first_episodes(_door_env, make_policy, 3, 4, seed=1, workers=3)
+
+
+def _heap_env(env_seeds, filter_seeds, noise_seeds):
+    """Door episodes capped at 1 + the megabytes of heap slack applied in the process that builds the env."""
+    from beacon_rl.envs.latched_door import LatchedDoorConfig
+    from beacon_rl.heap import applied_megabytes
+
+    return make_recording_env("door", len(env_seeds), LatchedDoorConfig(max_steps=1 + applied_megabytes()), env_seeds)
+
+
+@pytest.mark.slow
+def test_worker_processes_keep_freed_memory_as_their_parent_does():
+    from beacon_rl.envs.latched_door import LatchedDoorConfig
+    from beacon_rl.experts.door_belief import BeliefDoorExpert
+    from beacon_rl.heap import DEFAULT_MEGABYTES, keep_freed_memory
+
+    if not keep_freed_memory(3):
+        pytest.skip("glibc's mallopt only")
+    try:
+        episodes = first_episodes(
+            [functools.partial(_heap_env, [0], None, None)], BeliefDoorExpert(LatchedDoorConfig()), envs_per_worker=1
+        )
+    finally:
+        keep_freed_memory(DEFAULT_MEGABYTES)  # what the suite's in-process CLI runs set
+    assert [ep.shape[0] for ep in episodes] == [4]
 
 
 def _per_episode(evaluation) -> list:

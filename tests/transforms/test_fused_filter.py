@@ -1,7 +1,6 @@
 """The filter's C++ kernel gives torch's numbers bit for bit, is built once, and steps aside where it cannot run."""
 
 import math
-import os
 import warnings
 
 import pytest
@@ -16,7 +15,6 @@ from beacon_rl.envs.geometry import (
     segment_normal,
     stalk_state,
 )
-from beacon_rl.heap import keep_freed_memory
 from beacon_rl.seeding import env_generators
 from beacon_rl.transforms import ParticleBelief, ParticleFilter, contact_log_likelihood, fused_filter
 from beacon_rl.transforms.particle_belief import FilterDraws, columns_first, weighted_std
@@ -213,8 +211,3 @@ def test_beacon_fused_filter_0_turns_the_kernel_off(fresh_library, monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert not fused_filter.usable(torch.zeros(1))
-
-
-def test_heap_slack_is_set_on_linux_and_can_be_left_alone():
-    assert keep_freed_memory(0) is False
-    assert keep_freed_memory() is os.sys.platform.startswith("linux")
