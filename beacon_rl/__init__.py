@@ -18,11 +18,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from beacon_rl.heap import keep_freed_memory
+from beacon_rl.heap import keep_freed_memory  # the caller's choice, never applied at import (heap.py)
 
 __version__ = "0.1.0"
-
-keep_freed_memory()  # see heap.py: the filter's temporaries would otherwise fault in fresh pages every step
 
 
 @dataclass(frozen=True)
@@ -117,3 +115,6 @@ def rollout(policy: Pretrained, env):
             env, eval_policy(policy.policy, policy.row), keys=None, next_keys=eval_next_keys(domain)
         )
     return Evaluation(METRICS[domain](episodes), episodes, [])
+
+
+__all__ = ["Pretrained", "keep_freed_memory", "load_pretrained", "make_env", "rollout"]

@@ -1,6 +1,7 @@
 """Evaluation: Wilson intervals, every episode counted once, seeded initial states, metrics.json, billiard."""
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 from types import SimpleNamespace
@@ -22,11 +23,20 @@ from beacon_rl.experiments.evaluate import (
     run_first_episodes,
     stalk_metrics,
 )
-from beacon_rl.experiments.rollouts import episode_outcomes, first_episodes
+from beacon_rl.experiments.rollouts import ROLLOUT_THREADS, episode_outcomes, first_episodes
 from beacon_rl.experiments.stats import paired_difference, rate_with_interval, running_mean_std, wilson_interval
 from beacon_rl.experts.billiard import BilliardSearch
 from beacon_rl.seeding import derive_seed
 from beacon_rl.tasks import ROWS, env_config, make_recording_env
+
+
+@pytest.fixture
+def two_threads():
+    """torch's intra-op threads at 2 for the test (the suite may run with OMP_NUM_THREADS=1), then restored."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
 
 
 def test_wilson_interval_matches_hand_computed_values():
@@ -165,6 +175,27 @@ def test_every_episode_counts_once_whatever_its_length():
     # env 1 never deployed; env 3 deployed on its belief (aimed at (0, 5)) while the stalk was at the origin
     assert (m["never_deployed_rate"], m["belief_wrong_rate"], m["motor_rate"]) == (0.25, 0.25, 0.0)
     assert m["success_per_episode"] == [1, 0, 1, 0]
+
+
+def test_rollouts_run_on_one_thread_and_give_the_caller_its_own_back(two_threads):
+    seen = []
+
+    def make_policy(seed):
+        def policy(td):
+            seen.append(torch.get_num_threads())
+            return td.set("action", torch.zeros(*td.batch_size, 1))
+
+        return policy
+
+    def make_env(env_seeds, filter_seeds, noise_seeds):
+        return LengthsEnv([2] * len(env_seeds))
+
+    run_first_episodes(make_env, make_policy, 3, 2, seed=0, next_keys=("done",), progress=False)
+    assert seen and set(seen) == {ROLLOUT_THREADS} == {1}
+    assert torch.get_num_threads() == 2
+    with pytest.raises(ValueError, match="chunk"):
+        first_episodes(LengthsEnv([2]), make_policy(0), chunk=0)
+    assert torch.get_num_threads() == 2  # restored after an error too
 
 
 def test_more_episodes_than_envs_run_in_seeded_batches():
@@ -352,30 +383,64 @@ def test_worker_processes_give_the_episodes_of_their_seeded_envs():
         run_first_episodes(_door_env, make_policy, 3, 4, seed=1, workers=3)
 
 
+def _heap_env(env_seeds, filter_seeds, noise_seeds):
+    """Door episodes capped at 1 + the megabytes of heap slack applied in the process that builds the env."""
+    from beacon_rl.envs.latched_door import LatchedDoorConfig
+    from beacon_rl.heap import applied_megabytes
+
+    return make_recording_env("door", len(env_seeds), LatchedDoorConfig(max_steps=1 + applied_megabytes()), env_seeds)
+
+
+@pytest.mark.slow
+def test_worker_processes_keep_freed_memory_as_their_parent_does():
+    from beacon_rl.envs.latched_door import LatchedDoorConfig
+    from beacon_rl.experts.door_belief import BeliefDoorExpert
+    from beacon_rl.heap import DEFAULT_MEGABYTES, keep_freed_memory
+
+    if not keep_freed_memory(3):
+        pytest.skip("glibc's mallopt only")
+    try:
+        episodes = first_episodes(
+            [functools.partial(_heap_env, [0], None, None)], BeliefDoorExpert(LatchedDoorConfig()), envs_per_worker=1
+        )
+    finally:
+        keep_freed_memory(DEFAULT_MEGABYTES)  # what the suite's in-process CLI runs set
+    assert [ep.shape[0] for ep in episodes] == [4]
+
+
 def _per_episode(evaluation) -> list:
-    """Each episode's actions and final door metrics."""
+    """Each episode's actions and final metrics."""
     finals = episode_outcomes(evaluation.episodes).get("metrics")
     return [(ep["action"], finals[i].to_dict()) for i, ep in enumerate(evaluation.episodes)]
 
 
 @pytest.mark.slow
-def test_the_same_episodes_whatever_the_batch_layout():
-    """Episode i depends on (seed, i) only: its scene, its events and the policy's noise, for any B and W."""
+@pytest.mark.parametrize(
+    "row_name, checkpoint, max_steps, particles, metric",
+    [("PTHB", "PTHB_door.pt", 40, None, "dtheta_L"), ("beacon", "beacon_stalk.pt", 30, 64, "dist_cm")],
+)
+def test_the_same_episodes_whatever_the_batch_layout(two_threads, row_name, checkpoint, max_steps, particles, metric):
+    """Episode i depends on (seed, i) only: its scene, its events and the policy's noise, for any B and W,
+    whatever torch's thread count in the caller (2 here: --workers processes run one thread each)."""
     from beacon_rl.trainers.checkpoint import load_policy
 
-    row = ROWS["PTHB"]
-    policy = load_policy(Path("beacon_rl/pretrained/PTHB_door.pt"), sampler="ddim", num_inference_steps=5)
-    config = dataclasses.replace(env_config("door"), max_steps=40)
+    row = ROWS[row_name]
+    policy = load_policy(Path("beacon_rl/pretrained") / checkpoint, sampler="ddim", num_inference_steps=5)
+    config = dataclasses.replace(env_config(row.domain), max_steps=max_steps)
+    kwargs = {} if particles is None else {"particles": particles}
     runs = [
-        _per_episode(evaluate_policy(row, policy, 3, 5, config=config, num_envs=envs, progress=False, workers=workers))
+        _per_episode(
+            evaluate_policy(row, policy, 3, 5, config=config, num_envs=envs, progress=False, workers=workers, **kwargs)
+        )
         for envs, workers in ((2, 1), (4, 1), (4, 2))
     ]
     reference = runs[0]
-    assert len({float(ep[1]["dtheta_L"]) for ep in reference}) == 3  # three different episodes
+    assert len({float(ep[1][metric]) for ep in reference}) == 3  # three different episodes
     for run in runs[1:]:
         for (actions, metrics), (ref_actions, ref_metrics) in zip(run, reference):
             assert torch.equal(actions, ref_actions)
             assert all(torch.equal(metrics[k], ref_metrics[k]) for k in ref_metrics)
+    assert torch.get_num_threads() == 2  # the caller's count, restored
 
 
 @pytest.mark.parametrize(
