@@ -6,7 +6,8 @@ runs torch's own distribution code on each row's engine with the words produced 
 the same numbers and the same generator states afterwards (checked when it is loaded, and by the
 tests), ~2x faster. It compiles for ~25 s, so it is only built ahead of time, by `build()`
 (`make install` runs it through fused_filter.main()); where it is not built, or on a CPU without AVX2,
-FilterDraws draws in Python, with the same numbers.
+FilterDraws draws in Python, with the same numbers. Like the filter's kernel, it is loaded only when
+`fused_filter.verified` (else one warning, and the draws run in Python).
 """
 
 from __future__ import annotations
@@ -16,11 +17,20 @@ import hashlib
 import importlib.machinery
 import importlib.util
 import os
+import warnings
 from pathlib import Path
 
 import torch
 
-from beacon_rl.transforms.fused_filter import cache_dir, compiler, cpu_identity
+from beacon_rl.transforms.fused_filter import (
+    UntrustedLibraryError,
+    cache_dir,
+    compiler,
+    cpu_identity,
+    private_dir,
+    record,
+    verified,
+)
 
 SOURCE = Path(__file__).with_name("fused_draws.cpp")
 FLAGS = ("-O3", "-mavx2", "-mfma")  # torch's AVX2 kernels, whose Box-Muller this reproduces
@@ -51,15 +61,25 @@ def build() -> Path | None:
         return None
     from torch.utils.cpp_extension import load
 
-    directory = cache_dir() / _name()
-    directory.mkdir(parents=True, exist_ok=True)
+    directory = private_dir(private_dir(cache_dir()) / _name())
+    path = _path()
+    try:
+        verified(path)
+    except UntrustedLibraryError:
+        path.unlink()  # not the one built here: torch's load() would import it; build it again instead
+    except FileNotFoundError:
+        pass
     load(_name(), [str(SOURCE)], extra_cflags=list(FLAGS), build_directory=str(directory), verbose=False)
+    record(path, path)
     return _built()
 
 
+def _path() -> Path:
+    return cache_dir() / _name() / f"{_name()}.so"
+
+
 def _built() -> Path | None:
-    path = cache_dir() / _name() / f"{_name()}.so"
-    return path if path.exists() else None
+    return _path() if _path().exists() else None
 
 
 @functools.cache
@@ -69,6 +89,11 @@ def extension():
         return None
     path = _built()
     if path is None:
+        return None
+    try:
+        verified(path)
+    except UntrustedLibraryError as error:
+        warnings.warn(f"the fused per-row draws are not loaded, the filter draws in Python: {error}", stacklevel=2)
         return None
     spec = importlib.util.spec_from_file_location(
         _name(), path, loader=importlib.machinery.ExtensionFileLoader(_name(), str(path))

@@ -13,6 +13,9 @@ The library is built with the system's C++ compiler ($CXX, else c++ or g++) on f
 $BEACON_CACHE (default ~/.cache/beacon_rl), keyed by the source, the flags, the compiler and the CPU;
 `main()` builds it ahead of time (`make install` does). Without a compiler, or with
 BEACON_FUSED_FILTER=0, the filter runs its torch code (with one warning in the first case).
+Loading a library runs its code, so only a verified one is loaded (`verified`): a regular file of
+this user, in a cache folder nobody else may write, with the sha256 recorded when it was built. A
+library that fails is rebuilt (a folder others may write: one warning, and the filter runs in torch).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import math
 import os
 import platform
 import shutil
+import stat
 import subprocess
 import tempfile
 import warnings
@@ -40,6 +44,10 @@ _SUFFIX = {torch.float32: "f32", torch.float64: "f64"}
 
 class FusedFilterBuildError(RuntimeError):
     """The C++ compiler failed on fused_filter.cpp (its output is in the message)."""
+
+
+class UntrustedLibraryError(RuntimeError):
+    """A cached library this package cannot vouch for (see `verified`): never loaded."""
 
 
 def compiler() -> str | None:
@@ -61,6 +69,49 @@ def cache_dir() -> Path:
     return Path(os.environ.get("BEACON_CACHE") or Path.home() / ".cache" / "beacon_rl")
 
 
+def private_dir(path: Path) -> Path:
+    """`path`, made if missing (mode 0700); UntrustedLibraryError unless it is a folder (not a link) of this
+    user that nobody else may write: whoever can write it chooses the code the process loads."""
+    path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    st = path.lstat()
+    if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o022:
+        raise UntrustedLibraryError(
+            f"{path} is not a folder that only its owner, this user, may write (chmod 700 it or set BEACON_CACHE)"
+        )
+    return path
+
+
+def _record(library: Path) -> Path:
+    return library.with_name(library.name + ".sha256")
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def record(built: Path, library: Path) -> None:
+    """At build: record the hash of `built` (about to become `library`) beside `library`, for `verified`."""
+    tmp = _record(library).with_suffix(f".tmp-{os.getpid()}")
+    tmp.write_text(_digest(built) + "\n")
+    os.replace(tmp, _record(library))
+
+
+def verified(library: Path) -> Path:
+    """`library` if it may be loaded: a regular file of this user, in a `private_dir`, not writable by
+    others, whose bytes have the hash recorded when it was built; else UntrustedLibraryError."""
+    private_dir(library.parent)
+    st = library.lstat()
+    if not stat.S_ISREG(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o022:
+        raise UntrustedLibraryError(f"{library} is not a regular file that only this user may write")
+    try:
+        recorded = _record(library).read_text().strip()
+    except OSError:
+        recorded = None
+    if recorded != _digest(library):
+        raise UntrustedLibraryError(f"{library} is not the library recorded when it was built")
+    return library
+
+
 def cpu_identity() -> str:
     """The machine and its CPU's model and flags: -march=native code must not run on another CPU."""
     try:
@@ -75,15 +126,19 @@ def build(cxx: str | None = None) -> Path:
     """Compile fused_filter.cpp unless its library is already built; the path of the library.
 
     The compiler writes into a temporary file that is renamed into place, so processes building at
-    once (a ParallelEnv's workers) never load a half-written library.
+    once (a ParallelEnv's workers) never load a half-written library. A library already there is kept
+    only if `verified` (a file planted under its name is built over, never loaded); the cache folder
+    must be private (UntrustedLibraryError otherwise).
     """
     cxx = cxx or compiler()
     if cxx is None:
         raise FusedFilterBuildError("no C++ compiler found (set CXX, or install g++)")
     path = library_path(cxx)
-    if path.exists():
-        return path
-    path.parent.mkdir(parents=True, exist_ok=True)
+    private_dir(path.parent)
+    try:
+        return verified(path)
+    except (UntrustedLibraryError, FileNotFoundError):
+        pass
     with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
         partial = Path(tmp) / path.name
         done = subprocess.run([cxx, *FLAGS, "-o", str(partial), str(SOURCE)], capture_output=True, text=True)
@@ -91,6 +146,7 @@ def build(cxx: str | None = None) -> Path:
             raise FusedFilterBuildError(
                 f"{cxx} failed on {SOURCE.name} (exit {done.returncode}): {done.stderr.strip()}"
             )
+        record(partial, path)
         os.replace(partial, path)
     return path
 
@@ -101,8 +157,8 @@ def _library() -> ctypes.CDLL | None:
     if os.environ.get("BEACON_FUSED_FILTER", "1") == "0":
         return None
     try:
-        library = ctypes.CDLL(str(build()))
-    except (FusedFilterBuildError, OSError) as error:
+        library = ctypes.CDLL(str(verified(build())))
+    except (FusedFilterBuildError, UntrustedLibraryError, OSError) as error:
         warnings.warn(
             f"the fused particle-filter kernel is not available, the filter runs in torch: {error}", stacklevel=2
         )

@@ -73,3 +73,20 @@ def test_beacon_fused_filter_0_turns_the_extension_off(monkeypatch):
         assert fused_draws.extension() is None
     finally:
         fused_draws.extension.cache_clear()
+
+
+def test_a_library_planted_under_the_extensions_name_is_never_loaded(tmp_path, monkeypatch):
+    from test_fused_filter import plant
+
+    cache, marker = tmp_path / "cache", tmp_path / "pwned"
+    monkeypatch.setenv("BEACON_CACHE", str(cache))
+    (cache / fused_draws._name()).mkdir(mode=0o700, parents=True)
+    cache.chmod(0o700)
+    plant(fused_draws._path(), marker)
+    fused_draws.extension.cache_clear()
+    try:
+        with pytest.warns(UserWarning, match="is not the library recorded when it was built") as caught:
+            assert fused_draws.extension() is None
+    finally:
+        fused_draws.extension.cache_clear()
+    assert len(caught) == 1 and not marker.exists()

@@ -2,6 +2,7 @@
 
 import math
 import os
+import subprocess
 import warnings
 
 import pytest
@@ -206,6 +207,35 @@ def test_without_a_working_compiler_the_filter_warns_once_and_runs_in_torch(fres
         warnings.simplefilter("error")
         steps = _run(True, torch.float32, steps=2)  # the torch path, without another warning
     assert all(torch.isfinite(w).all() for _, w, _, _ in steps)
+
+
+def plant(library, marker):
+    """Compile, under `library`'s name, a library whose constructor creates `marker` when it is loaded."""
+    source = library.with_name("planted.c")
+    source.write_text(
+        f'#include <stdio.h>\n__attribute__((constructor)) static void run(void) {{ fclose(fopen("{marker}", "w")); }}\n'
+    )
+    subprocess.run(
+        [fused_filter.compiler(), "-x", "c", "-shared", "-fPIC", "-o", str(library), str(source)], check=True
+    )
+    source.unlink()
+
+
+def test_a_library_planted_in_the_cache_is_never_loaded(fresh_library, tmp_path, monkeypatch):
+    """A .so planted under the expected name had its constructor run, then an ImportError traceback."""
+    cache, marker = tmp_path / "cache", tmp_path / "pwned"
+    monkeypatch.setenv("BEACON_CACHE", str(cache))
+    cache.mkdir(mode=0o700)
+    library = fused_filter.library_path(fused_filter.compiler())
+    plant(library, marker)
+    assert fused_filter._library() is not None and not marker.exists()  # built over it: no hash was recorded
+    assert fused_filter.verified(library) == library
+    fused_filter._library.cache_clear()
+    plant(library, marker)  # the same, in a folder others may write: not even built over
+    cache.chmod(0o777)
+    with pytest.warns(UserWarning, match="not a folder that only its owner, this user, may write") as caught:
+        assert not fused_filter.usable(torch.zeros(1))
+    assert len(caught) == 1 and not marker.exists()
 
 
 def test_beacon_fused_filter_0_turns_the_kernel_off(fresh_library, monkeypatch):
