@@ -12,8 +12,9 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install -q -c constraints.txt -e ".[test]"
 	touch $(STAMP)
 
-# the particle filter's C++ kernels, built now rather than at first use (again when their source changes)
-$(KERNELS): $(STAMP) beacon_rl/transforms/fused_filter.cpp beacon_rl/transforms/fused_draws.cpp
+# the particle filter's C++ kernels, built now rather than at first use (again when their source or the
+# code that builds, records and verifies them changes)
+$(KERNELS): $(STAMP) $(wildcard beacon_rl/transforms/fused_*.cpp beacon_rl/transforms/fused_*.py)
 	$(PY) -c "from beacon_rl.transforms.fused_filter import main; main()"
 	touch $(KERNELS)
 
