@@ -6,7 +6,7 @@ For each filter setting (tasks/stalk.py BELIEF_FILTERS: "paper", the filter befo
   (batch i of 50 envs: the env, filter and demonstrator streams of (S, i));
 - random pushes: envs whose gripper drifts forward with random lateral moves and turns and never deploys,
   so it rests on and slides along the stalk for many steps (StalkAlignConfig.max_steps raised to --push-steps).
-Per row: the NEES of the truth on every env-step from the episode's first contact on (experiments/calibration.py),
+Per row: the NEES of the truth on every env-step from the episode's first contact on (tasks/calibration.py),
 the fractions above the chi-square(5) 95% and 99% bounds (5% and 1% when calibrated), the share of episodes
 whose final belief mean beats the truth on its own readings (truth_beaten), and the demonstrator's success.
 The last lines are the calibrated filter's figures at N = 1000 (and its ratios to the paper filter's).

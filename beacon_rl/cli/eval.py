@@ -6,8 +6,9 @@ import argparse
 import dataclasses
 
 from beacon_rl.cli.arg_types import k_spec, non_negative_int, positive_int
+from beacon_rl.cli.outputs import RUN_FORMAT, is_run_folder
 from beacon_rl.experiments.evaluate import checkpoint_filter, evaluate_policy, format_table, save_videos
-from beacon_rl.files import UserError, check_output_folder, holds_json, write_json
+from beacon_rl.files import UserError, check_output_folder, write_json
 from beacon_rl.tasks import get_row, get_task
 from beacon_rl.tasks.stalk import BELIEF_FILTERS
 from beacon_rl.trainers.loggers import LOGGERS, log_run, make_logger
@@ -77,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     """Evaluate; the checkpoint, the options that apply to it and --out are checked before any episode."""
     if args.envs % args.workers:
         raise UserError(f"--workers {args.workers} must divide --envs {args.envs} (each worker runs B / W envs)")
-    out = check_output_folder(args.out, holds_json("config.json", "row"), "run")
+    out = check_output_folder(args.out, is_run_folder, "run")
     state = read_checkpoint(args.checkpoint)
     row = get_row(state["row"])
     task = get_task(row.domain)
@@ -120,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
     metrics = result.metrics
     out.mkdir(parents=True, exist_ok=True)
     run_config = {
+        "format": RUN_FORMAT,
         "checkpoint": str(args.checkpoint),
         "row": row.name,
         "episodes": args.episodes,
@@ -137,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
     }
     write_json(out / "config.json", run_config)
     write_json(out / "metrics.json", metrics)
-    videos = save_videos(row, result.showcase, out / "videos", config)
+    videos = save_videos(row, result.showcase, out / "videos", config, progress=not args.no_progress)
     log_run(make_logger(args.logger, out, f"eval_{row.name}"), run_config, metrics, {p.stem: p for p in videos})
     print(format_table({row.name: metrics}))
     print(f"wrote {out / 'metrics.json'}" + (f" and {len(videos)} GIF(s) in {out / 'videos'}" if videos else ""))

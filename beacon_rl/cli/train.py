@@ -6,8 +6,9 @@ import argparse
 
 from beacon_rl.cli.arg_types import non_negative_int, positive_int
 from beacon_rl.cli.config_args import add_config_arguments, overrides
+from beacon_rl.cli.outputs import RUN_FORMAT, is_run_folder
 from beacon_rl.experiments.training import train_row
-from beacon_rl.files import UserError, check_output_folder, holds_json, to_json, write_json
+from beacon_rl.files import UserError, check_output_folder, to_json, write_json
 from beacon_rl.modules.diffusion_policy import SAMPLERS, DiffusionPolicyConfig
 from beacon_rl.tasks import ROWS, get_row
 from beacon_rl.trainers.diffusion_trainer import TrainerConfig
@@ -40,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         parser,
         TrainerConfig,
         TRAINER_FLAGS,
-        helps={"warmup_steps": "at most steps / 10"},
+        helps={"warmup_steps": "lr warm-up, at most --steps; when not given, min(this, steps / 10)"},
         types={"seed": non_negative_int, "warmup_steps": non_negative_int},
     )
     add_config_arguments(
@@ -57,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     """Train; every check (row, --out, --resume, data, configs) runs before the first step, and a
     refused --resume leaves latest.pt and config.json as they were."""
     row = get_row(args.row)
-    out = check_output_folder(args.out, holds_json("config.json", "row"), "run")
+    out = check_output_folder(args.out, is_run_folder, "run")
     latest = out / "latest.pt"
     if latest.exists() and not args.resume:
         raise UserError(f"{latest} exists: pass --resume to continue that run or choose another --out")
@@ -68,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
         trainer.logger = make_logger(args.logger, out, exp_name=f"{args.row}_seed{trainer.config.seed}")
         config = {
+            "format": RUN_FORMAT,
             "row": trainer.dataset.row,
             "policy": trainer.policy_config.to_dict(),
             "trainer": trainer.config.to_dict(),

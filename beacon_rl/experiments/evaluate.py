@@ -5,8 +5,8 @@ Collector; every env contributes its first episode, whatever its length (rollout
 so the rates are over all N episodes, not over the first ones to finish. Episode i's scene, its
 particle filter's draws and the policy's sampling noise come from seeds of (seed, i) on streams of
 their own (one per env of its batch: seeding.env_seeds), so one seed gives every row the same N
-episodes whatever the batch size B and the number of worker processes (up to float summation
-order, which may depend on torch's thread count), never those of the demonstrations recorded with
+episodes whatever the batch size B, the number of worker processes and the caller's thread count (rollouts run
+on one intra-op thread: rollouts.ROLLOUT_THREADS), never those of the demonstrations recorded with
 that seed.
 
 Metrics (metrics.json: the task's, Task.metrics), over the N episodes, at each one's last step:
@@ -191,19 +191,30 @@ def evaluate_policy(
             derive_seed(seed, 0, SHOWCASE_STREAM),
             keys=None,
             next_keys=next_keys,
-            progress=False,
+            desc=f"videos {row.name}",
+            progress=progress,
         )
     return Evaluation(get_task(row.domain).metrics(run, config), run, shown)
 
 
-def save_videos(row: RowSpec, episodes: list, out, config) -> list[Path]:
-    """One GIF per episode (stalk: particles drawn; door: with its belief panel; a status bar, the outcome held)."""
+def save_videos(row: RowSpec, episodes: list, out, config, progress: bool = True) -> list[Path]:
+    """One GIF per episode (stalk: particles drawn; door: with its belief panel; a status bar, the outcome held).
+
+    The row's GIFs of an earlier (or killed) run in `out` are removed first, so the folder never mixes
+    two runs' GIFs; a bar counts the frames drawn (a long stalk episode takes a minute)."""
     from beacon_rl.experiments.episode_videos import save_episode_gif
 
-    return [
-        save_episode_gif(ep, row.domain, config, Path(out) / f"{row.name}_episode{i}.gif")
-        for i, ep in enumerate(episodes)
-    ]
+    for stale in Path(out).glob(f"{row.name}_episode*.gif"):
+        stale.unlink()
+    bar = tqdm(
+        total=sum(ep.shape[0] for ep in episodes), desc="GIFs", unit="frame", disable=not progress or not episodes
+    )
+    paths = []
+    for i, ep in enumerate(episodes):
+        paths.append(save_episode_gif(ep, row.domain, config, Path(out) / f"{row.name}_episode{i}.gif"))
+        bar.update(ep.shape[0])
+    bar.close()
+    return paths
 
 
 def format_table(rows: dict[str, dict]) -> str:
@@ -211,7 +222,8 @@ def format_table(rows: dict[str, dict]) -> str:
     row's task's own columns, Task.summary)."""
     lines = []
     for name, m in rows.items():
-        parts = [f"{name:<28}", f"SR {m['success_rate']:6.1%} [{m['success_ci95'][0]:.2f}, {m['success_ci95'][1]:.2f}]"]
+        low, high = m["success_ci95"]
+        parts = [f"{name:<28}", f"SR {m['success_rate']:6.1%} [{low:.1%}, {high:.1%}]"]
         summary = get_task(get_row(name).domain).summary
         lines.append("  ".join(parts + (summary(m) if summary else [])) + f"  (n={m['episodes']})")
     return "\n".join(lines)

@@ -7,8 +7,9 @@ Stages (each skipped or resumed when its output is already there, so an interrup
    training.train_row -> DIR/rows/ROW/seedS/train (resumed from latest.pt when present); the
    checkpoint evaluated is the one with the best closed-loop success on validation episodes
    (training.RolloutSelection; seeded apart from the test episodes), or the last one;
-3. evaluation: every row and seed on the same seeded test episodes (evaluate.evaluate_policy) at
-   k = 1.0, with a few GIFs, and the row's demonstrator on those same episodes; stalk: the BEACON
+3. evaluation: every row and seed on the same seeded test episodes (evaluate.evaluate_policy) under each
+   of the task's test protocols (Task.test_protocols; the stalk: k in [0, 1], and k = 1), with a few GIFs,
+   and the row's demonstrator on those same episodes; stalk: the BEACON
    policies also at k = 0.1 and 0.5 (their k = 1.0 runs are the row's own), and the billiard search
    baseline on the same initial states for the entropy figure; door: the latch / handle belief over
    a PTHB episode;
@@ -66,7 +67,7 @@ from beacon_rl.tasks import (
     record_next_keys,
     task_rows,
 )
-from beacon_rl.tasks.stats import entropy_trace, episode_outcomes, rate_with_interval
+from beacon_rl.tasks.stats import entropy_trace, episode_outcomes, paired_difference, rate_with_interval
 from beacon_rl.tasks.tables import rows_table
 from beacon_rl.tasks.task import ENTROPY
 from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
@@ -266,7 +267,7 @@ def pooled_metrics(domain: str, runs: list[tuple[int, Evaluation]]) -> dict:
 
 def results_markdown(domain: str, results: dict, preset_name: str) -> str:
     """results.md: the task's table of rows with our figures, each cell 'ours (paper)' (Task.results_table),
-    then the domain's extra results (PAPER_EXTRAS)."""
+    the domain's extra results (PAPER_EXTRAS), then the paired comparisons."""
     lines = [
         f"# BEACON reproduction: {domain} ({preset_name} preset)",
         "",
@@ -275,9 +276,24 @@ def results_markdown(domain: str, results: dict, preset_name: str) -> str:
         "test episodes.",
         "",
     ]
-    lines += (get_task(domain).results_table or rows_table)(results["rows"])
+    lines += (get_task(domain).results_table or rows_table)(results)
     extras = PAPER_EXTRAS.get(domain)
-    return "\n".join(lines + (extras.markdown(results) if extras else [])) + "\n"
+    lines += extras.markdown(results) if extras else []
+    lines += [
+        "",
+        "## Paired comparisons (the same episodes, seeds pooled)",
+        "",
+        "| rows | protocol | difference (points) | 95% interval | only the first / only the second | McNemar p |",
+        "|---|---|---|---|---|---|",
+    ]
+    for pair, by_protocol in results["paired"].items():
+        for protocol, d in by_protocol.items():
+            lo, hi = d["difference_ci95"]
+            lines.append(
+                f"| {pair.replace('_vs_', ' vs ')} | {protocol} | {100 * d['difference']:+.1f} | "
+                f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {d['only_first']} / {d['only_second']} | {d['mcnemar_p']:.3g} |"
+            )
+    return "\n".join(lines) + "\n"
 
 
 def stalk_markdown(results: dict) -> list[str]:
@@ -354,12 +370,12 @@ def publish(path: Path, write: Callable[[Path], object]) -> Path:
     return path
 
 
-def publish_videos(row, episodes: list, folder: Path, config) -> list[Path]:
+def publish_videos(row, episodes: list, folder: Path, config, progress: bool = True) -> list[Path]:
     """save_videos through a partial folder of the row's own, each GIF renamed into `folder` when written."""
     partial = folder / f".{row.name}.partial"
     shutil.rmtree(partial, ignore_errors=True)  # left by a killed attempt
     paths = []
-    for written in save_videos(row, episodes, partial, config):
+    for written in save_videos(row, episodes, partial, config, progress):
         paths.append(folder / written.name)
         os.replace(written, paths[-1])
     shutil.rmtree(partial, ignore_errors=True)
@@ -398,11 +414,15 @@ def evaluate_stage(
     showcase: int,
     loggers: RunLoggers,
     progress: bool,
+    tag: str = "",
 ) -> Evaluation:
     """Evaluate a (row, training seed)'s checkpoint on the test episodes of `seed` (every row and training
-    seed meets the same): DIR/rows/ROW/seedS/metrics.json, GIFs of `showcase` episodes, its logger run."""
+    seed meets the same) under the base env `config` of one test protocol (`tag`: "" the main one, "_k1"):
+    DIR/rows/ROW/seedS/metrics{tag}.json, GIFs of `showcase` episodes, its logger run (the training's for the
+    main protocol, NAME{tag}_seedS for another)."""
     row = ROWS[name]
-    run_logger = loggers.get(run_name(name, training_seed))
+    logged_as = run_name(f"{name}{tag}", training_seed)
+    run_logger = loggers.get(logged_as)
     policy = load_policy(checkpoint, row=row.trained_as or name)
     ev = evaluate_policy(
         row,
@@ -417,15 +437,16 @@ def evaluate_stage(
     )
     seed_dir = out / "rows" / name / f"seed{training_seed}"
     seed_dir.mkdir(parents=True, exist_ok=True)
-    write_json(seed_dir / "metrics.json", ev.metrics)
-    videos = publish_videos(row, ev.showcase, out / "videos", config)
+    write_json(seed_dir / f"metrics{tag}.json", ev.metrics)
+    videos = publish_videos(row, ev.showcase, out / "videos", config, progress)
     log_run(
         run_logger,
-        {"row": name, "demos": row.demos, "seed": training_seed, **dataclasses.asdict(preset)},
+        {"row": name, "demos": row.demos, "seed": training_seed, "test_k": getattr(config, "k", None),
+         **dataclasses.asdict(preset)},
         ev.metrics,
         {p.stem: p for p in videos},
-    )
-    loggers.finish(run_name(name, training_seed))
+    )  # fmt: skip
+    loggers.finish(logged_as)
     return ev
 
 
@@ -443,8 +464,15 @@ def ablation_stage(checkpoint: Path, k: str, preset: Preset, seed: int, progress
     )
 
 
-def row_stage(out: Path, name: str, preset: Preset, seeds: list[int], evaluations: list, demonstrator: dict) -> dict:
-    """The row's entry of results.json, also written to DIR/rows/ROW/metrics.json: its seeds' episodes
+def rows_key(tag: str) -> str:
+    """results.json's entry of a test protocol's rows: "rows" (the main one), "rows_at_k1", ..."""
+    return f"rows_at_{tag[1:]}" if tag else "rows"
+
+
+def row_stage(
+    out: Path, name: str, preset: Preset, seeds: list[int], evaluations: list, demonstrator: dict, tag: str = ""
+) -> dict:
+    """The row's entry of results.json, also written to DIR/rows/ROW/metrics{tag}.json: its seeds' episodes
     pooled, its demonstrator's success on the same test episodes."""
     row = ROWS[name]
     result = {
@@ -452,7 +480,7 @@ def row_stage(out: Path, name: str, preset: Preset, seeds: list[int], evaluation
         "demonstrator": row_demonstrator(row, preset),
     }
     result.update(demonstrator)
-    write_json(out / "rows" / name / "metrics.json", result)
+    write_json(out / "rows" / name / f"metrics{tag}.json", result)
     return result
 
 
@@ -488,7 +516,8 @@ def reproduction_stages(
     order): the demonstration sets; per row, each training seed's training and evaluation, the row's
     demonstrator (once per demonstrator) and the row's pooled entry; stalk: the ablation's evaluations and
     the billiard search."""
-    config = _config(domain, preset)  # the stalk at its default k = 1.0
+    configs = {tag: _config(domain, preset, k) for tag, k in get_task(domain).test_protocols.items()}
+    config = configs[""]
     seeds = training_seeds(preset, seed)
     logs = out / "logs"
 
@@ -500,7 +529,7 @@ def reproduction_stages(
               name=name, progress=progress)
         for name in domain_demo_sets(domain)
     ]  # fmt: skip
-    common = dict(out=out, preset=preset, config=config, loggers=loggers, progress=progress)
+    common = dict(out=out, preset=preset, loggers=loggers, progress=progress)
     demonstrator_stages = {}
     for name in task_rows(domain):
         row = ROWS[name]
@@ -508,24 +537,29 @@ def reproduction_stages(
             if row.trained_as is None:
                 stages.append(
                     stage(f"train_{name}_seed{s}", "train", train_stage, {"demos": f"demos_{row.demos}"},
-                          name=name, training_seed=s, **common)
+                          name=name, training_seed=s, config=config, **common)
                 )  # fmt: skip
-            stages.append(
-                stage(f"eval_{name}_seed{s}", "eval", evaluate_stage, {"checkpoint": f"train_{row.trained_as or name}_seed{s}"},
-                      name=name, training_seed=s, seed=seed, showcase=preset.showcase if s == seeds[0] else 0, **common)
-            )  # fmt: skip
         demonstrator = row_demonstrator(row, preset)
-        if demonstrator not in demonstrator_stages:  # on the config of the first row it recorded
-            demonstrator_stages[demonstrator] = f"demonstrator_{demonstrator}"
+        for tag, test_config in configs.items():  # each test protocol: the seeds' evaluations, the row's entry
+            for s in seeds:
+                showcase = preset.showcase if s == seeds[0] and not tag else 0
+                stages.append(
+                    stage(f"eval{tag}_{name}_seed{s}", "eval", evaluate_stage, {"checkpoint": f"train_{row.trained_as or name}_seed{s}"},
+                          name=name, training_seed=s, seed=seed, showcase=showcase, config=test_config, tag=tag, **common)
+                )  # fmt: skip
+            if (demonstrator, tag) not in demonstrator_stages:  # on the config of the first row it recorded
+                demonstrator_stages[demonstrator, tag] = f"demonstrator{tag}_{demonstrator}"
+                stages.append(
+                    stage(demonstrator_stages[demonstrator, tag], "eval", demonstrator_success, row=row, preset=preset,
+                          config=test_config, seed=seed, progress=progress)
+                )  # fmt: skip
+            inputs = {
+                "evaluations": tuple(f"eval{tag}_{name}_seed{s}" for s in seeds),
+                "demonstrator": demonstrator_stages[demonstrator, tag],
+            }
             stages.append(
-                stage(demonstrator_stages[demonstrator], "eval", demonstrator_success, row=row, preset=preset,
-                      config=config, seed=seed, progress=progress)
+                stage(f"row{tag}_{name}", "rows", row_stage, inputs, out=out, name=name, preset=preset, seeds=seeds, tag=tag)
             )  # fmt: skip
-        inputs = {
-            "evaluations": tuple(f"eval_{name}_seed{s}" for s in seeds),
-            "demonstrator": demonstrator_stages[demonstrator],
-        }
-        stages.append(stage(f"row_{name}", "rows", row_stage, inputs, out=out, name=name, preset=preset, seeds=seeds))
     extras = PAPER_EXTRAS.get(domain)
     if extras is not None and extras.stages is not None:
         stages += extras.stages(stage, preset, seed, seeds, progress)
@@ -534,7 +568,7 @@ def reproduction_stages(
 
 def stalk_stages(stage: Callable, preset: Preset, seed: int, seeds: list[int], progress: bool) -> list[Stage]:
     """The stalk's stages besides the rows': the BEACON policies at k = 0.1 and 0.5 (k = 1.0: the BEACON row's
-    own evaluations) and the billiard search."""
+    own evaluations at k = 1) and the billiard search."""
     stages = [
         stage(f"ablation_k{k}_seed{s}", "eval", ablation_stage, {"checkpoint": f"train_beacon_seed{s}"},
               k=k, preset=preset, seed=seed, progress=progress)
@@ -557,7 +591,7 @@ def stalk_results(results: dict, out: Path, preset: Preset, seeds: list[int], ou
     from beacon_rl.experiments import plots
 
     per_k, results["ablation"] = {}, {}
-    beacon = [outputs[f"eval_beacon_seed{s}"] for s in seeds]
+    beacon = [outputs[f"eval_k1_beacon_seed{s}"] for s in seeds]
     for k in ABLATION_K:
         runs = list(zip(seeds, beacon if k == "1.0" else [outputs[f"ablation_k{k}_seed{s}"] for s in seeds]))
         episodes = [ep for _, ev in runs for ep in ev.episodes]
@@ -577,7 +611,7 @@ def stalk_results(results: dict, out: Path, preset: Preset, seeds: list[int], ou
     beacon_traces = [entropy_trace(ep) for ev in beacon for ep in ev.episodes]
     billiard = outputs["billiard"]
     results["entropy"] = {
-        "beacon_final_mean": results["rows"]["beacon"]["entropy_final_mean"],
+        "beacon_final_mean": results["rows_at_k1"]["beacon"]["entropy_final_mean"],
         "billiard_final_mean": float(torch.stack([t[-1] for t in billiard]).double().mean()),
     }
     curves = {"BEACON": beacon_traces, "billiard search": billiard}
@@ -627,7 +661,19 @@ def write_results(
 ) -> dict:
     """results.json, results.md and the figures from the stages' outputs; returns results.json's content."""
     seeds = training_seeds(preset, seed)
-    results = {"domain": domain, "rows": {name: outputs[f"row_{name}"] for name in task_rows(domain)}}
+    results = {"domain": domain, "test_k": get_task(domain).test_protocols[""]}
+    rows = task_rows(domain)
+    for tag in get_task(domain).test_protocols:
+        results[rows_key(tag)] = {name: outputs[f"row{tag}_{name}"] for name in rows}
+    results["paired"] = {
+        f"{a}_vs_{b}": {
+            rows_key(tag): paired_difference(
+                results[rows_key(tag)][a]["success_per_episode"], results[rows_key(tag)][b]["success_per_episode"]
+            )
+            for tag in get_task(domain).test_protocols
+        }
+        for a, b in get_task(domain).paired_rows
+    }
     extras = PAPER_EXTRAS.get(domain)
     figures = extras.results(results, out, preset, seeds, outputs) if extras and extras.results else {}
     write_json(out / "results.json", results)

@@ -145,13 +145,13 @@ def summary(m: dict) -> list[str]:
     ]
 
 
-def results_table(rows: dict) -> list[str]:
+def results_table(results: dict) -> list[str]:
     """Table 2 in results.md: each cell 'ours (paper)'."""
     lines = [
         "| Model | Features | SR % | SR by seed | Demo SR | T_exec | dtheta_H / dtheta_L (deg) | N_grasp |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for name, m in rows.items():
+    for name, m in results["rows"].items():
         row, p = get_row(name), get_row(name).paper
         lines.append(
             f"| {row.label} | {name} | {rate_cell(m, 'success_rate', 'success_ci95', p['SR'])} | "
@@ -258,4 +258,5 @@ TASK = Task(
     teleop_view=teleop_view,
     teleop_keys=DOOR_KEYS,
     showcase_row="PTHB",
+    paired_rows=(("PTHB", "PTH"), ("PTHB", "P")),
 )

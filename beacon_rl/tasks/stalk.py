@@ -56,13 +56,16 @@ ROWS = (
             {"SR": 80, "Ins": 100, "Steps": 139, "Dist": 1.4, "Align": 11.9}),
     RowSpec("belief_transformer", "stalk", (GRIPPER, CONTACT), "stalk_belief_mixed", "Belief (transformer) -> Belief (128D)",
             {"SR": 80, "Ins": 90, "Steps": 137, "Dist": 2.3, "Align": 17.5}, window_keys=PARTICLES,
-            condition="particle_set", condition_kwargs={"num_particles": 64}),
+            condition="particle_set", condition_kwargs={"num_particles": 64, "gripper_frame": True}),
     RowSpec("privileged", "stalk", (GRIPPER, CONTACT, G_TRUTH), "stalk_privileged", "Privileged -> Privileged (6D)",
             {"SR": 100, "Ins": 100, "Steps": 73, "Dist": 1.2, "Align": 4.1}),
     RowSpec("privileged_on_init_estimate", "stalk", (GRIPPER, CONTACT, G_TRUTH), "stalk_privileged",
             "Privileged -> Init Est. (6D)", {"SR": 30, "Ins": 80, "Steps": 146, "Dist": 2.9, "Align": 26.7},
             eval_keys=(GRIPPER, CONTACT, G_ESTIMATE), trained_as="privileged"),
 )  # fmt: skip
+# the test protocol of `beacon reproduce`: k drawn per episode in [0, 1], the same episodes for every row (the
+# paper does not state its test k; its figures match this one: docs/results.md); every row also at k = 1
+TEST_K = "0:1"
 
 # recorded besides the rows' inputs: what the demonstrators and the analyses read
 EXTRA_KEYS = (
@@ -215,19 +218,29 @@ def summary(m: dict) -> list[str]:
     ]
 
 
-def results_table(rows: dict) -> list[str]:
-    """Table 1 in results.md: each cell 'ours (paper)'."""
+def results_table(results: dict) -> list[str]:
+    """Table 1 in results.md: each cell 'ours (paper)', the rows at the test protocol's k and at k = 1, and
+    the failure classes."""
     lines = [
-        "| Train -> Infer | SR % | SR by seed | Demo SR | Ins % | Steps | Dist (cm) | Align (deg) |",
-        "|---|---|---|---|---|---|---|---|",
+        f"Test protocol: k drawn per episode in [{results['test_k'].replace(':', ', ')}]; 'SR at k = 1': the same",
+        "policies on the same episodes at k = 1 (rows_at_k1). Failures, as shares of all episodes: never",
+        "deployed / deployed on a wrong belief / deployed off its own belief (docs/belief.md).",
+        "",
+        "| Train -> Infer | SR % | SR by seed | Demo SR | SR at k = 1 | Ins % | Steps | Dist (cm) | Align (deg) | "
+        "Failures % |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for name, m in rows.items():
-        row, p = get_row(name), get_row(name).paper
+    for name, m in results["rows"].items():
+        row, k1 = get_row(name), results["rows_at_k1"][name]
+        p = row.paper
+        failures = " / ".join(f"{100 * m[f'{c}_rate']:.0f}" for c in FAILURES)
         lines.append(
-            f"| {row.label} (`{name}`) | {rate_cell(m, 'success_rate', 'success_ci95', p['SR'])} | "
-            f"{seeds_cell(m)} | {rate_cell(m, 'insertion_rate', 'insertion_ci95', p['Ins'])} | "
-            f"{figure_cell(m['steps_mean'], p['Steps'])} | {figure_cell(m['dist_cm_mean'], p['Dist'], '{:.2f}')} | "
-            f"{figure_cell(m['align_deg_mean'], p['Align'])} |"
+            f"| {row.label} (`{name}`) | {rate_cell(m, 'success_rate', 'success_ci95', p.get('SR'))} | "
+            f"{seeds_cell(m)} | {rate_cell(k1, 'success_rate', 'success_ci95', p.get('SR'))} | "
+            f"{rate_cell(m, 'insertion_rate', 'insertion_ci95', p.get('Ins'))} | "
+            f"{figure_cell(m['steps_mean'], p.get('Steps'))} | "
+            f"{figure_cell(m['dist_cm_mean'], p.get('Dist'), '{:.2f}')} | "
+            f"{figure_cell(m['align_deg_mean'], p.get('Align'))} | {failures} |"
         )
     return lines
 
@@ -322,4 +335,6 @@ TASK = Task(
     teleop_view=teleop_view,
     teleop_keys=STALK_KEYS,
     showcase_row="beacon",
+    test_protocols={"": TEST_K, "_k1": "1.0"},
+    paired_rows=(("beacon", "belief_k1"), ("beacon", "init_estimate")),
 )

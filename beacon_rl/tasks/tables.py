@@ -11,7 +11,7 @@ def figure_cell(ours: float, paper, fmt: str = "{:.1f}") -> str:
 
 def rate_cell(m: dict, rate: str, ci: str, paper) -> str:
     lo, hi = m[ci]
-    return f"{100 * m[rate]:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] n={m['episodes']} ({paper})"
+    return f"{100 * m[rate]:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] n={m['episodes']} ({'-' if paper is None else paper})"
 
 
 def seeds_cell(m: dict) -> str:
@@ -21,10 +21,10 @@ def seeds_cell(m: dict) -> str:
     return f"{spread} | {'-' if demo is None else f'{100 * demo:.0f}'}"
 
 
-def rows_table(rows: dict) -> list[str]:
+def rows_table(results: dict) -> list[str]:
     """The table of a task without its own (Task.results_table): each row's success rate and spread."""
     lines = ["| Row | SR % | SR by seed | Demo SR |", "|---|---|---|---|"]
-    for name, m in rows.items():
+    for name, m in results["rows"].items():
         row = get_row(name)
         sr = rate_cell(m, "success_rate", "success_ci95", row.paper.get("SR"))
         lines.append(f"| {row.label} (`{name}`) | {sr} | {seeds_cell(m)} |")

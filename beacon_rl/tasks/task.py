@@ -60,7 +60,11 @@ class Task:
     outcome_line: Callable | None = None
     legend: str = ""  # what the frames draw, under each video frame's status
     summary: Callable | None = None  # summary(metrics) -> the columns results tables print after the success rate
-    results_table: Callable | None = None  # results_table(rows' metrics by name) -> results.md's table lines
+    results_table: Callable | None = None  # results_table(results.json's content) -> results.md's table lines
+    # `beacon reproduce`: stage-name suffix -> the test k of each protocol every row is evaluated under ("": the
+    # main one, results.json's "rows"), and the (row, row) pairs compared on the same episodes ("paired")
+    test_protocols: Mapping = field(default_factory=lambda: {"": None})
+    paired_rows: tuple = ()
     teleop_view: Callable | None = None
     teleop_keys: tuple = ()
     showcase_row: str | None = None  # the row whose shipped policy `beacon demo` shows
