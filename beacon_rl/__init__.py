@@ -75,11 +75,11 @@ def make_env(
     filter and policy noise); `k`: the stalk's initial-estimate noise scale (a number or "LO:HI",
     default 1.0; none for the door); `max_steps` caps episodes (default: the env's); `particles` and
     `belief_filter` (tasks.stalk.BELIEF_FILTERS): the stalk filter's (default: the policy's demonstrations',
-    else 1000 and the default settings)."""
+    else those the row's demonstrations are recorded with: tasks.row_settings)."""
     import dataclasses
 
     from beacon_rl.experiments.evaluate import episode_seeds, eval_env_factory
-    from beacon_rl.tasks import env_config, get_row, parse_k
+    from beacon_rl.tasks import env_config, get_row, parse_k, row_settings
     from beacon_rl.tasks.eval_stack import make_row_env
     from beacon_rl.tasks.stalk import DEFAULT_FILTER
 
@@ -90,7 +90,8 @@ def make_env(
     if max_steps is not None:
         config = dataclasses.replace(config, max_steps=max_steps)
     env_seeds, filter_seeds, noise_seeds = episode_seeds(seed, 0, num_envs)
-    stalk_filter = pretrained.stalk_filter if pretrained else {"particles": 1000, "belief_filter": DEFAULT_FILTER}
+    defaults = {"particles": 1000, "belief_filter": DEFAULT_FILTER}
+    stalk_filter = pretrained.stalk_filter if pretrained else {**defaults, **row_settings(row)}
     particles = stalk_filter["particles"] if particles is None else particles
     belief_filter = stalk_filter["belief_filter"] if belief_filter is None else belief_filter
     if pretrained is None:

@@ -1,8 +1,9 @@
 """`beacon reproduce`: the paper's experiment of one domain, end to end, into one folder.
 
 Stages (each skipped or resumed when its output is already there, so an interrupted run continues):
-1. demonstrations: every set of the domain's DEMO_SETS (tasks/), via collect.collect -> DIR/demos/SET,
-   with the preset's action noise (DART: noisy execution, clean labels);
+1. demonstrations: every set of the domain's DEMO_SETS (tasks/) that the preset's rows train on, via
+   collect.collect -> DIR/demos/SET, with the preset's action noise (DART: noisy execution, clean labels)
+   and the set's recording settings (DemoSet.settings: the stalk filter's);
 2. training: every row of the domain's table, once per training seed (seed, seed + 1, ...), via
    training.train_row -> DIR/rows/ROW/seedS/train (resumed from latest.pt when present); the
    checkpoint evaluated is the one with the best closed-loop success on validation episodes
@@ -29,6 +30,7 @@ looks finished, and its rerun resumes.
 
 Presets (`PRESETS`): "full" is the paper's protocol (50 demos per set, >= 100 eval episodes per
 row); "quick" is the short check (its run time: docs/benchmarks.md); "tiny" is the test's smoke run.
+Rows beyond the paper's table that only the full protocol runs (FULL_ONLY_ROWS) are left out of both.
 """
 
 from __future__ import annotations
@@ -76,6 +78,8 @@ from beacon_rl.transforms.noise_keys import NoiseKeys
 
 ABLATION_K = ("0.1", "0.5", "1.0")
 STALK_BELIEF_DEMONSTRATORS = ("belief", "belief_markov")  # the phase machine, the Markovian one
+# rows only the full reproduction runs: BEACON trained and tested with the paper's eq. 1 filter (its own demos)
+FULL_ONLY_ROWS = ("beacon_paper_likelihood",)
 
 
 @dataclass(frozen=True)
@@ -87,7 +91,8 @@ class Preset:
     which belief-reading stalk demonstrator records the belief sets (STALK_BELIEF_DEMONSTRATORS);
     seeds: training seeds per row; selection_episodes: validation episodes per candidate checkpoint
     (0: evaluate the last checkpoint), selection_candidates: how many; action_noise: the DART sigma of
-    the demonstrations (collect.collect; None: the domain's default)."""
+    the demonstrations (collect.collect; None: the domain's default); skip_rows: rows of the domain this
+    preset leaves out (with the demonstration sets only they train on)."""
 
     demos: int
     episodes: int
@@ -103,6 +108,7 @@ class Preset:
     selection_episodes: int = 0
     selection_candidates: int = 3
     action_noise: float | None = None
+    skip_rows: tuple[str, ...] = ()
 
     def training_overrides(self, row, seed: int) -> dict:
         """The row's training settings under this preset."""
@@ -138,6 +144,7 @@ PRESETS = {
         training={"steps": 1500, "batch_size": 128, "sampler": "ddim"},
         encoder={"latent_dim": 32, "embed_dim": 32, "num_particles": 64},
         showcase=1,
+        skip_rows=FULL_ONLY_ROWS,
     ),
     # the end-to-end test: everything tiny, episodes capped at 30 steps
     "tiny": Preset(
@@ -152,6 +159,7 @@ PRESETS = {
         keep_failed=True,
         selection_episodes=2,
         selection_candidates=2,
+        skip_rows=FULL_ONLY_ROWS,
     ),
 }
 
@@ -166,26 +174,49 @@ def collect_demo_set(domain: str, out: Path, preset: Preset, seed: int, name: st
             domain,
             set_demonstrator(name, preset),
             preset.demos,
-            seed + 1000 * list(DEMO_SETS).index(name),
+            demo_set_seed(name, seed),
             folder,
             k=demo_set.k,
             envs=min(preset.demos, 50),
             keep_failed=preset.keep_failed,
-            particles=preset.particles,
             progress=progress,
             action_noise=preset.action_noise,
+            **set_settings(name, preset),
         )
     return folder
 
 
-def domain_demo_sets(domain: str) -> list[str]:
-    """The names of the domain's demonstration sets, in DEMO_SETS order."""
-    return [name for name, demo_set in DEMO_SETS.items() if demo_set.domain == domain]
+def demo_set_seed(name: str, seed: int) -> int:
+    """The seed of demonstration set `name`: seed + 1000 x the place of what it records (domain, demonstrator,
+    k) among DEMO_SETS' (registration order). A set that differs from an earlier one only in its recording
+    settings records the same scenes, and adding one moves no other set's episodes."""
+    recorded = list(dict.fromkeys((s.domain, s.demonstrator, s.k) for s in DEMO_SETS.values()))
+    demo_set = DEMO_SETS[name]
+    return seed + 1000 * recorded.index((demo_set.domain, demo_set.demonstrator, demo_set.k))
+
+
+def set_settings(name: str, preset: Preset) -> dict:
+    """The recording settings of demonstration set `name` under this preset: the preset's particles, then the
+    set's own (DemoSet.settings, e.g. the stalk filter's belief_filter)."""
+    return {"particles": preset.particles, **DEMO_SETS[name].settings}
+
+
+def preset_rows(domain: str, preset: Preset) -> tuple[str, ...]:
+    """The domain's rows this preset reproduces, in registration order."""
+    return tuple(name for name in task_rows(domain) if name not in preset.skip_rows)
+
+
+def domain_demo_sets(domain: str, preset: Preset) -> list[str]:
+    """The demonstration sets the preset's rows of the domain train on, in DEMO_SETS order."""
+    used = {ROWS[name].demos for name in preset_rows(domain, preset)}
+    return [name for name in DEMO_SETS if name in used]
 
 
 def collect_demos(domain: str, out: Path, preset: Preset, seed: int, progress: bool) -> dict[str, Path]:
-    """Every demonstration set of the domain (kept if already written), by name -> folder."""
-    return {name: collect_demo_set(domain, out, preset, seed, name, progress) for name in domain_demo_sets(domain)}
+    """Every demonstration set the preset's rows of the domain train on (kept if already written), by name."""
+    return {
+        name: collect_demo_set(domain, out, preset, seed, name, progress) for name in domain_demo_sets(domain, preset)
+    }
 
 
 def _config(domain: str, preset: Preset, k: str | None = None):
@@ -193,13 +224,14 @@ def _config(domain: str, preset: Preset, k: str | None = None):
     return config if preset.eval_max_steps is None else dataclasses.replace(config, max_steps=preset.eval_max_steps)
 
 
-def _recording_env_factory(domain: str, config, particles: int):
+def _recording_env_factory(domain: str, config, particles: int, **settings):
     """make_env(env_seeds, filter_seeds, noise_seeds) of the recording stack (run_first_episodes): the
-    initial states of the eval stack, and the episode keys of a scripted policy's draws (NoiseKeys)."""
+    initial states of the eval stack, and the episode keys of a scripted policy's draws (NoiseKeys);
+    `settings`: the other recording settings (make_recording_env's)."""
 
     def make_env(env_seeds, filter_seeds, noise_seeds):
         env = make_recording_env(
-            domain, len(env_seeds), config, env_seeds, filter_seed=filter_seeds, particles=particles
+            domain, len(env_seeds), config, env_seeds, filter_seed=filter_seeds, particles=particles, **settings
         )
         return env.append_transform(NoiseKeys(noise_seeds))
 
@@ -237,12 +269,13 @@ def row_demonstrator(row, preset: Preset) -> str:
 
 
 def demonstrator_success(row, preset: Preset, config, seed: int, progress: bool) -> dict:
-    """Success of the row's demonstrator, as it recorded the row's demonstrations (its config: the demo
-    set's), on the row's test episodes (the base env `config`, evaluate_policy's env and filter seeds)."""
+    """Success of the row's demonstrator, as it recorded the row's demonstrations (its config and recording
+    settings: the demo set's), on the row's test episodes (the base env `config`, evaluate_policy's env and
+    filter seeds)."""
     domain, demonstrator = row.domain, row_demonstrator(row, preset)
     recorded_as = env_config(domain, parse_k(DEMO_SETS[row.demos].k, domain))
     run = run_first_episodes(
-        _recording_env_factory(domain, config, preset.particles),
+        _recording_env_factory(domain, config, **set_settings(row.demos, preset)),
         lambda s: make_demonstrator(domain, demonstrator, recorded_as, s),
         preset.episodes,
         preset.envs,
@@ -527,11 +560,11 @@ def reproduction_stages(
     stages = [
         stage(f"demos_{name}", "demos", collect_demo_set, domain=domain, out=out, preset=preset, seed=seed,
               name=name, progress=progress)
-        for name in domain_demo_sets(domain)
+        for name in domain_demo_sets(domain, preset)
     ]  # fmt: skip
     common = dict(out=out, preset=preset, loggers=loggers, progress=progress)
     demonstrator_stages = {}
-    for name in task_rows(domain):
+    for name in preset_rows(domain, preset):
         row = ROWS[name]
         for s in seeds:
             if row.trained_as is None:
@@ -540,6 +573,8 @@ def reproduction_stages(
                           name=name, training_seed=s, config=config, **common)
                 )  # fmt: skip
         demonstrator = row_demonstrator(row, preset)
+        settings = DEMO_SETS[row.demos].settings  # a demonstrator stage per demonstrator and recording settings
+        runs_as = "".join(f"_{value}" for value in settings.values())
         for tag, test_config in configs.items():  # each test protocol: the seeds' evaluations, the row's entry
             for s in seeds:
                 showcase = preset.showcase if s == seeds[0] and not tag else 0
@@ -547,15 +582,15 @@ def reproduction_stages(
                     stage(f"eval{tag}_{name}_seed{s}", "eval", evaluate_stage, {"checkpoint": f"train_{row.trained_as or name}_seed{s}"},
                           name=name, training_seed=s, seed=seed, showcase=showcase, config=test_config, tag=tag, **common)
                 )  # fmt: skip
-            if (demonstrator, tag) not in demonstrator_stages:  # on the config of the first row it recorded
-                demonstrator_stages[demonstrator, tag] = f"demonstrator{tag}_{demonstrator}"
+            if (demonstrator, runs_as, tag) not in demonstrator_stages:  # on the config of the first row it recorded
+                demonstrator_stages[demonstrator, runs_as, tag] = f"demonstrator{tag}_{demonstrator}{runs_as}"
                 stages.append(
-                    stage(demonstrator_stages[demonstrator, tag], "eval", demonstrator_success, row=row, preset=preset,
-                          config=test_config, seed=seed, progress=progress)
+                    stage(demonstrator_stages[demonstrator, runs_as, tag], "eval", demonstrator_success, row=row,
+                          preset=preset, config=test_config, seed=seed, progress=progress)
                 )  # fmt: skip
             inputs = {
                 "evaluations": tuple(f"eval{tag}_{name}_seed{s}" for s in seeds),
-                "demonstrator": demonstrator_stages[demonstrator, tag],
+                "demonstrator": demonstrator_stages[demonstrator, runs_as, tag],
             }
             stages.append(
                 stage(f"row{tag}_{name}", "rows", row_stage, inputs, out=out, name=name, preset=preset, seeds=seeds, tag=tag)
@@ -662,7 +697,7 @@ def write_results(
     """results.json, results.md and the figures from the stages' outputs; returns results.json's content."""
     seeds = training_seeds(preset, seed)
     results = {"domain": domain, "test_k": get_task(domain).test_protocols[""]}
-    rows = task_rows(domain)
+    rows = preset_rows(domain, preset)
     for tag in get_task(domain).test_protocols:
         results[rows_key(tag)] = {name: outputs[f"row{tag}_{name}"] for name in rows}
     results["paired"] = {
@@ -673,6 +708,7 @@ def write_results(
             for tag in get_task(domain).test_protocols
         }
         for a, b in get_task(domain).paired_rows
+        if a in rows and b in rows
     }
     extras = PAPER_EXTRAS.get(domain)
     figures = extras.results(results, out, preset, seeds, outputs) if extras and extras.results else {}

@@ -28,7 +28,7 @@ from beacon_rl.experiments.evaluate import checkpoint_filter, evaluate_policy
 from beacon_rl.files import UserError, write_json
 from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
 from beacon_rl.seeding import VALIDATION_STREAM, derive_seed
-from beacon_rl.tasks import RowSpec, env_config
+from beacon_rl.tasks import DEMO_SETS, RowSpec, env_config
 from beacon_rl.trainers.checkpoint import export_policy, load_policy
 from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer, TrainerConfig
 
@@ -87,6 +87,19 @@ def build_configs(row: RowSpec, dataset, overrides: dict | None = None) -> tuple
     return policy_config, TrainerConfig(**trainer)
 
 
+def check_recorded_settings(row: RowSpec, manifest: dict, data) -> None:
+    """Refuse demonstrations recorded with other settings than the row's demonstration set names
+    (DemoSet.settings, e.g. the paper's filter): its checkpoints keep the data's, and its evaluations run them."""
+    recorded = {**manifest, **checkpoint_filter({"manifest": manifest})}  # the stalk filter's legacy defaults
+    for name, wanted in DEMO_SETS[row.demos].settings.items():
+        if recorded.get(name) != wanted:
+            raise UserError(
+                f"row {row.name!r} trains on demonstrations recorded with {name} {wanted!r} (set {row.demos!r}); "
+                f"{data} was recorded with {recorded.get(name)!r}: record it with "
+                f"`beacon collect --{name.replace('_', '-')} {wanted}`"
+            )
+
+
 def train_row(
     row: RowSpec,
     data: Path,
@@ -109,6 +122,7 @@ def train_row(
         raise ValueError("stop_at stops a run without a selection; a selection stops at its candidates' steps")
     horizons = {k: overrides[k] for k in ("obs_horizon", "pred_horizon") if k in overrides}
     dataset = load_row_dataset(data, row, **horizons)
+    check_recorded_settings(row, dataset.manifest, data)
     policy_config, trainer_config = build_configs(row, dataset, overrides)
     trainer = DiffusionTrainer(dataset, policy_config, trainer_config, out, logger)
     if (out / "latest.pt").exists():

@@ -69,6 +69,12 @@ def make_recording_env(
     )
 
 
+def row_settings(row: RowSpec) -> dict:
+    """The recording settings of the row's demonstrations: its demonstration set's over its task's defaults
+    (the stalk: particles and belief_filter; the default eval env of a row without a checkpoint)."""
+    return get_task(row.domain).recording_settings(**DEMO_SETS[row.demos].settings)
+
+
 def make_demonstrator(domain: str, name: str, config, seed: int = 0):
     """The task's demonstrator `name` for an env built from `config`, seeded where it draws anything."""
     return get_task(domain).make_demonstrator(name, config, seed)
@@ -99,6 +105,7 @@ __all__ = [
     "record_next_keys",
     "register_row",
     "register_task",
+    "row_settings",
     "task_names",
     "task_rows",
     "unregister_row",

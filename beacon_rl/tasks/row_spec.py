@@ -10,7 +10,7 @@ in recordings and evaluations alike, so a new belief is one row (tasks.register_
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 
@@ -37,8 +37,11 @@ class RowSpec:
 
 @dataclass(frozen=True)
 class DemoSet:
-    """A demonstration set: who records it, and the stalk's k it is recorded at (None for the door)."""
+    """A demonstration set: who records it, the stalk's k it is recorded at (None for the door), and the
+    recording settings it takes over the task's defaults (Task.settings, e.g. the stalk filter's
+    belief_filter): a checkpoint keeps them from the data's manifest, and its evaluations run them."""
 
     domain: str
     demonstrator: str
     k: str | None
+    settings: Mapping = field(default_factory=dict)

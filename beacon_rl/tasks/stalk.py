@@ -42,6 +42,8 @@ DEMO_SETS = {
     "stalk_belief_mixed": DemoSet("stalk", "belief", "0:1"),
     "stalk_belief_k1": DemoSet("stalk", "belief", "1.0"),
     "stalk_privileged": DemoSet("stalk", "privileged", "1.0"),  # k only moves the start pose: match k = 1 eval
+    # the mixed set's scenes recorded through the paper's filter (eq. 1 as written: BELIEF_FILTERS["paper"])
+    "stalk_belief_mixed_paper": DemoSet("stalk", "belief", "0:1", {"belief_filter": "paper"}),
 }
 
 ROWS = (
@@ -62,6 +64,10 @@ ROWS = (
     RowSpec("privileged_on_init_estimate", "stalk", (GRIPPER, CONTACT, G_TRUTH), "stalk_privileged",
             "Privileged -> Init Est. (6D)", {"SR": 30, "Ins": 80, "Steps": 146, "Dist": 2.9, "Align": 26.7},
             eval_keys=(GRIPPER, CONTACT, G_ESTIMATE), trained_as="privileged"),
+    # BEACON trained and tested with the paper's likelihood: its demonstrations' filter, which its checkpoints
+    # keep and its evaluations run; the paper has no such row (the full reproduction runs it)
+    RowSpec("beacon_paper_likelihood", "stalk", (GRIPPER, CONTACT, G_GAUSSIAN), "stalk_belief_mixed_paper",
+            "BEACON, the paper's eq. 1 filter in training and test"),
 )  # fmt: skip
 # the test protocol of `beacon reproduce`: k drawn per episode in [0, 1], the same episodes for every row (the
 # paper does not state its test k; its figures match this one: docs/results.md); every row also at k = 1
@@ -336,5 +342,5 @@ TASK = Task(
     teleop_keys=STALK_KEYS,
     showcase_row="beacon",
     test_protocols={"": TEST_K, "_k1": "1.0"},
-    paired_rows=(("beacon", "belief_k1"), ("beacon", "init_estimate")),
+    paired_rows=(("beacon", "belief_k1"), ("beacon", "init_estimate"), ("beacon", "beacon_paper_likelihood")),
 )

@@ -145,6 +145,11 @@ def register_task(task: Task) -> Task:
     clashes = sorted({r.name for r in task.own_rows} & set(ROWS)) + sorted(set(task.demo_sets) & set(DEMO_SETS))
     if clashes:
         raise ValueError(f"task {task.name!r}: rows or demonstration sets already registered: {clashes}")
+    for name, demo_set in task.demo_sets.items():
+        unknown = sorted(set(demo_set.settings) - set(task.settings))
+        if unknown:
+            raise ValueError(f"demonstration set {name!r}: task {task.name!r} takes no recording settings {unknown}")
+        task.recording_settings(**demo_set.settings)  # a bad value fails here
     TASKS[task.name] = task
     DEMO_SETS.update(task.demo_sets)
     for row in task.own_rows:

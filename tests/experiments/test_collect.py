@@ -23,6 +23,7 @@ STALK_SIZES = {
     "belief_transformer": 5,
     "privileged": 11,
     "privileged_on_init_estimate": 11,
+    "beacon_paper_likelihood": 32,
 }
 
 

@@ -8,8 +8,8 @@ import pytest
 from beacon_rl.cli import build_parser
 from beacon_rl.cli.reproduce import preset_from_args
 from beacon_rl.data.dataset_store import read_manifest
-from beacon_rl.experiments.reproduce import PRESETS, collect_demos, reproduce
-from beacon_rl.tasks import DOOR_ROWS, ROWS, STALK_ROWS
+from beacon_rl.experiments.reproduce import PRESETS, collect_demos, preset_rows, reproduce
+from beacon_rl.tasks import ROWS
 from beacon_rl.tasks.door import METRIC_NAMES as DOOR_METRICS
 from beacon_rl.tasks.stalk import METRIC_NAMES as STALK_METRICS
 
@@ -22,7 +22,7 @@ def test_tiny_reproduction_writes_every_row_and_the_schema(tmp_path, domain, see
     tiny = dataclasses.replace(PRESETS["tiny"], seeds=seeds)
     reproduce(domain, tmp_path, tiny, seed=0, logger="csv", preset_name="tiny", progress=False)
     results = json.loads((tmp_path / "results.json").read_text())
-    rows, metric_keys = (STALK_ROWS, STALK_METRICS) if domain == "stalk" else (DOOR_ROWS, DOOR_METRICS)
+    rows, metric_keys = preset_rows(domain, tiny), (STALK_METRICS if domain == "stalk" else DOOR_METRICS)
     assert results["domain"] == domain and list(results["rows"]) == list(rows)
     for name in rows:
         m = results["rows"][name]
