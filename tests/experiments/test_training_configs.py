@@ -23,7 +23,8 @@ def test_train_flags_and_the_full_preset_give_the_same_configs():
     from_cli = build_configs(row, ds, given)
     from_preset = build_configs(row, ds, PRESETS["full"].training_overrides(row, seed=0))
     assert from_cli == from_preset
-    assert from_cli[0].condition == "particle_set" and from_cli[0].condition_kwargs == {"num_particles": 64}
+    assert from_cli[0].condition == "particle_set"
+    assert from_cli[0].condition_kwargs == {"num_particles": 64, "gripper_frame": True}
 
 
 def test_flags_default_to_the_dataclasses():
