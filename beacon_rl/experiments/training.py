@@ -91,7 +91,8 @@ def check_recorded_settings(row: RowSpec, manifest: dict, data) -> None:
     """Refuse demonstrations recorded with other settings than the row's demonstration set names
     (DemoSet.settings, e.g. the paper's filter): its checkpoints keep the data's, and its evaluations run them."""
     recorded = {**manifest, **checkpoint_filter({"manifest": manifest})}  # the stalk filter's legacy defaults
-    for name, wanted in DEMO_SETS[row.demos].settings.items():
+    demo_set = DEMO_SETS.get(row.demos)  # None: a row of no registered set (a test's synthetic row)
+    for name, wanted in (demo_set.settings if demo_set else {}).items():
         if recorded.get(name) != wanted:
             raise UserError(
                 f"row {row.name!r} trains on demonstrations recorded with {name} {wanted!r} (set {row.demos!r}); "

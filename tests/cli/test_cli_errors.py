@@ -21,6 +21,7 @@ from beacon_rl.cli import eval as eval_cli
 from beacon_rl.data.dataset_store import load_dataset, write_dataset
 from beacon_rl.experiments import collect as collect_module
 from beacon_rl.files import to_json, write_json
+from beacon_rl.tasks import get_task
 
 PRETRAINED = Path(cli.__file__).resolve().parents[1] / "pretrained" / "beacon_world_stalk.pt"  # a DDPM policy
 COLLECT = ["collect", "--domain", "stalk", "--demonstrator", "privileged", "--episodes", "2", "--envs", "2"]
@@ -362,14 +363,15 @@ def test_a_full_disk_while_collecting_is_one_line_and_keeps_the_last_dataset(
 def test_two_collects_into_one_folder_never_replace_each_other_silently(tmp_path, capsys, monkeypatch):
     """Both exited 0 and the second dataset silently replaced the first."""
     out = tmp_path / "demos"
-    real = collect_module.make_demonstrator
+    demonstrators = get_task("stalk").demonstrators
+    real = demonstrators["privileged"]
 
-    def meanwhile(domain, name, config, *seed):  # another collect into --out finishes while this one runs
+    def meanwhile(config, seed):  # another collect into --out finishes while this one runs
         if not out.exists():
             write_dataset(out, [_episode(3)], {"domain": "stalk"})
-        return real(domain, name, config, *seed)
+        return real(config, seed)
 
-    monkeypatch.setattr(collect_module, "make_demonstrator", meanwhile)
+    monkeypatch.setitem(demonstrators, "privileged", meanwhile)
     assert cli.main(COLLECT + ["--out", str(out), "--no-progress"]) == 2
     assert "was written by another process while this one ran" in _one_line_error(capsys, "collect")
     assert load_dataset(out)[1]["steps"] == 3 and sorted(p.name for p in tmp_path.iterdir()) == ["demos"]
@@ -487,8 +489,6 @@ def test_a_full_disk_while_training_is_one_line_and_leaves_no_temporary_file(
 
 
 def test_collect_help_lists_every_registered_demonstrator(capsys):
-    from beacon_rl.tasks import get_task
-
     with pytest.raises(SystemExit):
         cli.main(["collect", "--help"])
     text = " ".join(capsys.readouterr().out.split())
