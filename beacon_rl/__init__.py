@@ -40,12 +40,14 @@ class Pretrained:
         return self.policy.config
 
 
-def load_pretrained(name_or_path, **overrides) -> Pretrained:
+def load_pretrained(name_or_path, device="auto", **overrides) -> Pretrained:
     """A checkpoint shipped in beacon_rl/pretrained/ (by name: "beacon_stalk", "PTHB_door", ...) or at a
-    path. `overrides` go to trainers.checkpoint.load_policy (sampler, num_inference_steps, action_horizon,
-    replan_on_events)."""
+    path, its policy on `device` ("auto": cuda when torch sees a GPU, else cpu; "cpu", "cuda" or a
+    torch.device; make_env builds its env there). `overrides` go to trainers.checkpoint.load_policy (sampler,
+    num_inference_steps, action_horizon, replan_on_events)."""
     from pathlib import Path
 
+    from beacon_rl.devices import resolve_device
     from beacon_rl.experiments.evaluate import checkpoint_filter
     from beacon_rl.experiments.showcase import PRETRAINED
     from beacon_rl.files import UserError
@@ -59,7 +61,8 @@ def load_pretrained(name_or_path, **overrides) -> Pretrained:
         shipped = ", ".join(sorted(p.stem for p in PRETRAINED.glob("*.pt")))
         raise UserError(f"no checkpoint {str(name_or_path)!r}: give a path or a shipped name ({shipped})")
     state = read_checkpoint(path)
-    return Pretrained(load_policy(path, **overrides), get_row(state["row"]), checkpoint_filter(state))
+    policy = load_policy(path, device=resolve_device(device), **overrides)
+    return Pretrained(policy, get_row(state["row"]), checkpoint_filter(state))
 
 
 def make_env(
@@ -70,6 +73,7 @@ def make_env(
     max_steps: int | None = None,
     particles: int | None = None,
     belief_filter: str | None = None,
+    device="auto",
 ):
     """The batched env of a row (a RowSpec or its name: the recording stack plus its float "observation")
     or, for a Pretrained policy, its row's evaluation stack (observation windows, chunk executor, noise
@@ -77,9 +81,11 @@ def make_env(
     filter and policy noise); `k`: the stalk's initial-estimate noise scale (a number or "LO:HI",
     default 1.0; none for the door); `max_steps` caps episodes (default: the env's); `particles` and
     `belief_filter` (tasks.stalk.BELIEF_FILTERS): the stalk filter's (default: the policy's demonstrations',
-    else 1000 and the default settings)."""
+    else 1000 and the default settings); `device`: a row's env's (as load_pretrained's), a Pretrained's is its
+    policy's."""
     import dataclasses
 
+    from beacon_rl.devices import resolve_device
     from beacon_rl.experiments.evaluate import episode_seeds, eval_env_factory
     from beacon_rl.tasks import env_config, get_row, parse_k
     from beacon_rl.tasks.eval_stack import make_row_env
@@ -96,7 +102,8 @@ def make_env(
     particles = stalk_filter["particles"] if particles is None else particles
     belief_filter = stalk_filter["belief_filter"] if belief_filter is None else belief_filter
     if pretrained is None:
-        return make_row_env(row, num_envs, config, env_seeds, particles, filter_seeds, belief_filter)
+        device = resolve_device(device)
+        return make_row_env(row, num_envs, config, env_seeds, particles, filter_seeds, belief_filter, device)
     return eval_env_factory(row, pretrained.policy, config, particles, belief_filter)(
         env_seeds, filter_seeds, noise_seeds
     )

@@ -101,3 +101,10 @@ def counter_normal(key: torch.Tensor, counter, n: int, dtype=torch.float32) -> t
     radius = torch.sqrt(-2.0 * torch.log(u[..., :half]))
     angle = 2.0 * torch.pi * u[..., half:]
     return torch.cat((radius * torch.cos(angle), radius * torch.sin(angle)), -1)[..., :n].to(dtype)
+
+
+def drawn_for(like: torch.Tensor, generator: torch.Generator | None, draw, *args, **kwargs) -> torch.Tensor:
+    """draw(*args, generator=, device=, **kwargs) (torch.randn, torch.randint, ...) made on the generator's device
+    (like's without one) and moved to like's: a CPU generator gives a GPU run the numbers it gives the CPU run."""
+    device = like.device if generator is None else generator.device
+    return draw(*args, generator=generator, device=device, **kwargs).to(like.device)

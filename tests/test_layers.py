@@ -10,6 +10,7 @@ LAYERS = (
     "heap",  # process set-up (glibc's malloc), below everything: imports nothing of beacon_rl
     "seeding",
     "files",
+    "devices",  # devices.resolve_device: a device name (--device, device=) to a torch.device
     "envs",
     "transforms",
     "modules",

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import math
 
+from beacon_rl.devices import DEVICES, resolve_device
 from beacon_rl.files import UserError
 from beacon_rl.tasks.stalk import parse_k
 
@@ -50,3 +51,23 @@ def k_spec(text: str) -> str:
     except UserError as err:
         raise argparse.ArgumentTypeError(str(err)) from None
     return text
+
+
+def device(text: str):
+    """--device: auto (cuda when torch sees a GPU, else cpu), cpu or cuda, as a torch.device (devices.resolve_device)."""
+    if text not in DEVICES:
+        raise argparse.ArgumentTypeError(f"invalid choice {text!r} (choose from {', '.join(DEVICES)})")
+    try:
+        return resolve_device(text)
+    except UserError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def add_device_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--device",
+        type=device,
+        default="auto",
+        metavar="{" + ",".join(DEVICES) + "}",
+        help="where envs, filter, policy and training run (default auto: cuda when torch sees a GPU, else cpu)",
+    )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from beacon_rl.cli.arg_types import k_spec, non_negative_float, non_negative_int, positive_int
+from beacon_rl.cli.arg_types import add_device_argument, k_spec, non_negative_float, non_negative_int, positive_int
 from beacon_rl.experiments.collect import collect
 from beacon_rl.experts import DEMONSTRATORS
 from beacon_rl.files import UserError
@@ -53,6 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"(default: {', '.join(f'{d} {task(d).ACTION_NOISE:g}' for d in DOMAINS)})",
     )
     parser.add_argument("--overwrite", action="store_true", help="replace the dataset in --out (only a dataset)")
+    add_device_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -74,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         action_noise=args.action_noise,
         progress=not args.no_progress,
+        device=args.device,
     )
     s = manifest["expert"]
     extra = "".join(

@@ -6,7 +6,7 @@ import argparse
 import importlib
 from pathlib import Path
 
-from beacon_rl.cli.arg_types import non_negative_int, positive_int
+from beacon_rl.cli.arg_types import add_device_argument, non_negative_int, positive_int
 from beacon_rl.files import check_output_folder, holds_json
 
 HELP = "evaluate the shipped pretrained BEACON policy (default), or --probe: the belief filter on a scripted probe"
@@ -27,6 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--videos", type=non_negative_int, default=2, help="episodes saved as GIFs with the belief drawn"
     )
+    add_device_argument(parser)  # the pretrained policy's and --train's; the --probe printout runs on the CPU
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument(
         "--probe",
@@ -45,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         check_output_folder(args.out, holds_json("preset.json", "domain", "preset"), "reproduction")
         from beacon_rl.experiments.reproduce import PRESETS, reproduce
 
-        reproduce(args.domain, args.out, PRESETS["quick"], seed=args.seed, preset_name="quick")
+        reproduce(args.domain, args.out, PRESETS["quick"], seed=args.seed, preset_name="quick", device=args.device)
         return 0
     check_output_folder(args.out, _is_demo_folder, "demo output")
     if args.probe:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from beacon_rl.cli.arg_types import k_spec, non_negative_int, positive_int
+from beacon_rl.cli.arg_types import add_device_argument, k_spec, non_negative_int, positive_int
 from beacon_rl.experiments.evaluate import checkpoint_filter, evaluate_policy, format_table, save_videos
 from beacon_rl.files import UserError, check_output_folder, holds_json, write_json
 from beacon_rl.tasks import env_config, get_row, parse_k
@@ -68,6 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--videos", type=non_negative_int, default=0, help="V extra episodes saved as GIFs with the belief"
     )
     parser.add_argument("--logger", choices=LOGGERS, default="csv")
+    add_device_argument(parser)
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -95,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
         num_inference_steps=args.inference_steps,
         action_horizon=args.action_horizon,
         replan_on_events=args.replan_on_events,
+        device=args.device,
     )
     stalk_filter = checkpoint_filter(state)
     if args.particles is not None:
@@ -133,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
         "inference_steps": policy.config.num_inference_steps,
         "action_horizon": policy.config.action_horizon,
         "replan_on_events": policy.config.replan_on_events,
+        "device": str(args.device),
     }
     write_json(out / "config.json", run_config)
     write_json(out / "metrics.json", metrics)

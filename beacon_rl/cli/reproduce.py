@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from beacon_rl.cli.arg_types import non_negative_int, positive_int
+from beacon_rl.cli.arg_types import add_device_argument, non_negative_int, positive_int
 from beacon_rl.experiments.reproduce import PRESETS, STALK_BELIEF_DEMONSTRATORS, Preset, reproduce
 from beacon_rl.files import UserError, check_output_folder, holds_json
 from beacon_rl.tasks import DOMAIN_ROWS
@@ -33,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--logger", choices=LOGGERS, default="csv")
+    add_device_argument(parser)
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument(
         "--backend",
@@ -92,5 +93,6 @@ def run(args: argparse.Namespace) -> int:
         preset_name=name,
         progress=not args.no_progress,
         backend=backend,
+        device=args.device,
     )
     return 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from beacon_rl.cli.arg_types import non_negative_int, positive_int
+from beacon_rl.cli.arg_types import add_device_argument, non_negative_int, positive_int
 from beacon_rl.cli.config_args import add_config_arguments, overrides
 from beacon_rl.experiments.training import train_row
 from beacon_rl.files import UserError, check_output_folder, holds_json, to_json, write_json
@@ -36,6 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="stop after this step but keep the lr schedule of --steps (time-sliced jobs; resume later)",
     )
     parser.add_argument("--logger", choices=LOGGERS, default="csv")
+    add_device_argument(parser)
     add_config_arguments(
         parser,
         TrainerConfig,
@@ -81,6 +82,14 @@ def run(args: argparse.Namespace) -> int:
 
     given = overrides(args, TRAINER_FLAGS + POLICY_FLAGS)
     train_row(
-        row, args.data, out, given, progress=not args.no_progress, stop_at=args.stop_at, on_start=start, on_end=end
+        row,
+        args.data,
+        out,
+        given,
+        progress=not args.no_progress,
+        stop_at=args.stop_at,
+        on_start=start,
+        on_end=end,
+        device=args.device,
     )
     return 0

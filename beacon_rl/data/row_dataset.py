@@ -43,7 +43,7 @@ class RowDataset:
         self.row, self.manifest = row, manifest
         self.observation_keys, self.window_keys = tuple(observation_keys), tuple(window_keys)
         self.obs_horizon, self.pred_horizon = obs_horizon, pred_horizon
-        self._steps = steps
+        self._windows = {key: steps.get(key) for key in window_keys}
         self._observation = flat_features(steps, observation_keys)
         self._action = steps.get("action").to(torch.float32)
         self.episode_index = steps.get("episode").clone()
@@ -51,6 +51,14 @@ class RowDataset:
         t = torch.arange(steps.shape[0])
         self._obs_idx = torch.maximum(t[:, None] - torch.arange(obs_horizon - 1, -1, -1), first[:, None])
         self._act_idx = torch.minimum(t[:, None] + torch.arange(pred_horizon), last[:, None])
+
+    def to(self, device) -> RowDataset:
+        """Moves the samples' tensors (the window keys' steps included) to `device`, where batches are then
+        gathered; the episode index (the train/validation split's) stays on the CPU."""
+        self._observation, self._action = self._observation.to(device), self._action.to(device)
+        self._obs_idx, self._act_idx = self._obs_idx.to(device), self._act_idx.to(device)
+        self._windows = {key: value.to(device) for key, value in self._windows.items()}
+        return self
 
     @property
     def observation_dim(self) -> int:
@@ -64,13 +72,14 @@ class RowDataset:
         return self._observation.shape[0]
 
     def __getitem__(self, idx: torch.Tensor) -> TensorDict:
-        idx = torch.as_tensor(idx, dtype=torch.long).reshape(-1)
+        idx = torch.as_tensor(idx, dtype=torch.long, device=self._obs_idx.device).reshape(-1)
         obs_idx, act_idx = self._obs_idx[idx], self._act_idx[idx]
         out = TensorDict(
-            {"observation": self._observation[obs_idx], "action": self._action[act_idx]}, batch_size=[idx.shape[0]]
+            {"observation": self._observation[obs_idx], "action": self._action[act_idx]},
+            batch_size=[idx.shape[0]],
+            device=obs_idx.device,
         )
-        for key in self.window_keys:
-            value = self._steps.get(key)
+        for key, value in self._windows.items():
             out.set(key, value[obs_idx.reshape(-1)].reshape(*obs_idx.shape, *value.shape[1:]).to(torch.float32))
         return out
 

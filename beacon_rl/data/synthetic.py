@@ -2,7 +2,8 @@
 
 For tests and benchmarks of the policy and trainer without collected demonstrations. The contract
 (as `RowDataset`): `len(ds)`, `ds.episode_index` [M], `ds[idx]` -> TensorDict [b] with
-"observation" [b, T_o, obs_dim] and "action" [b, T_p, act_dim], `ds.manifest`, `ds.row`.
+"observation" [b, T_o, obs_dim] and "action" [b, T_p, act_dim], `ds.manifest`, `ds.row`, `ds.to(device)`
+(the samples gathered there from then on).
 """
 
 from __future__ import annotations
@@ -23,12 +24,18 @@ class TensorRowDataset:
         self.episode_index = episode_index.long()
         self.manifest, self.row = manifest, row
 
+    def to(self, device) -> TensorRowDataset:
+        self.observation, self.action = self.observation.to(device), self.action.to(device)
+        return self
+
     def __len__(self) -> int:
         return self.observation.shape[0]
 
     def __getitem__(self, idx: torch.Tensor) -> TensorDict:
-        idx = torch.as_tensor(idx, dtype=torch.long).reshape(-1)
-        return TensorDict(observation=self.observation[idx], action=self.action[idx], batch_size=[idx.shape[0]])
+        idx = torch.as_tensor(idx, dtype=torch.long, device=self.observation.device).reshape(-1)
+        return TensorDict(
+            observation=self.observation[idx], action=self.action[idx], batch_size=[idx.shape[0]], device=idx.device
+        )
 
 
 def synthetic_row_dataset(

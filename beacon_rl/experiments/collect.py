@@ -50,13 +50,14 @@ def collect(
     progress: bool = True,
     action_noise: float | None = None,
     belief_filter: str = DEFAULT_FILTER,
+    device=None,
 ) -> dict:
     """Record the episodes, write the dataset and return its manifest (with the run statistics).
 
     Every setting and `out` are checked before the first episode runs (UserError): `out` must be
     new, empty or (with `overwrite`) a dataset; `particles` and `belief_filter` (the settings' name) are the stalk
     filter's (the door has none);
-    `action_noise` None: the domain's default (tasks: ACTION_NOISE)."""
+    `action_noise` None: the domain's default (tasks: ACTION_NOISE); `device`: the envs' (None: torch's default)."""
     if domain not in DOMAINS:
         raise UserError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAINS)}")
     if episodes < 1 or envs < 1 or particles < 1:
@@ -88,8 +89,11 @@ def collect(
             derive_seed(seed, batch, DEMO_FILTER_STREAM),
             particles,
             belief_filter,
+            device,
         )
-        policy = make_demonstrator(domain, demonstrator, config, derive_seed(seed, batch, DEMONSTRATOR_STREAM))
+        policy = make_demonstrator(domain, demonstrator, config, derive_seed(seed, batch, DEMONSTRATOR_STREAM)).to(
+            env.device
+        )
         keys = record_keys(domain)
         if action_noise > 0:
             bounds = env.action_spec.space

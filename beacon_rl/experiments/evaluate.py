@@ -188,7 +188,15 @@ METRICS = {"stalk": stalk_metrics, "door": door_metrics}
 
 
 def _make_row_env(
-    row: RowSpec, config, particles: int, belief_filter: str, policy_config, env_seeds, filter_seeds, noise_seeds
+    row: RowSpec,
+    config,
+    particles: int,
+    belief_filter: str,
+    policy_config,
+    env_seeds,
+    filter_seeds,
+    noise_seeds,
+    device=None,
 ):
     """The row's eval stack for a policy of `policy_config`; a policy whose observation size is not the
     row's (trained on an earlier version of its inputs) is refused before any episode runs."""
@@ -205,6 +213,7 @@ def _make_row_env(
         filter_seed=filter_seeds,
         noise_seed=noise_seeds,
         belief_filter=belief_filter,
+        device=device,
     )
     size = env.observation_spec["observation"].shape[-1]
     if size != c.obs_dim:
@@ -226,8 +235,9 @@ def eval_env_factory(
     row: RowSpec, policy, config, particles: int = 1000, belief_filter: str = DEFAULT_FILTER
 ) -> Callable:
     """make_env(env_seeds, filter_seeds, noise_seeds) building the row's eval stack (base env `config`) for
-    `policy`; a partial of a module-level function, so worker processes can unpickle it."""
-    return functools.partial(_make_row_env, row, config, particles, belief_filter, policy.config)
+    `policy`, on the policy's device; a partial of a module-level function, so worker processes can unpickle it."""
+    device = next(policy.parameters()).device
+    return functools.partial(_make_row_env, row, config, particles, belief_filter, policy.config, device=device)
 
 
 @dataclass

@@ -147,7 +147,7 @@ PRESETS = {
 }
 
 
-def collect_demo_set(domain: str, out: Path, preset: Preset, seed: int, name: str, progress: bool) -> Path:
+def collect_demo_set(domain: str, out: Path, preset: Preset, seed: int, name: str, progress: bool, device=None) -> Path:
     """One demonstration set of the domain into DIR/demos/NAME (kept if already written: the dataset
     store writes a set whole, so a folder with a manifest is complete)."""
     demo_set = DEMO_SETS[name]
@@ -168,6 +168,7 @@ def collect_demo_set(domain: str, out: Path, preset: Preset, seed: int, name: st
             particles=preset.particles,
             progress=progress,
             action_noise=preset.action_noise,
+            device=device,
         )
     return folder
 
@@ -187,24 +188,24 @@ def _config(domain: str, preset: Preset, k: str | None = None):
     return config if preset.eval_max_steps is None else dataclasses.replace(config, max_steps=preset.eval_max_steps)
 
 
-def _recording_env_factory(domain: str, config, particles: int):
+def _recording_env_factory(domain: str, config, particles: int, device=None):
     """make_env(env_seeds, filter_seeds, noise_seeds) of the recording stack (run_first_episodes): the
     initial states of the eval stack, and the episode keys of a scripted policy's draws (NoiseKeys)."""
 
     def make_env(env_seeds, filter_seeds, noise_seeds):
         env = make_recording_env(
-            domain, len(env_seeds), config, env_seeds, filter_seed=filter_seeds, particles=particles
+            domain, len(env_seeds), config, env_seeds, filter_seed=filter_seeds, particles=particles, device=device
         )
         return env.append_transform(NoiseKeys(noise_seeds))
 
     return make_env
 
 
-def billiard_traces(preset: Preset, seed: int, progress: bool) -> list[torch.Tensor]:
+def billiard_traces(preset: Preset, seed: int, progress: bool, device=None) -> list[torch.Tensor]:
     """Entropy traces of the billiard search on the stalk's evaluation episodes (k = 1.0, same seeds)."""
     config = _config("stalk", preset, "1.0")
     run = run_first_episodes(
-        _recording_env_factory("stalk", config, preset.particles),
+        _recording_env_factory("stalk", config, preset.particles, device),
         lambda s: make_scripted_policy("stalk", "billiard", config, s),
         preset.episodes,
         preset.envs,
@@ -223,13 +224,13 @@ def row_demonstrator(row, preset: Preset) -> str:
     return preset.stalk_demonstrator if (row.domain, demonstrator) == ("stalk", "belief") else demonstrator
 
 
-def demonstrator_success(row, preset: Preset, config, seed: int, progress: bool) -> dict:
+def demonstrator_success(row, preset: Preset, config, seed: int, progress: bool, device=None) -> dict:
     """Success of the row's demonstrator, as it recorded the row's demonstrations (its config: the demo
     set's), on the row's test episodes (the base env `config`, evaluate_policy's env and filter seeds)."""
     domain, demonstrator = row.domain, row_demonstrator(row, preset)
     recorded_as = env_config(domain, parse_k(DEMO_SETS[row.demos].k, domain))
     run = run_first_episodes(
-        _recording_env_factory(domain, config, preset.particles),
+        _recording_env_factory(domain, config, preset.particles, device),
         lambda s: make_demonstrator(domain, demonstrator, recorded_as, s),
         preset.episodes,
         preset.envs,
@@ -391,7 +392,15 @@ def training_seeds(preset: Preset, seed: int) -> list[int]:
 
 
 def train_stage(
-    out: Path, name: str, training_seed: int, demos: Path, preset: Preset, config, loggers: RunLoggers, progress: bool
+    out: Path,
+    name: str,
+    training_seed: int,
+    demos: Path,
+    preset: Preset,
+    config,
+    loggers: RunLoggers,
+    progress: bool,
+    device=None,
 ) -> Path:
     """Train (or resume) row `name` with one training seed into DIR/rows/ROW/seedS/train; returns the
     checkpoint to evaluate (train_row: a finished training is only read back)."""
@@ -404,7 +413,7 @@ def train_stage(
         )
     seed_dir = out / "rows" / name / f"seed{training_seed}"
     overrides = preset.training_overrides(row, training_seed)
-    return train_row(row, demos, seed_dir / "train", overrides, run_logger, progress, selection)
+    return train_row(row, demos, seed_dir / "train", overrides, run_logger, progress, selection, device=device)
 
 
 def evaluate_stage(
@@ -418,12 +427,13 @@ def evaluate_stage(
     showcase: int,
     loggers: RunLoggers,
     progress: bool,
+    device=None,
 ) -> Evaluation:
     """Evaluate a (row, training seed)'s checkpoint on the test episodes of `seed` (every row and training
     seed meets the same): DIR/rows/ROW/seedS/metrics.json, GIFs of `showcase` episodes, its logger run."""
     row = ROWS[name]
     run_logger = loggers.get(run_name(name, training_seed))
-    policy = load_policy(checkpoint, row=row.trained_as or name)
+    policy = load_policy(checkpoint, row=row.trained_as or name, device=device)
     ev = evaluate_policy(
         row,
         policy,
@@ -449,11 +459,11 @@ def evaluate_stage(
     return ev
 
 
-def ablation_stage(checkpoint: Path, k: str, preset: Preset, seed: int, progress: bool) -> Evaluation:
+def ablation_stage(checkpoint: Path, k: str, preset: Preset, seed: int, progress: bool, device=None) -> Evaluation:
     """The stalk BEACON policy of one training seed on the test episodes at initial belief spread k."""
     return evaluate_policy(
         ROWS["beacon"],
-        load_policy(checkpoint, row="beacon"),
+        load_policy(checkpoint, row="beacon", device=device),
         preset.episodes,
         seed,
         _config("stalk", preset, k),
@@ -502,12 +512,12 @@ class Stage:
 
 
 def reproduction_stages(
-    domain: str, out: Path, preset: Preset, seed: int, loggers: RunLoggers, progress: bool
+    domain: str, out: Path, preset: Preset, seed: int, loggers: RunLoggers, progress: bool, device=None
 ) -> list[Stage]:
     """The stages of the domain's experiment, each after those whose outputs it takes (the local backend's
     order): the demonstration sets; per row, each training seed's training and evaluation, the row's
     demonstrator (once per demonstrator) and the row's pooled entry; stalk: the ablation's evaluations and
-    the billiard search."""
+    the billiard search. Every stage that runs envs, training or a policy runs them on `device`."""
     config = _config(domain, preset, "1.0" if domain == "stalk" else None)
     seeds = training_seeds(preset, seed)
     logs = out / "logs"
@@ -517,10 +527,10 @@ def reproduction_stages(
 
     stages = [
         stage(f"demos_{name}", "demos", collect_demo_set, domain=domain, out=out, preset=preset, seed=seed,
-              name=name, progress=progress)
+              name=name, progress=progress, device=device)
         for name in domain_demo_sets(domain)
     ]  # fmt: skip
-    common = dict(out=out, preset=preset, config=config, loggers=loggers, progress=progress)
+    common = dict(out=out, preset=preset, config=config, loggers=loggers, progress=progress, device=device)
     demonstrator_stages = {}
     for name in DOMAIN_ROWS[domain]:
         row = ROWS[name]
@@ -539,7 +549,7 @@ def reproduction_stages(
             demonstrator_stages[demonstrator] = f"demonstrator_{demonstrator}"
             stages.append(
                 stage(demonstrator_stages[demonstrator], "eval", demonstrator_success, row=row, preset=preset,
-                      config=config, seed=seed, progress=progress)
+                      config=config, seed=seed, progress=progress, device=device)
             )  # fmt: skip
         inputs = {
             "evaluations": tuple(f"eval_{name}_seed{s}" for s in seeds),
@@ -551,9 +561,11 @@ def reproduction_stages(
             for s in seeds:
                 stages.append(
                     stage(f"ablation_k{k}_seed{s}", "eval", ablation_stage, {"checkpoint": f"train_beacon_seed{s}"},
-                          k=k, preset=preset, seed=seed, progress=progress)
+                          k=k, preset=preset, seed=seed, progress=progress, device=device)
                 )  # fmt: skip
-        stages.append(stage("billiard", "eval", billiard_traces, preset=preset, seed=seed, progress=progress))
+        stages.append(
+            stage("billiard", "eval", billiard_traces, preset=preset, seed=seed, progress=progress, device=device)
+        )
     return stages
 
 
@@ -632,10 +644,12 @@ def reproduce(
     preset_name: str = "custom",
     progress: bool = True,
     backend: Callable[[list[Stage]], dict] | None = None,
+    device=None,
 ) -> dict:
     """Run the domain's whole experiment into `out`; returns results.json's content. `backend` runs the
     stages and returns their outputs by name: None runs them in turn here (run_in_order), ray_backend's
-    RayBackend as tasks on a Ray cluster (in other processes, elsewhere: they get `out` as an absolute path)."""
+    RayBackend as tasks on a Ray cluster (in other processes, elsewhere: they get `out` as an absolute path).
+    `device`: where envs, filters, training and policies run (None: cpu)."""
     if domain not in DOMAIN_ROWS:
         raise ValueError(f"unknown domain {domain!r}; choose one of {', '.join(DOMAIN_ROWS)}")
     out = Path(out) if backend is None else Path(out).resolve()
@@ -645,7 +659,7 @@ def reproduce(
     write_json(
         out / "preset.json", {"domain": domain, "seed": seed, "preset": preset_name, **dataclasses.asdict(preset)}
     )
-    stages = reproduction_stages(domain, out, preset, seed, loggers, progress)
+    stages = reproduction_stages(domain, out, preset, seed, loggers, progress, device)
     outputs = (backend or run_in_order)(stages)
     results = write_results(domain, out, preset, preset_name, seed, loggers, outputs)
     print(

@@ -36,7 +36,8 @@ def first_episodes(
     `MultiSyncCollector`: their envs count as one batch of W * envs_per_worker, in factory order.
     A step holds the `keys` at t (all of them when None; "action" is always kept) and
     ("next", k) for k in `next_keys` (reward, done and the metrics at t + 1 by default),
-    so large t + 1 observations (particle clouds) are not stored twice. `progress` (a
+    so large t + 1 observations (particle clouds) are not stored twice; the episodes are on the CPU
+    whatever the env's device. `progress` (a
     tqdm bar, optional) is advanced by one per finished episode. The collectors append the
     env transforms the policy declares (its state's primer, experts/policy_state.py) when
     the env lacks them.
@@ -64,14 +65,14 @@ def first_episodes(
             cat_results="stack",
             auto_register_policy_transforms=True,
         )
-    pieces, ends, elapsed = [], torch.full((num_envs,), -1, dtype=torch.long), 0
+    pieces, ends, elapsed = [], torch.full((num_envs,), -1, dtype=torch.long, device="cpu"), 0
     try:
         for batch in collector:  # [B, chunk], or [W, B / W, chunk] from the workers
             batch = batch.reshape(num_envs, chunk)
-            done = batch.get(("next", "done")).reshape(num_envs, chunk)
+            done = batch.get(("next", "done")).reshape(num_envs, chunk).cpu()
             step = batch.exclude("next", "collector") if keys is None else batch.select(*keys, "action")
             step.set("next", batch.get("next").select(*next_keys))
-            pieces.append(step)
+            pieces.append(step.cpu())
             newly = (ends < 0) & done.any(1)
             ends = torch.where(newly, elapsed + done.long().argmax(1), ends)
             elapsed += chunk

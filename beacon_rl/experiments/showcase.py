@@ -32,7 +32,7 @@ def showcase_pretrained(args: argparse.Namespace) -> int:
     row = get_row(BEACON_ROW[args.domain])
     checkpoint = pretrained_checkpoint(args.domain)
     # DDIM-10: 10 network calls per chunk where DDPM-100 makes 100 (timings: docs/benchmarks.md)
-    policy = load_policy(checkpoint, row=row.name, sampler="ddim", num_inference_steps=10)
+    policy = load_policy(checkpoint, row=row.name, sampler="ddim", num_inference_steps=10, device=args.device)
     stalk_filter = checkpoint_filter(read_checkpoint(checkpoint)) if args.domain == "stalk" else {}
     config = env_config(args.domain, 1.0 if args.domain == "stalk" else None)
     print(

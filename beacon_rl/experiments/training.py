@@ -96,19 +96,21 @@ def train_row(
     stop_at: int | None = None,
     on_start: Callable[[DiffusionTrainer], None] | None = None,
     on_end: Callable[[dict], None] | None = None,
+    device=None,
 ) -> Path:
     """Train (or resume from out/latest.pt) the row's policy on the dataset folder `data`; returns the
     checkpoint to evaluate: out/selected.pt under a `selection` (log: out/selection.json), else latest.pt.
 
     Without a selection, `stop_at` stops after that step (keeping the schedule of `steps`) and
     on_end(summary) gets the trainer's summary. on_start(trainer) runs after the resume and the `stop_at`
-    check, before anything is written (`beacon train` opens its logger and writes its config there)."""
+    check, before anything is written (`beacon train` opens its logger and writes its config there). `device`: where
+    training and the selection's validation episodes run (None: cpu)."""
     if selection is not None and stop_at is not None:
         raise ValueError("stop_at stops a run without a selection; a selection stops at its candidates' steps")
     horizons = {k: overrides[k] for k in ("obs_horizon", "pred_horizon") if k in overrides}
     dataset = load_row_dataset(data, row, **horizons)
     policy_config, trainer_config = build_configs(row, dataset, overrides)
-    trainer = DiffusionTrainer(dataset, policy_config, trainer_config, out, logger)
+    trainer = DiffusionTrainer(dataset, policy_config, trainer_config, out, logger, device=device)
     if (out / "latest.pt").exists():
         trainer.resume(out / "latest.pt")
     trainer.end_step(stop_at)  # a stop_at before the resumed step fails here, before any write
@@ -126,7 +128,7 @@ def train_row(
         if step in done or step < trainer.step:  # evaluated before an interruption, or trained past
             continue
         trainer.fit(stop_at=step, progress=progress)
-        policy = load_policy(out / "latest.pt", row=row.name)
+        policy = load_policy(out / "latest.pt", row=row.name, device=trainer.device)
         ev = evaluate_policy(
             row, policy, selection.episodes, validation_seed(selection.seed), config,
             num_envs=min(selection.num_envs, selection.episodes), progress=progress,

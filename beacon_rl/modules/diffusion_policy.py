@@ -14,7 +14,7 @@ from beacon_rl.modules.condition_encoder import CONDITION_ENCODERS
 from beacon_rl.modules.noise_schedules import DDIMSchedule, DDPMSchedule
 from beacon_rl.modules.normalizer import MinMaxNormalizer
 from beacon_rl.modules.unet1d import ConditionalUnet1D
-from beacon_rl.seeding import counter_normal, fold_in
+from beacon_rl.seeding import counter_normal, drawn_for, fold_in
 from beacon_rl.transforms.noise_keys import NOISE_KEY, NOISE_STEP_KEY
 
 SAMPLERS = ("ddpm", "ddim")
@@ -165,8 +165,8 @@ class DiffusionPolicy(TensorDictModuleBase):
         x0 = self.action_normalizer.normalize(action)
         cond = self.condition_encoder(sample_td)
         b = x0.shape[0]
-        noise = torch.randn(x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
-        k = torch.randint(self.config.num_train_steps, (b,), generator=generator, device=x0.device)
+        noise = drawn_for(x0, generator, torch.randn, x0.shape, dtype=x0.dtype)
+        k = drawn_for(x0, generator, torch.randint, self.config.num_train_steps, (b,))
         x_k = self.train_schedule.add_noise(x0, noise, k)
         if self.fast:
             net = self.noise_net
@@ -193,7 +193,7 @@ class DiffusionPolicy(TensorDictModuleBase):
             action = self._denoise(flat, generator if generator is not None else self.generator, None)
         else:
             rows, blocks = flat.shape[0], keyed_blocks(flat.shape[0])
-            padded = torch.cat((torch.arange(rows), torch.full((sum(blocks) - rows,), rows - 1))).to(key.device)
+            padded = torch.arange(sum(blocks), device=key.device).clamp_(max=rows - 1)
             query = fold_in(key.reshape(-1), step.reshape(-1))
             action = torch.cat([self._denoise(flat[index], None, query[index]) for index in padded.split(blocks)])[
                 :rows
@@ -209,7 +209,7 @@ class DiffusionPolicy(TensorDictModuleBase):
         def keyed(i: int) -> torch.Tensor:
             return counter_normal(keys, i, shape[1] * shape[2], cond.dtype).reshape(shape)
 
-        x = torch.randn(shape, generator=generator, device=cond.device, dtype=cond.dtype) if keys is None else keyed(0)
+        x = drawn_for(cond, generator, torch.randn, shape, dtype=cond.dtype) if keys is None else keyed(0)
         timesteps = self.sample_schedule.timesteps()
         if self.fast:
             plan = self.noise_net.prepare(cond)

@@ -11,6 +11,8 @@ import math
 
 import torch
 
+from beacon_rl.seeding import drawn_for
+
 
 def squaredcos_cap_v2_betas(num_steps: int, max_beta: float = 0.999, s: float = 0.008) -> torch.Tensor:
     """Cosine schedule of Nichol & Dhariwal: beta_t = min(1 - f((t+1)/T) / f(t/T), max_beta),
@@ -89,7 +91,7 @@ class DDPMSchedule:
         if t == 0:
             return mean
         if noise is None:
-            noise = torch.randn(x_t.shape, generator=generator, device=x_t.device, dtype=x_t.dtype)
+            noise = drawn_for(x_t, generator, torch.randn, x_t.shape, dtype=x_t.dtype)
         return mean + var.sqrt() * noise
 
 
@@ -139,6 +141,6 @@ class DDIMSchedule(DDPMSchedule):
         x_prev = abar_prev.sqrt() * x0 + (1 - abar_prev - sigma2).clamp(min=0).sqrt() * eps
         if self.eta > 0 and t_prev >= 0:
             if noise is None:
-                noise = torch.randn(x_t.shape, generator=generator, device=x_t.device, dtype=x_t.dtype)
+                noise = drawn_for(x_t, generator, torch.randn, x_t.shape, dtype=x_t.dtype)
             x_prev = x_prev + sigma2.sqrt() * noise
         return x_prev

@@ -71,12 +71,13 @@ def make_recording_env(
     filter_seed: int = 0,
     particles: int = 1000,
     belief_filter: str = stalk.DEFAULT_FILTER,
+    device=None,
 ):
-    """The batched recording stack of `domain`; `particles` (N), `filter_seed` and `belief_filter` (the settings'
-    name, stalk.BELIEF_FILTERS) are the stalk filter's."""
+    """The batched recording stack of `domain` on `device` (None: torch's default); `particles` (N), `filter_seed`
+    and `belief_filter` (the settings' name, stalk.BELIEF_FILTERS) are the stalk filter's."""
     if task(domain) is door:
-        return door.make_recording_env(num_envs, config, seed)
-    return stalk.make_recording_env(num_envs, config, seed, filter_seed, particles, belief_filter)
+        return door.make_recording_env(num_envs, config, seed, device=device)
+    return stalk.make_recording_env(num_envs, config, seed, filter_seed, particles, belief_filter, device)
 
 
 __all__ = [

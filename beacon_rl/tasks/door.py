@@ -85,8 +85,10 @@ def belief_transforms(epsilon: float, n_bins: int = 12, window: int = 4) -> list
     return [DoorTactile(), DoorAttemptHistory(window), CategoricalBelief(n_bins, epsilon)]
 
 
-def make_recording_env(num_envs: int, config: LatchedDoorConfig, seed: int, n_bins: int = 12, window: int = 4):
-    """The batched recording stack (see the module docstring)."""
-    base = LatchedDoorEnv(config, num_envs=num_envs, seed=seed)
+def make_recording_env(
+    num_envs: int, config: LatchedDoorConfig, seed: int, n_bins: int = 12, window: int = 4, device=None
+):
+    """The batched recording stack (see the module docstring) on `device` (None: torch's default)."""
+    base = LatchedDoorEnv(config, num_envs=num_envs, seed=seed, device=device)
     transforms = [InitTracker(), *belief_transforms(config.epsilon, n_bins, window), DoorEvents(REPLAN_EVENT_KEY)]
     return TransformedEnv(base, Compose(*transforms))

@@ -44,9 +44,11 @@ def make_row_env(
     particles: int = 1000,
     filter_seed: Seeds = 0,
     belief_filter: str = DEFAULT_FILTER,
+    device=None,
 ):
-    """The recording stack of the row's domain plus the row's float "observation" (in the row's key order)."""
-    env = make_recording_env(row.domain, num_envs, config, seed, filter_seed, particles, belief_filter)
+    """The recording stack of the row's domain (on `device`) plus the row's float "observation" (in the row's key
+    order)."""
+    env = make_recording_env(row.domain, num_envs, config, seed, filter_seed, particles, belief_filter, device)
     integer_keys = [k for k in row.observation_keys_at_eval if env.observation_spec[k].dtype == torch.int64]
     if integer_keys:  # the stalk's contact label, a step count: the dataset casts them the same way
         env.append_transform(DTypeCastTransform(torch.int64, torch.float32, in_keys=integer_keys))
@@ -66,10 +68,11 @@ def make_eval_env(
     filter_seed: Seeds = 0,
     noise_seed: Seeds = 0,
     belief_filter: str = DEFAULT_FILTER,
+    device=None,
 ) -> TransformedEnv:
-    """The batched evaluation env of `row` (see the module docstring); `config` is the base env's. Each seed
-    is one per env or an int (seeding.env_seeds)."""
-    env = make_row_env(row, num_envs, config, seed, particles, filter_seed, belief_filter)
+    """The batched evaluation env of `row` (see the module docstring) on `device`; `config` is the base env's.
+    Each seed is one per env or an int (seeding.env_seeds)."""
+    env = make_row_env(row, num_envs, config, seed, particles, filter_seed, belief_filter, device)
     for transform in observation_window_transforms(obs_horizon):
         env.append_transform(transform)
     for key in row.window_keys:

@@ -122,9 +122,10 @@ def make_recording_env(
     filter_seed: int = 0,
     particles: int = 1000,
     belief_filter: str = DEFAULT_FILTER,
+    device=None,
 ) -> TransformedEnv:
-    """The batched recording stack (see the module docstring)."""
-    base = StalkAlignEnv(config, num_envs=num_envs, seed=seed)
+    """The batched recording stack (see the module docstring) on `device` (None: torch's default)."""
+    base = StalkAlignEnv(config, num_envs=num_envs, seed=seed, device=device)
     beliefs = belief_transforms(particles, filter_seed, config.gripper, belief_filter)
     transforms = [*beliefs, *representation_transforms()]
     # StepCounter: the step t (int64 [1]) the demonstrator's forced commit depends on, as a readable input

@@ -89,8 +89,10 @@ def load_policy(
     num_inference_steps: int | None = None,
     action_horizon: int | None = None,
     replan_on_events: bool | None = None,
+    device=None,
 ) -> DiffusionPolicy:
-    """The EMA policy of a checkpoint, in eval mode, ready for rollouts.
+    """The EMA policy of a checkpoint, in eval mode, ready for rollouts on `device` (default cpu; the file is
+    read onto the CPU whatever device it was trained on).
 
     `sampler` / `num_inference_steps` override the stored sampling choice (e.g. DDIM-10 for a
     policy trained and stored with DDPM), `action_horizon` (T_a) / `replan_on_events` the stored
@@ -109,7 +111,7 @@ def load_policy(
         config_dict["replan_on_events"] = replan_on_events
     policy = DiffusionPolicy(DiffusionPolicyConfig.from_dict(config_dict))
     policy.load_state_dict(state["ema"]["model"])
-    return policy.eval().requires_grad_(False)
+    return policy.to("cpu" if device is None else device).eval().requires_grad_(False)
 
 
 def export_policy(src: str | os.PathLike, dst: str | os.PathLike) -> Path:

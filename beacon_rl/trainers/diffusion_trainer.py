@@ -93,6 +93,9 @@ class DiffusionTrainer:
     and gradients in flat buffers (`flatten_parameters`), so that gradient clipping and the EMA are
     a few ops over all of them. False runs the plain per-module, per-parameter reference the tests and
     benchmarks/policy_latency.py compare it with; both give the same steps to float rounding.
+    `device`: where the policy, its EMA, the optimizer and the dataset's samples live; the training
+    generator stays on the CPU (seeding.drawn_for), so a run draws the same batches and noise on every
+    device and a checkpoint resumes on any of them.
     """
 
     def __init__(
@@ -103,13 +106,15 @@ class DiffusionTrainer:
         out_dir,
         logger=None,
         fast: bool = True,
+        device=None,
     ):
-        self.dataset, self.policy_config, self.config, self.fast = dataset, policy_config, config, fast
+        self.device = torch.device("cpu") if device is None else torch.device(device)
+        self.dataset, self.policy_config, self.config, self.fast = dataset.to(self.device), policy_config, config, fast
         self.out_dir = Path(out_dir)
         self.logger = logger
         self.train_idx, self.val_idx = split_by_episode(dataset.episode_index, config.val_fraction, config.seed)
         torch.manual_seed(config.seed)
-        self.policy = DiffusionPolicy(policy_config)
+        self.policy = DiffusionPolicy(policy_config).to(self.device)
         self.policy.fast = fast
         self.policy.fit_normalizers(dataset[self.train_idx])
         self.flat_grads = flatten_parameters(self.policy)[1] if fast else None
@@ -195,7 +200,7 @@ class DiffusionTrainer:
 
     def train_step(self) -> float:
         self.policy.train()
-        pick = torch.randint(self.train_idx.numel(), (self.config.batch_size,), generator=self.generator)
+        pick = torch.randint(self.train_idx.numel(), (self.config.batch_size,), generator=self.generator, device="cpu")
         batch = self.dataset[self.train_idx[pick]]
         loss = self.policy.loss(batch, self.generator)
         self.zero_grad()

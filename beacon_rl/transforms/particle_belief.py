@@ -141,7 +141,8 @@ class FilterDraws:
     (`generators[r]`), so its numbers depend on its own stream only, not on the other rows nor on how
     many there are; `rows(index)` hands a subset of rows their generators. With `fused`, the rows are
     drawn in one call of fused_draws' extension where it is built (the same numbers), else one generator
-    call per row and draw."""
+    call per row and draw. The generators are CPU ones on every `device`: the numbers are drawn on the CPU
+    and moved, so a filter on a GPU draws what it draws on the CPU (a CUDA generator's stream is another)."""
 
     def __init__(
         self,
@@ -162,7 +163,7 @@ class FilterDraws:
             fused_draws.extension().uniform_rows(self.generators, out)
         else:
             self._per_row(torch.Tensor.uniform_, out)
-        return out.movedim(0, dim)
+        return out.movedim(0, dim).to(self.device)
 
     def normal(self, *shape: int, dim: int = 0) -> torch.Tensor:
         """N(0, 1) draws, `shape` per row, rows along `dim` (a view: each row's draws are contiguous)."""
@@ -171,7 +172,7 @@ class FilterDraws:
             fused_draws.extension().normal_rows(self.generators, out)
         else:
             self._per_row(torch.Tensor.normal_, out)
-        return out.movedim(0, dim)
+        return out.movedim(0, dim).to(self.device)
 
     def uniform_then_normal(self, *shape: int) -> tuple[torch.Tensor, torch.Tensor]:
         """One U(0, 1) draw [rows] and then N(0, 1) draws [rows, *shape] per row, in one pass over the
@@ -179,17 +180,17 @@ class FilterDraws:
         offsets, noise = self._empty(()), self._empty(shape)
         if self._fused(noise):
             fused_draws.extension().uniform_then_normal_rows(self.generators, offsets, noise)
-            return offsets, noise
-        for offset, row, generator in zip(offsets.unbind(0), noise.unbind(0), self.generators):
-            offset.uniform_(generator=generator)
-            row.normal_(generator=generator)
-        return offsets, noise
+        else:
+            for offset, row, generator in zip(offsets.unbind(0), noise.unbind(0), self.generators):
+                offset.uniform_(generator=generator)
+                row.normal_(generator=generator)
+        return offsets.to(self.device), noise.to(self.device)
 
     def _fused(self, out: torch.Tensor) -> bool:
         return self.fused and fused_draws.usable(out, self.generators)
 
     def _empty(self, shape: tuple[int, ...]) -> torch.Tensor:
-        return torch.empty((len(self.generators), *shape), dtype=self.dtype, device=self.device)
+        return torch.empty((len(self.generators), *shape), dtype=self.dtype, device="cpu")
 
     def _per_row(self, fill, out: torch.Tensor) -> None:
         """fill_(row, generator=) per row: the numbers of torch.rand / torch.randn(shape, generator=)."""
@@ -432,7 +433,9 @@ class ParticleFilter:
         Gives back (states, log prior, log likelihood) of the new set; log_prior and log_lik are overwritten.
         """
         m, n = self.num_manifold, self.num_particles
-        segment = gripper_segments(_pose(gripper), self.gripper)[torch.arange(contact.shape[0]), contact]
+        segment = gripper_segments(_pose(gripper), self.gripper)[
+            torch.arange(contact.shape[0], device=contact.device), contact
+        ]
         ancestors = systematic_resample(weights, m, draws, fused=self._fused(weights))
         fused = self._fused(states, gripper)
         states = columns_first(states)
@@ -461,7 +464,9 @@ class ParticleFilter:
         """A fresh set (replacing _states, _weights and their _spread) from the prior, on the contact
         manifold for contacts, weighted by eq. 1-2 (uniform if even that underflows)."""
         fresh = draw_around(estimate, std, self.num_particles, draws)
-        segment = gripper_segments(_pose(gripper), self.gripper)[torch.arange(contact.shape[0]), contact.clamp_min(0)]
+        segment = gripper_segments(_pose(gripper), self.gripper)[
+            torch.arange(contact.shape[0], device=contact.device), contact.clamp_min(0)
+        ]
         touching = (contact >= 0)[:, None, None]
         fresh = columns_first(torch.where(touching, self.touching(fresh, segment[:, None]), fresh))
         log_post = _normalise_log(self.log_likelihood(fresh, gripper, contact))
@@ -553,10 +558,9 @@ class ParticleBelief(Transform):
         self._generators: list[torch.Generator] | None = None
 
     def _draws(self, rows: int, dtype: torch.dtype, device: torch.device) -> FilterDraws:
-        """The draws of all `rows` envs, from generators made from `seed` at the first call."""
-        gens = self._generators
-        if gens is None or len(gens) != rows or gens[0].device != torch.device(device):
-            self._generators = env_generators(self.seed, rows, device)
+        """The draws of all `rows` envs, from (CPU) generators made from `seed` at the first call."""
+        if self._generators is None or len(self._generators) != rows:
+            self._generators = env_generators(self.seed, rows)
         return FilterDraws(self._generators, dtype, device, fused=self.filter.fused)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
