@@ -228,8 +228,8 @@ class StalkAlignEnv(EnvBase):
             device=dev,
         )
         self.action_spec = Bounded(
-            low=torch.tensor([-c.max_translation, -c.max_translation, -c.max_rotation, 0.0]).expand(*B, 4),
-            high=torch.tensor([c.max_translation, c.max_translation, c.max_rotation, 1.0]).expand(*B, 4),
+            low=torch.tensor([-c.max_translation, -c.max_translation, -c.max_rotation, 0.0], device=dev).expand(*B, 4),
+            high=torch.tensor([c.max_translation, c.max_translation, c.max_rotation, 1.0], device=dev).expand(*B, 4),
             shape=(*B, 4),
             device=dev,
         )

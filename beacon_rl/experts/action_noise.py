@@ -18,6 +18,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from beacon_rl.seeding import drawn_for
+
 EXECUTED_ACTION = "executed_action"  # what the env ran, recorded beside the label "action"
 EXPERT_ACTION = "expert_action"  # the clean action while collecting, before it becomes the label
 MOTION_DIMS = 3
@@ -34,13 +36,13 @@ class ActionNoise(TensorDictModuleBase):
         self.in_keys, self.out_keys = list(expert.in_keys), ["action", EXPERT_ACTION]
         self.register_buffer("low", low.reshape(-1, low.shape[-1])[0].clone())
         self.register_buffer("high", high.reshape(-1, high.shape[-1])[0].clone())
-        self.generator = torch.Generator(device=self.low.device).manual_seed(seed)
+        self.generator = torch.Generator().manual_seed(seed)  # on the CPU: the same noise on every device
 
     def noise(self, shape: torch.Size) -> torch.Tensor:
         """The next draw of noise [*shape], zero outside the motion components."""
         scale = torch.zeros_like(self.high)
         scale[:MOTION_DIMS] = self.sigma * self.high[:MOTION_DIMS]
-        draw = torch.randn(shape, generator=self.generator, dtype=self.high.dtype, device=self.high.device)
+        draw = drawn_for(self.high, self.generator, torch.randn, shape, dtype=self.high.dtype)
         return draw * scale
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

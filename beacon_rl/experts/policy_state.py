@@ -75,9 +75,10 @@ class PolicyState:
     def draw_uniform(self, tensordict: TensorDictBase, n: int, stream: int) -> torch.Tensor:
         """[B, n] uniforms in (0, 1) for this step, draw `stream` of the step (one per random choice of the
         policy). With NOISE_KEY and NOISE_STEP_KEY in the TensorDict, env b's are a hash of (its episode
-        key, its step, stream); otherwise the next ones of `generator`."""
+        key, its step, stream); otherwise the next ones of `generator`, on its device (callers move them)."""
         key, step = tensordict.get(NOISE_KEY, None), tensordict.get(NOISE_STEP_KEY, None)
         if key is None or step is None:
-            return torch.rand(tensordict.batch_size.numel(), n, generator=self.generator)
+            device = "cpu" if self.generator is None else self.generator.device
+            return torch.rand(tensordict.batch_size.numel(), n, generator=self.generator, device=device)
         step_key = fold_in(fold_in(key.reshape(-1), step.reshape(-1)), _SCRIPTED_STREAM)
         return counter_uniform(step_key, stream, n)

@@ -56,7 +56,7 @@ class ProbeScript(PolicyState, TensorDictModuleBase):
         side = torch.where(probes % 2 == 0, 1.0, -1.0)
         forward = torch.where(phase == APPROACH, 1.0, torch.where(phase == BACK_OFF, -1.0, 0.0))
         sliding = (phase == SLIDE).float()
-        action = torch.zeros(phase.shape[0], 4)
+        action = torch.zeros(phase.shape[0], 4, device=phase.device)
         action[:, 0] = forward * self.step_size
         action[:, 1] = sliding * side * self.step_size
         action[:, 2] = -sliding * side * self.turn

@@ -75,7 +75,8 @@ def extension():
     )
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    return module if _draws_like_torch(module) else None
+    with torch.device("cpu"):  # a CPU check, whatever default device the caller has set
+        return module if _draws_like_torch(module) else None
 
 
 def _draws_like_torch(module) -> bool:

@@ -107,7 +107,8 @@ def _library() -> ctypes.CDLL | None:
             f"the fused particle-filter kernel is not available, the filter runs in torch: {error}", stacklevel=2
         )
         return None
-    mismatch = _differs_from_torch(library)  # also sets library.vector_bytes
+    with torch.device("cpu"):  # a CPU check, whatever default device the caller has set
+        mismatch = _differs_from_torch(library)  # also sets library.vector_bytes
     if mismatch:
         warnings.warn(
             f"the fused particle-filter kernel's {mismatch} differs from torch's here; the filter runs in torch",
@@ -199,7 +200,7 @@ def contact_log_likelihood(
     _, b, n = by_coordinate.shape
     dtype = by_coordinate.dtype
     gripper, contact = gripper.contiguous(), contact.long().contiguous()
-    x, x_safe, mismatch = torch.empty((3, b, n), dtype=dtype)
+    x, x_safe, mismatch = torch.empty((3, b, n), dtype=dtype, device="cpu")
     _call(
         "contact_terms",
         dtype,
@@ -232,7 +233,7 @@ def touching_segment(
     segment [B, 2, 2] (normal [B, 2]: its unit normal): [6, B, M], contiguous."""
     _, b, n = by_coordinate.shape
     m = ancestors.shape[1]
-    out = torch.empty((6, b, m), dtype=by_coordinate.dtype)
+    out = torch.empty((6, b, m), dtype=by_coordinate.dtype, device="cpu")
     args = (by_coordinate, b, n, ancestors.contiguous(), m, segment.contiguous(), normal.contiguous(), out)
     _checked(_call("touching_segment", by_coordinate.dtype, *args, with_sqrt=True), "ancestors")
     return out
@@ -252,7 +253,7 @@ def replace_columns(by_coordinate: torch.Tensor, index: torch.Tensor, values: to
 def weighted_std(by_coordinate: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """particle_belief.weighted_std [B, 6] of states by_coordinate [6, B, N] with normalised weights [B, N]."""
     _, b, n = by_coordinate.shape
-    out = torch.empty((6, b), dtype=by_coordinate.dtype)
+    out = torch.empty((6, b), dtype=by_coordinate.dtype, device="cpu")
     _call(
         "weighted_std",
         by_coordinate.dtype,
@@ -270,7 +271,7 @@ def weighted_std(by_coordinate: torch.Tensor, weights: torch.Tensor) -> torch.Te
 def systematic_draw(weights: torch.Tensor, num: int, offset: torch.Tensor) -> torch.Tensor:
     """resampling.systematic_draw of weights [R, N] with offsets [R]: indices [R, num]."""
     rows, n = weights.shape
-    out = torch.empty((rows, num), dtype=torch.long)
+    out = torch.empty((rows, num), dtype=torch.long, device="cpu")
     if _call("systematic_draw", weights.dtype, weights.contiguous(), rows, n, num, offset.contiguous(), out):
         raise ValueError("systematic_draw: every row of weights must be >= 0 with a positive, finite sum")
     return out
