@@ -21,8 +21,9 @@ from beacon_rl.cli import build_parser
 from beacon_rl.data.row_dataset import load_row_dataset
 from beacon_rl.data.synthetic import synthetic_row_dataset
 from beacon_rl.devices import resolve_device
+from beacon_rl.experiments.evaluate import episode_seeds, eval_env_factory
 from beacon_rl.experiments.training import build_configs
-from beacon_rl.experts import make_demonstrator
+from beacon_rl.experts import DEMONSTRATORS, SCRIPTED_POLICIES, make_demonstrator
 from beacon_rl.experts.action_noise import ActionNoise
 from beacon_rl.files import UserError
 from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
@@ -81,11 +82,18 @@ def _run(env, policy, steps: int) -> None:
             _, td = env.step_and_maybe_reset(policy(td))
 
 
-@pytest.mark.parametrize("domain, demonstrator", [("stalk", "belief"), ("stalk", "privileged"), ("door", "belief")])
-def test_recording_stacks_and_demonstrators_are_device_clean(domain, demonstrator):
+# the door probe runs in `demo --probe` only, on the CPU
+DEVICE_FOLLOWING_POLICIES = [
+    (r, *key) for r in (DEMONSTRATORS, SCRIPTED_POLICIES) for key in r if key != ("door", "probe")
+]
+
+
+@pytest.mark.parametrize("registry, domain, name", DEVICE_FOLLOWING_POLICIES)
+def test_recording_stacks_and_scripted_policies_are_device_clean(registry, domain, name):
+    """Every demonstrator and scripted policy (the blind probes included), on its domain's recording stack."""
     config = env_config(domain, (0.0, 1.0) if domain == "stalk" else None)
     env = make_recording_env(domain, 3, config, 0, 0, 16, device=CPU)
-    policy = make_demonstrator(domain, demonstrator, config, 0).to(env.device)
+    policy = registry[domain, name](config, 0).to(env.device)
     if hasattr(policy, "make_tensordict_primer"):
         env.append_transform(policy.make_tensordict_primer())
     bounds = env.action_spec.space
@@ -111,14 +119,19 @@ def test_training_steps_are_device_clean(fast, tmp_path):
         trainer.validation_loss()
 
 
-def test_a_row_datasets_windows_train_device_clean(stalk_dataset, tmp_path):
-    """The particle-set row gathers its clouds' windows from the dataset's steps."""
+def test_the_particle_set_row_trains_and_evaluates_device_clean(stalk_dataset, tmp_path):
+    """The particle-set row gathers its clouds' windows from the dataset's steps, and its eval stack keeps
+    windows of the clouds for the encoder."""
     row = get_row("belief_transformer")
     dataset = load_row_dataset(stalk_dataset[0], row)
-    policy_config, _ = build_configs(row, dataset, {"down_dims": (8, 16)})
+    small = {"down_dims": (8, 16), "sampler": "ddim", "num_inference_steps": 2}
+    policy_config, _ = build_configs(row, dataset, small)
     trainer = DiffusionTrainer(dataset, policy_config, TrainerConfig(steps=2, batch_size=4), tmp_path, device=CPU)
     with torch.device("meta"):
         trainer.train_step()
+    policy = trainer.ema.model.eval()
+    env = eval_env_factory(row, policy, env_config("stalk"), particles=16)(*episode_seeds(0, 0, 2))
+    _run(env, eval_policy(policy, row), 6)
 
 
 # ---- on a GPU ---------------------------------------------------------------------------------------------
