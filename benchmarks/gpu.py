@@ -24,6 +24,7 @@ from policy_latency import ACTION_DIM, OBS_DIM, make_policy
 from timing import cpu_model, median_seconds
 
 from beacon_rl.data.synthetic import synthetic_row_dataset
+from beacon_rl.heap import keep_freed_memory
 from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
 from beacon_rl.modules.noise_schedules import DDIMSchedule
 from beacon_rl.seeding import env_generators
@@ -80,6 +81,7 @@ def training(batch: int, reps: int) -> None:
 
 
 def main(argv=None) -> None:
+    keep_freed_memory()  # as the `beacon` command does (beacon_rl/heap.py)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reps", type=int, default=10)
     args = parser.parse_args(argv)

@@ -23,12 +23,13 @@ from beacon_rl.data.synthetic import synthetic_row_dataset
 from beacon_rl.devices import resolve_device
 from beacon_rl.experiments.evaluate import episode_seeds, eval_env_factory
 from beacon_rl.experiments.training import build_configs
-from beacon_rl.experts import DEMONSTRATORS, SCRIPTED_POLICIES, make_demonstrator
+from beacon_rl.experts import DEMONSTRATORS, SCRIPTED_POLICIES, make_demonstrator, make_scripted_policy
 from beacon_rl.experts.action_noise import ActionNoise
 from beacon_rl.files import UserError
 from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
 from beacon_rl.tasks import env_config, get_row, make_recording_env
 from beacon_rl.tasks.eval_stack import eval_policy
+from beacon_rl.tasks.stalk import BELIEF_FILTERS
 from beacon_rl.trainers.checkpoint import load_policy, save_checkpoint
 from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer, TrainerConfig
 
@@ -98,6 +99,16 @@ def test_recording_stacks_and_scripted_policies_are_device_clean(registry, domai
         env.append_transform(policy.make_tensordict_primer())
     bounds = env.action_spec.space
     _run(env, ActionNoise(policy, 0.1, bounds.low, bounds.high, 0), 25)
+
+
+@pytest.mark.parametrize("belief_filter", sorted(BELIEF_FILTERS))
+def test_every_stalk_belief_filter_is_device_clean(belief_filter):
+    """Each filter setting (eq. 1 as written or the surface likelihood, repeated readings skipped or not)."""
+    config = env_config("stalk", 1.0)
+    env = make_recording_env("stalk", 3, config, 0, 0, 16, belief_filter, device=CPU)
+    probe = make_scripted_policy("stalk", "probe", config).to(env.device)
+    env.append_transform(probe.make_tensordict_primer())
+    _run(env, probe, 25)
 
 
 @pytest.mark.parametrize("name", ["beacon_stalk", "PTHB_door"])
