@@ -4,25 +4,31 @@
   B = 64 / 1024 / 4096 envs x N = 1000 particles: the CPU's default path (the fused C++ kernels) against
   the torch path on the GPU; target: 4096 x 1000 in <= 2 ms (real time at 500 Hz);
 - DDIM-10 query of the default network (policy_latency.py's) at batch 64 / 1024;
-- DiffusionTrainer.train_step steps/s at batch 256 / 1024; target: >= 10x the CPU's at batch 256.
+- DiffusionTrainer.train_step steps/s at batch 256 / 1024; target: >= 10x the CPU's at batch 256;
+- with --reproduce OUT: `beacon reproduce --domain D --quick --device cuda` per domain into OUT/D, its wall
+  time printed; its results.json's success rates are to fall in the 95% intervals of the CPU run's
+  (docs/results/quick/D).
 Each line gives both absolute figures with the devices named, then `gpu_speedup: <name> <ratio>x` (CPU time
 over GPU time, both measured here). The filter's random numbers are drawn on the CPU on both devices
 (FilterDraws), so the GPU figure includes moving them. On a machine where torch sees no GPU it prints one
 line saying so and exits 0.
 
-    OMP_NUM_THREADS=<cores> .venv/bin/python benchmarks/gpu.py [--reps R]
+    OMP_NUM_THREADS=<cores> .venv/bin/python benchmarks/gpu.py [--reps R] [--reproduce OUT]
 """
 
 from __future__ import annotations
 
 import argparse
 import tempfile
+import time
+from pathlib import Path
 
 import torch
 from belief_update import filter_draws, make_scene  # benchmarks/ (run as scripts)
 from policy_latency import ACTION_DIM, OBS_DIM, make_policy
 from timing import cpu_model, median_seconds
 
+from beacon_rl.cli import main as beacon
 from beacon_rl.data.synthetic import synthetic_row_dataset
 from beacon_rl.heap import keep_freed_memory
 from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
@@ -80,10 +86,19 @@ def training(batch: int, reps: int) -> None:
     report(f"train_steps_per_s_b{batch}", *rates, unit="steps/s")
 
 
+def quick_reproduction(domain: str, out: Path) -> None:
+    start = time.perf_counter()
+    rc = beacon(
+        ["reproduce", "--domain", domain, "--quick", "--device", "cuda", "--out", str(out / domain), "--no-progress"]
+    )
+    print(f"reproduce_quick_{domain}: {torch.cuda.get_device_name()} {time.perf_counter() - start:.0f} s, exit {rc}")
+
+
 def main(argv=None) -> None:
     keep_freed_memory()  # as the `beacon` command does (beacon_rl/heap.py)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reps", type=int, default=10)
+    parser.add_argument("--reproduce", type=Path, metavar="OUT", help="also the quick reproduction of each domain")
     args = parser.parse_args(argv)
     if not torch.cuda.is_available():
         print("gpu: torch sees no CUDA GPU on this machine; nothing to time")
@@ -95,6 +110,9 @@ def main(argv=None) -> None:
         ddim_query(batch, args.reps)
     for batch in (256, 1024):
         training(batch, args.reps)
+    if args.reproduce:
+        for domain in ("stalk", "door"):
+            quick_reproduction(domain, args.reproduce)
 
 
 if __name__ == "__main__":
