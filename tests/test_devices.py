@@ -22,18 +22,19 @@ from beacon_rl.data.row_dataset import load_row_dataset
 from beacon_rl.data.synthetic import synthetic_row_dataset
 from beacon_rl.devices import resolve_device
 from beacon_rl.experiments.evaluate import episode_seeds, eval_env_factory
+from beacon_rl.experiments.reproduce import PRESETS, reproduce
 from beacon_rl.experiments.training import build_configs
 from beacon_rl.experts import DEMONSTRATORS, SCRIPTED_POLICIES, make_demonstrator, make_scripted_policy
 from beacon_rl.experts.action_noise import ActionNoise
 from beacon_rl.files import UserError
 from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
-from beacon_rl.tasks import env_config, get_row, make_recording_env
+from beacon_rl.tasks import DOMAIN_ROWS, env_config, get_row, make_recording_env
 from beacon_rl.tasks.eval_stack import eval_policy
 from beacon_rl.tasks.stalk import BELIEF_FILTERS
 from beacon_rl.trainers.checkpoint import load_policy, save_checkpoint
 from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer, TrainerConfig
 
-CPU = torch.device("cpu")
+CPU, CUDA = torch.device("cpu"), torch.device("cuda")
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="torch sees no CUDA GPU on this machine")
 COMMANDS = {
     "collect": ["--domain", "door", "--demonstrator", "belief", "--episodes", "1", "--out", "x"],
@@ -52,7 +53,7 @@ def no_cuda(monkeypatch):
 def test_auto_is_cuda_only_where_torch_sees_a_gpu(no_cuda, monkeypatch):
     assert resolve_device("auto") == resolve_device(None) == CPU == resolve_device("cpu")
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
-    assert resolve_device("auto") == torch.device("cuda")
+    assert resolve_device("auto") == CUDA
 
 
 def test_cuda_without_a_gpu_is_a_user_error(no_cuda):
@@ -169,6 +170,14 @@ def test_a_short_eval_runs_on_cuda():
     assert next(pretrained.policy.parameters()).is_cuda
     result = beacon_rl.rollout(pretrained, beacon_rl.make_env(pretrained, num_envs=4, seed=0, max_steps=40))
     assert result.metrics["episodes"] == 4 and result.episodes[0].device == CPU
+
+
+@needs_cuda
+@pytest.mark.parametrize("domain", sorted(DOMAIN_ROWS))
+def test_the_tiny_reproduction_runs_on_cuda(domain, tmp_path):
+    """Every stage on cuda: collection, training, evaluation, the demonstrators' success, the billiard search."""
+    results = reproduce(domain, tmp_path, PRESETS["tiny"], preset_name="tiny", progress=False, device=CUDA)
+    assert list(results["rows"]) == list(DOMAIN_ROWS[domain])
 
 
 @needs_cuda

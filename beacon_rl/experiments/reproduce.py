@@ -215,7 +215,7 @@ def billiard_traces(preset: Preset, seed: int, progress: bool, device=None) -> l
     config = _config("stalk", preset, "1.0")
     run = run_first_episodes(
         _recording_env_factory("stalk", config, preset.particles, device),
-        lambda s: make_scripted_policy("stalk", "billiard", config, s),
+        lambda s: make_scripted_policy("stalk", "billiard", config, s).to(device),
         preset.episodes,
         preset.envs,
         seed,
@@ -240,7 +240,7 @@ def demonstrator_success(row, preset: Preset, config, seed: int, progress: bool,
     recorded_as = env_config(domain, parse_k(DEMO_SETS[row.demos].k, domain))
     run = run_first_episodes(
         _recording_env_factory(domain, config, preset.particles, device),
-        lambda s: make_demonstrator(domain, demonstrator, recorded_as, s),
+        lambda s: make_demonstrator(domain, demonstrator, recorded_as, s).to(device),
         preset.episodes,
         preset.envs,
         seed,
