@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-from beacon_rl.cli.arg_types import non_negative_int, positive_int
+from beacon_rl.cli.arg_types import add_device_argument, non_negative_int, positive_int
 from beacon_rl.cli.outputs import is_demo_folder
 from beacon_rl.files import check_output_folder, holds_json
 
@@ -22,6 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--videos", type=non_negative_int, default=2, help="episodes saved as GIFs with the belief drawn"
     )
+    add_device_argument(parser)  # the pretrained policy's and --train's; the --probe printout runs on the CPU
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument(
         "--probe",
@@ -40,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
         check_output_folder(args.out, holds_json("preset.json", "domain", "preset"), "reproduction")
         from beacon_rl.experiments.reproduce import PRESETS, reproduce
 
-        reproduce(args.domain, args.out, PRESETS["quick"], seed=args.seed, preset_name="quick")
+        reproduce(args.domain, args.out, PRESETS["quick"], seed=args.seed, preset_name="quick", device=args.device)
         return 0
     check_output_folder(args.out, is_demo_folder, "demo output")
     if args.probe:

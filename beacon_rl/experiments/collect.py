@@ -42,13 +42,14 @@ def collect(
     progress: bool = True,
     action_noise: float | None = None,
     belief_filter: str = DEFAULT_FILTER,
+    device=None,
 ) -> dict:
     """Record the episodes, write the dataset and return its manifest (with the run statistics).
 
     Every setting and `out` are checked before the first episode runs (UserError): `out` must be
     new, empty or (with `overwrite`) a dataset; `particles` and `belief_filter` (the settings' name) are the stalk
     filter's (a task takes the recording settings it names: the door none);
-    `action_noise` None: the domain's default (Task.action_noise)."""
+    `action_noise` None: the domain's default (Task.action_noise); `device`: the envs' (None: torch's default)."""
     task = get_task(domain)
     if episodes < 1 or envs < 1 or particles < 1:
         raise UserError(f"--episodes, --envs and --particles must be >= 1, got {episodes}, {envs}, {particles}")
@@ -79,8 +80,10 @@ def collect(
             derive_seed(seed, batch, DEMO_FILTER_STREAM),
             particles,
             belief_filter,
+            device,
         )
         policy = task.make_demonstrator(demonstrator, config, derive_seed(seed, batch, DEMONSTRATOR_STREAM))
+        policy = policy.to(env.device)
         keys = task.record_keys()
         if action_noise > 0:
             bounds = env.action_spec.space

@@ -60,12 +60,13 @@ def make_recording_env(
     filter_seed: int = 0,
     particles: int = 1000,
     belief_filter: str = stalk.DEFAULT_FILTER,
+    device=None,
 ) -> TransformedEnv:
-    """The batched recording stack of `domain` (Task.make_recording_env); `particles` (N), `filter_seed` and
-    `belief_filter` (the settings' name, stalk.BELIEF_FILTERS) are the stalk filter's (a task takes the
-    recording settings it names)."""
+    """The batched recording stack of `domain` on `device` (Task.make_recording_env; None: torch's default);
+    `particles` (N), `filter_seed` and `belief_filter` (the settings' name, stalk.BELIEF_FILTERS) are the stalk
+    filter's (a task takes the recording settings it names)."""
     return get_task(domain).make_recording_env(
-        num_envs, config, seed, filter_seed, particles=particles, belief_filter=belief_filter
+        num_envs, config, seed, filter_seed, device, particles=particles, belief_filter=belief_filter
     )
 
 
