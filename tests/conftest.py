@@ -2,6 +2,7 @@
 
 import pytest
 
+import beacon_rl.tasks.eval_stack as eval_stack
 from beacon_rl.cli import train as train_cli
 from beacon_rl.data.synthetic import synthetic_row_dataset
 from beacon_rl.experiments import training
@@ -33,3 +34,17 @@ def synthetic_row(monkeypatch):
     synthetic = RowSpec("synthetic", "stalk", ("observation",), "none", "a synthetic row")
     monkeypatch.setattr(train_cli, "get_row", lambda name: synthetic)
     return ds
+
+
+@pytest.fixture
+def seeds_used(monkeypatch):
+    """Every eval stack's env and filter seeds (one per env each), as one tuple per stack built."""
+    used = []
+    build = eval_stack.make_recording_env
+
+    def spy(domain, num_envs, config, seed, filter_seed=0, *args):
+        used.append(tuple(v for seeds in (seed, filter_seed) for v in ([seeds] if isinstance(seeds, int) else seeds)))
+        return build(domain, num_envs, config, seed, filter_seed, *args)
+
+    monkeypatch.setattr(eval_stack, "make_recording_env", spy)
+    return used

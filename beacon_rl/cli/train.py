@@ -7,16 +7,17 @@ import argparse
 from beacon_rl.cli.arg_types import non_negative_int, positive_int
 from beacon_rl.cli.config_args import add_config_arguments, overrides
 from beacon_rl.cli.outputs import RUN_FORMAT, is_run_folder
-from beacon_rl.experiments.training import train_row
+from beacon_rl.experiments.training import TrainingRollouts, train_row
 from beacon_rl.files import UserError, check_output_folder, to_json, write_json
 from beacon_rl.modules.diffusion_policy import SAMPLERS, DiffusionPolicyConfig
 from beacon_rl.tasks import get_row
 from beacon_rl.trainers.diffusion_trainer import TrainerConfig
-from beacon_rl.trainers.loggers import LOGGERS, make_logger
+from beacon_rl.trainers.loggers import LOGGERS, finish, flat_config, make_logger
 
 HELP = "train a row's diffusion policy (DDPM, EMA, checkpoints latest.pt / best.pt) on a demonstration folder"
 TRAINER_FLAGS = ("steps", "seed", "batch_size", "lr", "warmup_steps", "val_every", "checkpoint_every")
 POLICY_FLAGS = ("obs_horizon", "pred_horizon", "action_horizon", "down_dims", "sampler", "num_inference_steps")
+EVAL_EPISODES = 10  # --eval-episodes when not given
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,6 +38,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="stop after this step but keep the lr schedule of --steps (time-sliced jobs; resume later)",
     )
     parser.add_argument("--logger", choices=LOGGERS, default="csv")
+    parser.add_argument(
+        "--eval-every",
+        type=non_negative_int,
+        default=0,
+        help="every this many steps, run closed-loop episodes and log their success rate, metrics and one GIF "
+        "(0: never)",
+    )
+    parser.add_argument(
+        "--eval-episodes",
+        type=positive_int,
+        default=None,
+        help=f"episodes of each --eval-every evaluation (default {EVAL_EPISODES}; never the test episodes)",
+    )
     add_config_arguments(
         parser,
         TrainerConfig,
@@ -56,7 +70,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Train; every check (row, --out, --resume, data, configs) runs before the first step, and a
-    refused --resume leaves latest.pt and config.json as they were."""
+    refused --resume leaves latest.pt and config.json as they were. The logger gets the run's config at
+    the start and is finished at the end, also when the run fails or is interrupted."""
     row = get_row(args.row)
     out = check_output_folder(args.out, is_run_folder, "run")
     latest = out / "latest.pt"
@@ -64,17 +79,30 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"{latest} exists: pass --resume to continue that run or choose another --out")
     if args.resume and not latest.exists():
         raise UserError(f"no checkpoint at {latest}")
+    if args.eval_episodes is not None and not args.eval_every:
+        raise UserError("--eval-episodes sets the episodes of --eval-every evaluations: add --eval-every STEPS")
+    episodes = args.eval_episodes or EVAL_EPISODES
+    rollouts = TrainingRollouts(args.eval_every, episodes) if args.eval_every else None
+    loggers = []
 
     def start(trainer):  # after the resume and the --stop-at check: a refused run writes nothing
         out.mkdir(parents=True, exist_ok=True)
-        trainer.logger = make_logger(args.logger, out, exp_name=f"{args.row}_seed{trainer.config.seed}")
         config = {
             "format": RUN_FORMAT,
             "row": trainer.dataset.row,
+            "domain": row.domain,
+            "demos": row.demos,
+            "data": str(args.data),
             "policy": trainer.policy_config.to_dict(),
             "trainer": trainer.config.to_dict(),
             "parameters": trainer.policy.num_parameters(),
+            "eval_every": args.eval_every,
+            "eval_episodes": episodes if rollouts else None,
         }
+        trainer.logger = make_logger(args.logger, out, exp_name=f"{args.row}_seed{trainer.config.seed}")
+        if trainer.logger is not None:
+            loggers.append(trainer.logger)
+            trainer.logger.log_hparams(flat_config(config))
         write_json(out / "config.json", config)
 
     def end(summary):
@@ -82,7 +110,12 @@ def run(args: argparse.Namespace) -> int:
         print(to_json(summary, indent=None))
 
     given = overrides(args, TRAINER_FLAGS + POLICY_FLAGS)
-    train_row(
-        row, args.data, out, given, progress=not args.no_progress, stop_at=args.stop_at, on_start=start, on_end=end
-    )
+    try:
+        train_row(
+            row, args.data, out, given, progress=not args.no_progress, stop_at=args.stop_at,
+            on_start=start, on_end=end, rollouts=rollouts,
+        )  # fmt: skip
+    finally:
+        for logger in loggers:
+            finish(logger)
     return 0

@@ -12,25 +12,35 @@ one), as diffusion_policy keeps its top-k by rollout score. The validation episo
 a seed of their own stream (validation_seed), never the test episodes of the same user seed.
 Without a selection train_row returns the last checkpoint; best.pt (lowest diffusion loss) is
 never what it hands on.
+
+Rollouts during training (`TrainingRollouts`, `beacon train --eval-every`): every N steps the EMA policy
+runs seeded episodes of a stream of its own (rollout_seed: never the test nor the validation episodes,
+the same episodes at every evaluation), and their success rate, the task's metrics and one episode's GIF
+go to the run's logger at that step, as diffusion_policy logs its rollouts every N epochs. They run
+under a forked torch RNG, so a run trains the same weights with or without them.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from beacon_rl.data.row_dataset import load_row_dataset
-from beacon_rl.experiments.evaluate import checkpoint_filter, evaluate_policy
+from beacon_rl.experiments.evaluate import checkpoint_filter, evaluate_policy, save_videos
 from beacon_rl.files import UserError, write_json
 from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
-from beacon_rl.seeding import VALIDATION_STREAM, derive_seed
+from beacon_rl.seeding import TRAINING_ROLLOUT_STREAM, VALIDATION_STREAM, derive_seed
 from beacon_rl.tasks import RowSpec, env_config
 from beacon_rl.trainers.checkpoint import export_policy, load_policy
 from beacon_rl.trainers.diffusion_trainer import DiffusionTrainer, TrainerConfig
+from beacon_rl.trainers.loggers import log_media, log_metrics
 
 POLICY_FIELDS = tuple(
     f.name for f in dataclasses.fields(DiffusionPolicyConfig) if f.name not in ("obs_dim", "action_dim")
@@ -45,6 +55,32 @@ def validation_seed(seed: int) -> int:
     """The evaluation seed of the validation episodes of user seed `seed`: a stream of its own, so its
     episodes are not the test episodes (evaluate_policy(..., seed)) nor the demonstrations."""
     return derive_seed(seed, 0, VALIDATION_STREAM)
+
+
+def rollout_seed(seed: int) -> int:
+    """The evaluation seed of the rollouts logged while training with user seed `seed`: a stream of its own,
+    so they are neither the test episodes (evaluate_policy(..., seed)) nor the validation ones."""
+    return derive_seed(seed, 0, TRAINING_ROLLOUT_STREAM)
+
+
+@dataclass(frozen=True)
+class TrainingRollouts:
+    """Closed-loop evaluation every `every` steps on `episodes` episodes of the base env `config` (None: the
+    domain's, k = 1.0), `videos` of them (extra episodes, every key recorded) saved as GIFs under out/videos/."""
+
+    every: int
+    episodes: int
+    config: Any = None
+    num_envs: int = 50
+    videos: int = 1
+
+    def __post_init__(self):
+        if self.every < 1 or self.episodes < 1:
+            raise ValueError(f"rollouts need every and episodes >= 1, got {self.every}, {self.episodes}")
+
+    def steps(self, after: int, end: int) -> list[int]:
+        """The steps past `after` (a resumed run's step), up to `end`, that evaluate."""
+        return list(range((after // self.every + 1) * self.every, end + 1, self.every))
 
 
 @dataclass(frozen=True)
@@ -98,13 +134,15 @@ def train_row(
     stop_at: int | None = None,
     on_start: Callable[[DiffusionTrainer], None] | None = None,
     on_end: Callable[[dict], None] | None = None,
+    rollouts: TrainingRollouts | None = None,
 ) -> Path:
     """Train (or resume from out/latest.pt) the row's policy on the dataset folder `data`; returns the
     checkpoint to evaluate: out/selected.pt under a `selection` (log: out/selection.json), else latest.pt.
 
     Without a selection, `stop_at` stops after that step (keeping the schedule of `steps`) and
     on_end(summary) gets the trainer's summary. on_start(trainer) runs after the resume and the `stop_at`
-    check, before anything is written (`beacon train` opens its logger and writes its config there)."""
+    check, before anything is written (`beacon train` opens its logger and writes its config there).
+    `rollouts` evaluate the policy every N steps and log what they show to trainer.logger."""
     if selection is not None and stop_at is not None:
         raise ValueError("stop_at stops a run without a selection; a selection stops at its candidates' steps")
     horizons = {k: overrides[k] for k in ("obs_horizon", "pred_horizon") if k in overrides}
@@ -113,31 +151,66 @@ def train_row(
     trainer = DiffusionTrainer(dataset, policy_config, trainer_config, out, logger)
     if (out / "latest.pt").exists():
         trainer.resume(out / "latest.pt")
-    trainer.end_step(stop_at)  # a stop_at before the resumed step fails here, before any write
+    end = trainer.end_step(stop_at)  # a stop_at before the resumed step fails here, before any write
     if on_start is not None:
         on_start(trainer)
-    if selection is None:
-        summary = trainer.fit(stop_at=stop_at, progress=progress)
-        if on_end is not None:
-            on_end(summary)
-        return out / "latest.pt"
-    log = json.loads((out / SELECTION_LOG).read_text()) if (out / SELECTION_LOG).exists() else {"candidates": []}
+    candidates = selection.steps(trainer_config.steps) if selection is not None else []
+    logged = rollouts.steps(trainer.step, end) if rollouts is not None else []
+    log = {"candidates": []}
+    if selection is not None and (out / SELECTION_LOG).exists():
+        log = json.loads((out / SELECTION_LOG).read_text())
     done = {c["step"] for c in log["candidates"]}
-    config = env_config(row.domain) if selection.config is None else selection.config
-    for step in selection.steps(trainer_config.steps):
-        if step in done or step < trainer.step:  # evaluated before an interruption, or trained past
+    for step in sorted({*candidates, *logged}):
+        # a candidate evaluated before an interruption, or trained past, is not evaluated again
+        select = step in candidates and step not in done and step >= trainer.step
+        if not select and step not in logged:
             continue
         trainer.fit(stop_at=step, progress=progress)
-        policy = load_policy(out / "latest.pt", row=row.name)
+        if step in logged:
+            log_rollouts(trainer, row, rollouts, progress)
+        if select:
+            select_candidate(trainer, row, selection, log, progress)
+    if selection is not None:
+        return out / SELECTED
+    summary = trainer.fit(stop_at=stop_at, progress=progress)
+    if on_end is not None:
+        on_end(summary)
+    return out / "latest.pt"
+
+
+def log_rollouts(trainer: DiffusionTrainer, row: RowSpec, rollouts: TrainingRollouts, progress: bool) -> dict:
+    """Evaluate the checkpoint just saved (out/latest.pt) and log its metrics and GIFs at its step; the torch
+    RNG is forked, so training goes on as if nothing ran."""
+    out, step = trainer.out_dir, trainer.step
+    config = env_config(row.domain) if rollouts.config is None else rollouts.config
+    with torch.random.fork_rng(devices=[]):
         ev = evaluate_policy(
-            row, policy, selection.episodes, validation_seed(selection.seed), config,
-            num_envs=min(selection.num_envs, selection.episodes), progress=progress,
-            **checkpoint_filter({"manifest": dataset.manifest}),
+            row, load_policy(out / "latest.pt", row=row.name), rollouts.episodes, rollout_seed(trainer.config.seed),
+            config, num_envs=min(rollouts.num_envs, rollouts.episodes), showcase=rollouts.videos, progress=progress,
+            **checkpoint_filter({"manifest": trainer.dataset.manifest}),
         )  # fmt: skip
-        rate = ev.metrics["success_rate"]
-        if not log["candidates"] or rate >= max(c["success_rate"] for c in log["candidates"]):
-            export_policy(out / "latest.pt", out / SELECTED)
-            log["selected_step"] = step
-        log["candidates"].append({"step": step, "success_rate": rate, "episodes": selection.episodes})
-        write_json(out / SELECTION_LOG, log)
-    return out / SELECTED
+        videos = save_videos(row, ev.showcase, out / "videos" / f"step{step}", config, progress=progress)
+    rate = ev.metrics["success_rate"]
+    print(f"step {step}: rollouts {rate:.0%} success over {rollouts.episodes} episodes", file=sys.stderr)
+    if trainer.logger is not None:
+        log_metrics(trainer.logger, ev.metrics, "rollout", step)
+        log_media(trainer.logger, {f"rollout_video{i}": path for i, path in enumerate(videos)}, step)
+    return ev.metrics
+
+
+def select_candidate(trainer: DiffusionTrainer, row: RowSpec, selection: RolloutSelection, log: dict, progress: bool):
+    """Evaluate the checkpoint just saved on the validation episodes; keep it as selected.pt when it succeeds
+    at least as often as every earlier candidate; `log` (out/selection.json) records it."""
+    out, step = trainer.out_dir, trainer.step
+    config = env_config(row.domain) if selection.config is None else selection.config
+    ev = evaluate_policy(
+        row, load_policy(out / "latest.pt", row=row.name), selection.episodes, validation_seed(selection.seed),
+        config, num_envs=min(selection.num_envs, selection.episodes), progress=progress,
+        **checkpoint_filter({"manifest": trainer.dataset.manifest}),
+    )  # fmt: skip
+    rate = ev.metrics["success_rate"]
+    if not log["candidates"] or rate >= max(c["success_rate"] for c in log["candidates"]):
+        export_policy(out / "latest.pt", out / SELECTED)
+        log["selected_step"] = step
+    log["candidates"].append({"step": step, "success_rate": rate, "episodes": selection.episodes})
+    write_json(out / SELECTION_LOG, log)

@@ -6,6 +6,7 @@ see `wandb_offline`; the runs of one reproduction share a group), "none".
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from collections.abc import Mapping
@@ -40,23 +41,46 @@ def make_logger(kind: str, log_dir, exp_name: str, group: str | None = None):
     return get_logger(kind, str(log_dir), exp_name, wandb_kwargs=wandb_kwargs)
 
 
-def log_run(logger, config: dict, metrics: dict, media: dict[str, Path] | None = None) -> None:
-    """Config, scalar metrics and media files (PNG plots, GIFs) of a run to a logger (None: nothing)."""
-    if logger is None:
-        return
-    logger.log_hparams({k: json.dumps(v) if isinstance(v, (list, tuple, dict)) else v for k, v in config.items()})
+def flat_config(config: dict, prefix: str = "") -> dict:
+    """`config` as one level of loggable values: nested dicts as dotted keys, lists and tuples as JSON."""
+    flat = {}
+    for key, value in config.items():
+        if isinstance(value, dict):
+            flat.update(flat_config(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = json.dumps(value) if isinstance(value, (list, tuple)) else value
+    return flat
+
+
+def log_metrics(logger, metrics: dict, prefix: str, step: int | None = None) -> None:
+    """The scalar (int, float) entries of `metrics` as `prefix/name` at `step`; lists and intervals are skipped."""
     for name, value in metrics.items():
         if isinstance(value, (int, float)) and not isinstance(value, bool):
-            logger.log_scalar(f"eval/{name}", float(value))
-    for name, path in (media or {}).items():
+            logger.log_scalar(f"{prefix}/{name}", float(value), step=step)
+
+
+def log_media(logger, media: dict[str, Path], step: int | None = None) -> None:
+    """Media files (PNG plots, GIFs): to wandb as videos and images (captioned with `step`); a CSV log
+    records each file's path, the file staying in the run folder."""
+    for name, path in media.items():
         path = Path(path)
         if kind_of(logger) == "wandb":
             import wandb
 
-            item = wandb.Video(str(path), format="gif") if path.suffix == ".gif" else wandb.Image(str(path))
-            logger.experiment.log({name: item})
-        else:  # CSV: the file stays in the run folder, the log records where
-            logger.experiment.add_text(name, str(path))
+            caption = None if step is None else f"step {step}"
+            kind = functools.partial(wandb.Video, format="gif") if path.suffix == ".gif" else wandb.Image
+            logger.experiment.log({name: kind(str(path), caption=caption)})
+        else:
+            logger.experiment.add_text(name, str(path), global_step=step)
+
+
+def log_run(logger, config: dict, metrics: dict, media: dict[str, Path] | None = None) -> None:
+    """Config, scalar metrics and media files of a finished evaluation to a logger (None: nothing)."""
+    if logger is None:
+        return
+    logger.log_hparams(flat_config(config))
+    log_metrics(logger, metrics, "eval")
+    log_media(logger, media or {})
 
 
 def kind_of(logger) -> str:

@@ -58,6 +58,7 @@ def _one_line_error(capsys, command: str) -> str:
         (["train", "--data", "d", "--row", "beacon", "--out", "r", "--lr", "-1"], "--lr: must be > 0"),
         (["train", "--data", "d", "--row", "beacon", "--out", "r", "--seed", "-1"], "--seed: must be >= 0"),
         (["train", "--data", "d", "--row", "beacon", "--out", "r", "--steps", "2.5"], "expected an integer"),
+        (["train", "--data", "d", "--row", "beacon", "--out", "r", "--eval-every", "-1"], "--eval-every: must be >= 0"),
         (["eval", "--checkpoint", "c.pt", "--out", "e", "--seed", "-1"], "--seed: must be >= 0"),
         (["reproduce", "--domain", "stalk", "--out", "r", "--seed", "-1"], "--seed: must be >= 0"),
     ],
@@ -73,6 +74,8 @@ def test_bad_numbers_fail_when_parsed_in_one_line(argv, cause, capsys):
     "argv, cause",
     [
         (["train", "--data", "d", "--row", "nope", "--out", "r"], "unknown row 'nope'"),
+        (["train", "--data", "d", "--row", "beacon", "--out", "r", "--eval-episodes", "3"],
+         "add --eval-every STEPS"),
         (COLLECT[:3] + ["--demonstrator", "wizard", "--episodes", "1", "--out", "x"], "no demonstrator 'wizard'"),
         (["collect", "--domain", "door", "--demonstrator", "belief", "--episodes", "1", "--particles", "9"]
          + ["--out", "x"], "--particles sets the stalk's particle filter"),
@@ -261,6 +264,9 @@ def test_what_train_and_eval_write_is_a_run_of_ours(tmp_path):
         "eval/metrics.json",
         "eval/videos/beacon_episode0.gif",
         "eval/eval_beacon/texts/hparams0.txt",
+        "videos/step500/beacon_episode0.gif",
+        "beacon_seed0/scalars/rollout/success_rate.csv",
+        "beacon_seed0/texts/rollout_video0500.txt",
         "wandb/run-1/x.log",
     ):
         (run / name).parent.mkdir(parents=True, exist_ok=True)

@@ -5,7 +5,6 @@ import json
 
 import pytest
 
-import beacon_rl.tasks.eval_stack as eval_stack
 from beacon_rl.experiments.collect import collect
 from beacon_rl.experiments.evaluate import ENV_STREAM, FILTER_STREAM, evaluate_policy
 from beacon_rl.experiments.training import RolloutSelection, train_row, validation_seed
@@ -15,20 +14,6 @@ from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 
 TINY = {"steps": 4, "batch_size": 8, "down_dims": (8, 16), "sampler": "ddim", "num_inference_steps": 2}
 TEST_SEED = 0
-
-
-@pytest.fixture
-def seeds_used(monkeypatch):
-    """Every eval stack's env and filter seeds (one per env each), as one tuple per stack built."""
-    used = []
-    build = eval_stack.make_recording_env
-
-    def spy(domain, num_envs, config, seed, filter_seed=0, *args):
-        used.append(tuple(v for seeds in (seed, filter_seed) for v in ([seeds] if isinstance(seeds, int) else seeds)))
-        return build(domain, num_envs, config, seed, filter_seed, *args)
-
-    monkeypatch.setattr(eval_stack, "make_recording_env", spy)
-    return used
 
 
 def test_selection_evaluates_candidates_on_validation_seeds_only(tmp_path, seeds_used):
