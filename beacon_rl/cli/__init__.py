@@ -34,6 +34,7 @@ COMMANDS = {
     "train": "beacon_rl.cli.train",
     "eval": "beacon_rl.cli.eval",
     "reproduce": "beacon_rl.cli.reproduce",
+    "export": "beacon_rl.cli.export",
 }
 USER_ERROR, INTERRUPTED = 2, 130
 

@@ -214,3 +214,23 @@ def select_candidate(trainer: DiffusionTrainer, row: RowSpec, selection: Rollout
         log["selected_step"] = step
     log["candidates"].append({"step": step, "success_rate": rate, "episodes": selection.episodes})
     write_json(out / SELECTION_LOG, log)
+
+
+def selection_rule(checkpoint: Path, state: dict) -> str:
+    """How a run folder's checkpoint (`state`: its read_checkpoint) was chosen, in words (a shipped file's
+    provenance): selected.pt by its selection.json, best.pt by the lowest validation loss, latest.pt as the
+    last step trained."""
+    steps = state["trainer_config"]["steps"]
+    if checkpoint.name == SELECTED:
+        log_path = checkpoint.parent / SELECTION_LOG
+        if not log_path.is_file():
+            raise UserError(f"no {SELECTION_LOG} beside {checkpoint}: cannot tell how it was selected")
+        log = json.loads(log_path.read_text())
+        rates = ", ".join(f"{c['success_rate']:.0%} at step {c['step']}" for c in log["candidates"])
+        episodes = log["candidates"][-1]["episodes"]
+        return f"highest success on {episodes} validation episodes of a {steps}-step run ({rates})"
+    if checkpoint.name == "best.pt":
+        return f"lowest validation diffusion loss of a {steps}-step run"
+    if checkpoint.name == "latest.pt":
+        return f"the last step trained of a {steps}-step run"
+    raise UserError(f"{checkpoint}: cannot tell how it was chosen; export a run's {SELECTED}, best.pt or latest.pt")

@@ -123,12 +123,15 @@ def load_policy(
     return policy.eval().requires_grad_(False)
 
 
-def export_policy(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
+def export_policy(src: str | os.PathLike, dst: str | os.PathLike, provenance: dict | None = None) -> Path:
     """A slim evaluation-only copy of a checkpoint: EMA weights (with the fitted normalizers), the
     configs, row, step and dataset manifest; no optimizer or RNG state, so it cannot be resumed.
-    `load_policy` reads it like any checkpoint."""
+    `provenance` (where a shipped file came from: `beacon export`) is stored as is. `load_policy` reads
+    it like any checkpoint; the same source and provenance give the same bytes."""
     state = read_checkpoint(src)
     slim = {key: state[key] for key in ("policy_config", "trainer_config", "manifest", "row", "step")}
     slim["ema"] = {"model": state["ema"]["model"]}
     slim["exported_from"] = str(src)
+    if provenance is not None:
+        slim["provenance"] = provenance
     return save_checkpoint(dst, slim)
