@@ -1,7 +1,7 @@
 """The showcase of `beacon demo`: the shipped pretrained BEACON policy of a domain, evaluated on a batch of episodes.
 
-The checkpoints under beacon_rl/pretrained/ were made by `beacon reproduce` and exported with
-`beacon_rl.trainers.checkpoint.export_policy` (the commands are in beacon_rl/pretrained/README.md).
+The checkpoints under beacon_rl/pretrained/ were made by `beacon reproduce`; the next ones are written by
+`beacon export` (the commands are in beacon_rl/pretrained/README.md).
 """
 
 from __future__ import annotations
