@@ -160,36 +160,54 @@ def train_row(
     if selection is not None and (out / SELECTION_LOG).exists():
         log = json.loads((out / SELECTION_LOG).read_text())
     done = {c["step"] for c in log["candidates"]}
+    summary = None
     for step in sorted({*candidates, *logged}):
         # a candidate evaluated before an interruption, or trained past, is not evaluated again
         select = step in candidates and step not in done and step >= trainer.step
         if not select and step not in logged:
             continue
-        trainer.fit(stop_at=step, progress=progress)
+        summary = trainer.fit(stop_at=step, progress=progress)
         if step in logged:
             log_rollouts(trainer, row, rollouts, progress)
         if select:
             select_candidate(trainer, row, selection, log, progress)
     if selection is not None:
         return out / SELECTED
-    summary = trainer.fit(stop_at=stop_at, progress=progress)
+    if summary is None or trainer.step < end:
+        summary = trainer.fit(stop_at=stop_at, progress=progress)
     if on_end is not None:
         on_end(summary)
     return out / "latest.pt"
 
 
+def evaluate_latest(trainer: DiffusionTrainer, row: RowSpec, episodes: int, seed: int, config, num_envs: int, **kw):
+    """The evaluation of the checkpoint just saved (out/latest.pt) on `episodes` episodes of `seed` of the base
+    env `config` (None: the domain's), with the stalk filter its demonstrations were recorded with; `kw` goes
+    to evaluate_policy (showcase, progress)."""
+    policy = load_policy(trainer.out_dir / "latest.pt", row=row.name)
+    return evaluate_policy(
+        row, policy, episodes, seed, config, num_envs=min(num_envs, episodes),
+        **checkpoint_filter({"manifest": trainer.dataset.manifest}), **kw,
+    )  # fmt: skip
+
+
 def log_rollouts(trainer: DiffusionTrainer, row: RowSpec, rollouts: TrainingRollouts, progress: bool) -> dict:
-    """Evaluate the checkpoint just saved (out/latest.pt) and log its metrics and GIFs at its step; the torch
-    RNG is forked, so training goes on as if nothing ran."""
-    out, step = trainer.out_dir, trainer.step
+    """Evaluate the checkpoint just saved and log its metrics and GIFs at its step; the torch RNG is forked,
+    so training goes on as if nothing ran."""
+    step, seed = trainer.step, rollout_seed(trainer.config.seed)
     config = env_config(row.domain) if rollouts.config is None else rollouts.config
     with torch.random.fork_rng(devices=[]):
-        ev = evaluate_policy(
-            row, load_policy(out / "latest.pt", row=row.name), rollouts.episodes, rollout_seed(trainer.config.seed),
-            config, num_envs=min(rollouts.num_envs, rollouts.episodes), showcase=rollouts.videos, progress=progress,
-            **checkpoint_filter({"manifest": trainer.dataset.manifest}),
-        )  # fmt: skip
-        videos = save_videos(row, ev.showcase, out / "videos" / f"step{step}", config, progress=progress)
+        ev = evaluate_latest(
+            trainer,
+            row,
+            rollouts.episodes,
+            seed,
+            config,
+            rollouts.num_envs,
+            showcase=rollouts.videos,
+            progress=progress,
+        )
+        videos = save_videos(row, ev.showcase, trainer.out_dir / "videos" / f"step{step}", config, progress=progress)
     rate = ev.metrics["success_rate"]
     print(f"step {step}: rollouts {rate:.0%} success over {rollouts.episodes} episodes", file=sys.stderr)
     if trainer.logger is not None:
@@ -201,19 +219,16 @@ def log_rollouts(trainer: DiffusionTrainer, row: RowSpec, rollouts: TrainingRoll
 def select_candidate(trainer: DiffusionTrainer, row: RowSpec, selection: RolloutSelection, log: dict, progress: bool):
     """Evaluate the checkpoint just saved on the validation episodes; keep it as selected.pt when it succeeds
     at least as often as every earlier candidate; `log` (out/selection.json) records it."""
-    out, step = trainer.out_dir, trainer.step
-    config = env_config(row.domain) if selection.config is None else selection.config
-    ev = evaluate_policy(
-        row, load_policy(out / "latest.pt", row=row.name), selection.episodes, validation_seed(selection.seed),
-        config, num_envs=min(selection.num_envs, selection.episodes), progress=progress,
-        **checkpoint_filter({"manifest": trainer.dataset.manifest}),
-    )  # fmt: skip
+    seed = validation_seed(selection.seed)
+    ev = evaluate_latest(
+        trainer, row, selection.episodes, seed, selection.config, selection.num_envs, progress=progress
+    )
     rate = ev.metrics["success_rate"]
     if not log["candidates"] or rate >= max(c["success_rate"] for c in log["candidates"]):
-        export_policy(out / "latest.pt", out / SELECTED)
-        log["selected_step"] = step
-    log["candidates"].append({"step": step, "success_rate": rate, "episodes": selection.episodes})
-    write_json(out / SELECTION_LOG, log)
+        export_policy(trainer.out_dir / "latest.pt", trainer.out_dir / SELECTED)
+        log["selected_step"] = trainer.step
+    log["candidates"].append({"step": trainer.step, "success_rate": rate, "episodes": selection.episodes})
+    write_json(trainer.out_dir / SELECTION_LOG, log)
 
 
 def selection_rule(checkpoint: Path, state: dict) -> str:

@@ -3,6 +3,7 @@ stream, and invisible to the training itself (the same weights, resumed or not).
 
 import dataclasses
 import functools
+import json
 
 import pytest
 import torch
@@ -66,6 +67,7 @@ def test_beacon_train_logs_config_rollouts_and_finishes(tmp_path, door_dataset, 
     argv += ["--batch-size", "8", "--down-dims", "8", "16", "--no-progress"]
     argv += ["--eval-every", "2", "--eval-episodes", "1"]
     assert cli.main(argv) == 0
+    assert json.loads((out / "train_summary.json").read_text())["loss"] is not None  # its last step was logged
     hparams = (out / "PTHB_seed0" / "texts" / "hparams0.txt").read_text().splitlines()
     assert {"row: PTHB", "trainer.steps: 2", "policy.down_dims: [8, 16]", "eval_every: 2"} <= set(hparams)
     assert (out / "PTHB_seed0" / "scalars" / "rollout" / "success_rate.csv").read_text().startswith("2,")
