@@ -22,10 +22,6 @@ SHORT_DOOR = dataclasses.replace(env_config("door"), max_steps=6)
 ROLLOUTS = TrainingRollouts(every=2, episodes=2, config=SHORT_DOOR, num_envs=2)
 
 
-def _weights(path):
-    return read_checkpoint(path)["ema"]["model"]
-
-
 def test_rollouts_log_at_their_steps_and_leave_training_bit_exact(tmp_path, door_dataset, seeds_used):
     data = door_dataset[0]
     train_row(ROWS["PTHB"], data, tmp_path / "plain", TINY, progress=False)
@@ -34,10 +30,15 @@ def test_rollouts_log_at_their_steps_and_leave_training_bit_exact(tmp_path, door
     train_row(ROWS["PTHB"], data, tmp_path / "logged", TINY, logger=logger, progress=False, rollouts=ROLLOUTS)
     train_row(ROWS["PTHB"], data, tmp_path / "cut", TINY, progress=False, rollouts=ROLLOUTS, stop_at=3)
     train_row(ROWS["PTHB"], data, tmp_path / "cut", TINY, progress=False, rollouts=ROLLOUTS)  # resumed at 3
-    plain = _weights(tmp_path / "plain" / "latest.pt")
+    plain = read_checkpoint(tmp_path / "plain" / "latest.pt")
     for run in ("logged", "cut"):
-        for name, value in _weights(tmp_path / run / "latest.pt").items():
-            assert torch.equal(value, plain[name]), (run, name)
+        state = read_checkpoint(tmp_path / run / "latest.pt")
+        for name, value in state["ema"]["model"].items():
+            assert torch.equal(value, plain["ema"]["model"][name]), (run, name)
+        # building the evaluated policy draws from torch's global RNG: forked, so the resumable state is the same
+        assert torch.equal(state["rng"]["torch"], plain["rng"]["torch"]) and torch.equal(
+            state["rng"]["train"], plain["rng"]["train"]
+        )
     scalars = tmp_path / "logged" / "run" / "scalars" / "rollout"
     assert [line.split(",")[0] for line in (scalars / "success_rate.csv").read_text().splitlines()] == ["2", "4"]
     assert (scalars / "n_grasp_mean.csv").exists()  # the task's metrics beside the success rate
