@@ -134,8 +134,7 @@ PRESETS = {
         selection_episodes=20,
     ),
     # the short check: 100 demos, 1500 steps at batch 128 with the default U-Net, 20 episodes, 200 particles,
-    # DDIM-10; 1 seed, the last checkpoint (no validation rollouts). 20 demos at batch 64 with a small U-Net
-    # trained no row but the privileged one to any success (docs/results.md)
+    # DDIM-10; 1 seed, the last checkpoint (no validation rollouts)
     "quick": Preset(
         demos=100,
         episodes=20,

@@ -69,8 +69,9 @@ ROWS = (
     RowSpec("beacon_paper_likelihood", "stalk", (GRIPPER, CONTACT, G_GAUSSIAN), "stalk_belief_mixed_paper",
             "BEACON, the paper's eq. 1 filter in training and test"),
 )  # fmt: skip
-# the test protocol of `beacon reproduce`: k drawn per episode in [0, 1], the same episodes for every row (the
-# paper does not state its test k; its figures match this one: docs/results.md); every row also at k = 1
+# the test protocol of `beacon reproduce`: k drawn per episode in [0, 1], the same episodes for every row; every
+# row also at k = 1. The paper does not state its test k; its BEACON row (80% SR, 100% insertion, 139 steps)
+# matches the shipped BEACON at k ~ U[0, 1] (82%, 95%, 165 steps on 100 episodes), not at k = 1 (68%)
 TEST_K = "0:1"
 
 # recorded besides the rows' inputs: what the demonstrators and the analyses read
