@@ -230,7 +230,8 @@ def _initial(row_name, seed):
 
     row, config = ROWS[row_name], env_config("stalk", 1.0)
     obs_dim = make_row_env(row, 1, config, 0, particles=8).observation_spec["observation"].shape[-1]
-    shapes = SimpleNamespace(config=SimpleNamespace(obs_dim=obs_dim, obs_horizon=2, pred_horizon=4, action_dim=4))
+    config_only = SimpleNamespace(obs_dim=obs_dim, obs_horizon=2, pred_horizon=4, action_dim=4)
+    shapes = SimpleNamespace(config=config_only, parameters=lambda: iter([torch.zeros(1)]))  # a CPU policy's shapes
     make_env = eval_env_factory(row, shapes, config, particles=32)
     seeds = [[derive_seed(seed, i, stream) for i in range(3)] for stream in (ENV_STREAM, FILTER_STREAM, NOISE_STREAM)]
     td = make_env(*seeds).reset()

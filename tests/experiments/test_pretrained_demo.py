@@ -27,7 +27,9 @@ def test_demo_runs_the_pretrained_door_policy(tmp_path, capsys):
     from beacon_rl.cli import demo
 
     (tmp_path / "PTHB_episode3.gif").write_bytes(b"GIF89a")  # left by an earlier run with --videos 4
-    args = argparse.Namespace(domain="door", envs=4, seed=0, out=str(tmp_path), videos=1, probe=False, train=False)
+    args = argparse.Namespace(
+        domain="door", envs=4, seed=0, out=str(tmp_path), videos=1, probe=False, train=False, device="cpu"
+    )
     assert demo.run(args) == 0
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["episodes"] == 4
