@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--stalk-demonstrator",
         choices=STALK_BELIEF_DEMONSTRATORS,
         default=None,
-        help="who records the stalk belief demos (default: belief, the phase machine)",
+        help="who records the stalk belief demos (default: belief_untimed, the phase machine without a step budget)",
     )
     parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--logger", choices=LOGGERS, default="csv")

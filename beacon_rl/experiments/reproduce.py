@@ -75,7 +75,9 @@ PAIRED_ROWS = {
     "stalk": (("beacon", "belief_k1"), ("beacon", "init_estimate")),
     "door": (("PTHB", "PTH"), ("PTHB", "P")),
 }
-STALK_BELIEF_DEMONSTRATORS = ("belief", "belief_markov")  # the phase machine, the Markovian one
+# the phase machine committing on its belief alone (the default), the same with a hidden step budget (the runs
+# before it), the Markovian one
+STALK_BELIEF_DEMONSTRATORS = ("belief_untimed", "belief", "belief_markov")
 
 
 @dataclass(frozen=True)
@@ -98,7 +100,7 @@ class Preset:
     showcase: int = 2
     eval_max_steps: int | None = None
     keep_failed: bool = False
-    stalk_demonstrator: str = "belief"
+    stalk_demonstrator: str = STALK_BELIEF_DEMONSTRATORS[0]
     seeds: int = 1
     selection_episodes: int = 0
     selection_candidates: int = 3

@@ -16,6 +16,12 @@ def _stalk_belief(config, seed: int):
     return BeliefStalkExpert(config, seed=seed)
 
 
+def _stalk_belief_untimed(config, seed: int):
+    from beacon_rl.experts.stalk_belief import UNTIMED_COMMIT, BeliefStalkExpert
+
+    return BeliefStalkExpert(config, seed=seed, **UNTIMED_COMMIT)
+
+
 def _stalk_belief_markov(config, seed: int):
     from beacon_rl.experts.stalk_belief_markov import MarkovianBeliefStalkExpert
 
@@ -41,7 +47,8 @@ def _door_oracle(config, seed: int):
 
 
 DEMONSTRATORS = {
-    ("stalk", "belief"): _stalk_belief,
+    ("stalk", "belief"): _stalk_belief,  # commits on its thresholds or at 300 steps, a count no policy reads
+    ("stalk", "belief_untimed"): _stalk_belief_untimed,  # on its thresholds alone: the belief sets' recorder
     ("stalk", "belief_markov"): _stalk_belief_markov,
     ("stalk", "privileged"): _stalk_privileged,
     ("door", "belief"): _door_belief,

@@ -7,9 +7,11 @@ align with the belief mean's side normal, advance until a contact, back off a li
 slide along the axis both ways until each finger's inner side meets an end of the stalk
 (the two ends give the midpoint), then retreat and re-align with the updated belief. The
 probes' directions follow the belief, so each cycle approaches from a new angle. Once the
-belief's std along the axis, across it (depth) and of phi are all under thresholds, or when
-the step budget is spent, it commits: the straight insertion on the belief mean. The first
-slide's side is drawn per episode from the seed (both orders are valid demonstrations).
+belief's std along the axis, across it (depth) and of phi are all under thresholds, or (demonstrator
+`belief` only) when its step budget is spent, it commits: the straight insertion on the belief mean.
+Demonstrator `belief_untimed` (UNTIMED_COMMIT) has no step budget, so its deploy is a function of the
+belief a policy reads. The first slide's side is drawn per episode from the seed (both orders are
+valid demonstrations).
 The phase machine's per-env state is carried in the TensorDict under ("expert", ...) (policy_state.py).
 """
 
@@ -38,6 +40,10 @@ from beacon_rl.experts.stalk_control import (
 )
 
 STATES_KEY, WEIGHTS_KEY = ("particles", "states"), ("particles", "weights")
+
+# the commit rule of `belief_untimed`: the belief's thresholds alone, the angle's loosened from 4 to 8 deg so that
+# short, thick stalks (whose angle the probes barely reveal) still commit; no step budget (docs/design.md)
+UNTIMED_COMMIT = {"commit_after": None, "max_std_phi_deg": 8.0}
 
 ALIGN, ADVANCE, BACKOFF, SLIDE, RETREAT, COMMIT = range(6)  # phases
 PALM_SLIDE, TIP_LEFT, TILT_POS, TIP_RIGHT, TILT_NEG = range(5)  # probe kinds
@@ -100,7 +106,7 @@ class BeliefStalkExpert(PolicyState, TensorDictModuleBase):
     std_along < `max_std_along` cm, std_across < `max_std_depth` cm and std_phi <
     `max_std_phi_deg`, chosen well inside the success thresholds (1.5 cm, 15 deg) so that a
     2-3 sigma error still succeeds; `commit_after` steps force a commit on the mean (None: never,
-    so a policy that cannot see the step count is not asked to imitate a commit it triggers).
+    so a policy that cannot see the step count is not asked to imitate a commit it triggers; UNTIMED_COMMIT).
     """
 
     def __init__(

@@ -191,10 +191,8 @@ def test_every_registered_demonstrator_builds_for_its_domain():
     from beacon_rl.experts import DEMONSTRATORS, demonstrator_names, make_demonstrator
     from beacon_rl.tasks import env_config
 
-    assert demonstrator_names("stalk") == ["belief", "belief_markov", "privileged"] and demonstrator_names("door") == [
-        "belief",
-        "oracle",
-    ]
+    assert demonstrator_names("stalk") == ["belief", "belief_markov", "belief_untimed", "privileged"]
+    assert demonstrator_names("door") == ["belief", "oracle"]
     for domain, name in DEMONSTRATORS:
         policy = make_demonstrator(domain, name, env_config(domain), seed=0)
         assert "action" in policy.out_keys, (domain, name)

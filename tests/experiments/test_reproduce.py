@@ -74,7 +74,7 @@ def test_reproduce_options_are_checked(tmp_path):
         build_parser().parse_args(["reproduce", "--domain", "stalk", "--out", str(tmp_path), "--demos", "0"])
     name, preset = preset_from_args(argparse.Namespace(demos=3, **options))
     assert name == "quick+overrides" and preset.demos == 3 and preset.training == PRESETS["quick"].training
-    assert preset.stalk_demonstrator == "belief"
+    assert preset.stalk_demonstrator == "belief_untimed"
     _, steps = preset_from_args(argparse.Namespace(demos=None, **{**options, "steps": 7}))
     assert steps.training == {**PRESETS["quick"].training, "steps": 7}
     _, markov = preset_from_args(argparse.Namespace(demos=None, **{**options, "stalk_demonstrator": "belief_markov"}))

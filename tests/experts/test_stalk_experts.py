@@ -7,6 +7,7 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.modules import get_primers_from_module
 
 from beacon_rl.envs.stalk_align import StalkAlignConfig, StalkAlignEnv, encode_stalk
+from beacon_rl.experts import make_demonstrator
 from beacon_rl.experts.stalk_belief import BeliefStalkExpert, belief_moments
 from beacon_rl.experts.stalk_belief_markov import MISS_DEPTH, MarkovianBeliefStalkExpert, end_extents, first_touch
 from beacon_rl.experts.stalk_control import insertion_action, move_towards
@@ -194,6 +195,40 @@ def test_belief_expert_reinitialises_the_rows_that_start():
     after = expert(td)["next", "expert"]
     assert after["steps"].tolist() == [1, 31, 31, 31]
     assert not after["committed"][0]
+
+
+def test_the_untimed_commit_rule_reads_the_belief_alone():
+    """Both rules need std along < 0.4 cm and across < 1 cm; the angle's std must be under 4 deg (belief) or
+    8 deg (belief_untimed); at 300 steps `belief` commits whatever its belief, `belief_untimed` never does."""
+    config = StalkAlignConfig(k=1.0)
+    timed = make_demonstrator("stalk", "belief", config)
+    untimed = make_demonstrator("stalk", "belief_untimed", config)
+    # per env two equally weighted particles on one midpoint (std along = across = 0), axes at +-spread:
+    # std_phi = spread exactly (test_belief_moments_hand_computed)
+    spreads = [3.0, 6.0, 10.0]
+    phi = torch.tensor([[math.radians(s), -math.radians(s)] for s in spreads])
+    states = encode_stalk(torch.tensor([0.0, 20.0]).expand(3, 2, 2), torch.full((3, 2), 2.0), phi, torch.ones(3, 2))
+
+    def committed(expert, steps):
+        td = TensorDict(
+            {
+                "gripper": torch.tensor([[0.0, 0.0, 0.0, 1.0]]).expand(3, 4),  # far below, facing +y
+                "contact": torch.full((3, 1), -1.0),
+                "is_init": torch.tensor([[steps == 0]]).expand(3, 1),
+                ("particles", "states"): states,
+                ("particles", "weights"): torch.full((3, 2), 0.5),
+                **{("expert", name): spec.zero((3,)) for name, spec in expert.state_spec.items()},
+            },
+            batch_size=[3],
+        )
+        td["expert", "steps"] = torch.full((3,), steps)
+        return expert(td)["next", "expert", "committed"].tolist()
+
+    assert committed(timed, steps=0) == [True, False, False]
+    assert committed(untimed, steps=0) == [True, True, False]
+    assert committed(timed, steps=300) == [True, True, True]
+    assert committed(untimed, steps=300) == [True, True, False]
+    assert committed(untimed, steps=399) == [True, True, False]
 
 
 def test_belief_expert_errors():
