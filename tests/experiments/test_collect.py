@@ -192,7 +192,7 @@ def test_every_registered_demonstrator_builds_for_its_domain():
     from beacon_rl.tasks import env_config, get_task, make_demonstrator
 
     stalk, door = get_task("stalk"), get_task("door")
-    assert sorted(stalk.demonstrators) == ["belief", "belief_markov", "privileged"]
+    assert sorted(stalk.demonstrators) == ["belief", "belief_markov", "belief_untimed", "privileged"]
     assert sorted(door.demonstrators) == ["belief", "oracle"]
     for task in (stalk, door):
         for name in task.demonstrators:

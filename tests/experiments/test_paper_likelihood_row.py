@@ -86,5 +86,6 @@ def test_only_the_full_reproduction_runs_the_row_with_its_own_demos_and_demonstr
     assert stages["demos_stalk_belief_mixed_paper"].kwargs["name"] == "stalk_belief_mixed_paper"
     assert stages[f"train_{ROW}_seed0"].inputs == {"demos": "demos_stalk_belief_mixed_paper"}
     for tag in ("", "_k1"):  # its demonstrator reads the paper filter's belief, apart from BEACON's
-        assert stages[f"row{tag}_{ROW}"].inputs["demonstrator"] == f"demonstrator{tag}_belief_paper"
-        assert stages[f"row{tag}_beacon"].inputs["demonstrator"] == f"demonstrator{tag}_belief"
+        recorder = PRESETS["full"].stalk_demonstrator  # who records the belief sets
+        assert stages[f"row{tag}_{ROW}"].inputs["demonstrator"] == f"demonstrator{tag}_{recorder}_paper"
+        assert stages[f"row{tag}_beacon"].inputs["demonstrator"] == f"demonstrator{tag}_{recorder}"
