@@ -6,6 +6,14 @@ numbers the episodes 0..E-1 in order and `"step"` counts steps within each. The 
 what is needed to trust the folder on load: format version, domain, demonstrator, seed, k,
 counts, the key shapes and a checksum of the stored bytes.
 
+Where each step comes from (format version 2): `"round"` is the data-aggregation round that recorded
+its episode (0: the demonstrations; r >= 1: round r of `beacon dagger`) and `"source"` is SOURCES's
+code of who acted (DEMONSTRATION: the demonstrator, "action" is what it did, up to DART noise;
+RELABELLED: the learner acted and "action" is the label the demonstrator gave, "executed_action"
+what ran). The manifest's "rounds" counts the episodes and steps of each (round, source), computed
+from those keys at every write. Version 1 folders (no such keys: demonstrations only) still load,
+as round 0 demonstrations.
+
 Datasets are shared, so loading one never runs code: `load_dataset` reads the raw memmap files
 the manifest lists (no unpickling, no TensorDict.load_memmap, which unpickles non-tensor leaves)
 and refuses, naming the cause, any entry a dataset does not hold: a link, a file that is not a
@@ -35,7 +43,11 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from beacon_rl.files import UserError, check_output_folder, to_json
 
 FORMAT = "beacon_rl.demos"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READ_VERSIONS = (1, 2)  # version 1: no "round" / "source" keys (every step a round-0 demonstration)
+SOURCES = {"demonstration": 0, "relabelled": 1}  # the per-step "source" codes
+DEMONSTRATION, RELABELLED = SOURCES["demonstration"], SOURCES["relabelled"]
+_PROVENANCE = ("round", "source")  # the per-step keys of version 2
 MANIFEST = "manifest.json"
 TORCHRL_PICKLE = "prefetch.pkl"  # written by TorchRL's ReplayBuffer.dumps; never read, never kept
 _TOP_FILES = {MANIFEST, "buffer_metadata.json", "writer/metadata.json", "storage/storage_metadata.json"}
@@ -134,7 +146,8 @@ def _key_files(folder: Path, manifest: dict) -> dict[str, tuple[Path, torch.dtyp
         ):
             raise DatasetError(f"{folder / MANIFEST}: key {name!r} has an invalid shape {shape!r}")
         files[name] = (_key_path(folder, name), dtype, shape)
-    for name in ("episode", "step"):  # the numbering every reader relies on
+    numbering = ("episode", "step", *(_PROVENANCE if manifest["format_version"] >= 2 else ()))
+    for name in numbering:  # the numbering (and provenance) every reader relies on
         if manifest["keys"].get(name) != {"shape": [], "dtype": "int64"}:
             raise DatasetError(
                 f"{folder / MANIFEST}: key {name!r} must be one int64 per step, got {manifest['keys'].get(name)!r}"
@@ -157,7 +170,8 @@ def _check_sizes(folder: Path, manifest: dict) -> None:
 
 
 def concat_episodes(episodes: list[TensorDictBase], first_episode: int = 0) -> TensorDictBase:
-    """Stack episodes ([T_i] each) into one [sum T_i] TensorDict with "episode" and "step" keys."""
+    """Stack episodes ([T_i] each) into one [sum T_i] TensorDict with "episode" and "step" keys, and "round"
+    and "source" where an episode lacks them (round 0, DEMONSTRATION: a recorded demonstration)."""
     if not episodes:
         raise DatasetError("no episodes to write")
     parts = []
@@ -166,8 +180,23 @@ def concat_episodes(episodes: list[TensorDictBase], first_episode: int = 0) -> T
         n = ep.shape[0]
         ep["episode"] = torch.full((n,), first_episode + i, dtype=torch.int64)
         ep["step"] = torch.arange(n, dtype=torch.int64)
+        for name in _PROVENANCE:
+            if name not in ep.keys():
+                ep[name] = torch.zeros(n, dtype=torch.int64)
         parts.append(ep)
     return torch.cat(parts, 0)
+
+
+def round_counts(steps: TensorDictBase) -> list[dict]:
+    """Per round (ascending): its episodes and its steps of each source, from the per-step keys."""
+    rounds, source, episode = steps.get("round"), steps.get("source"), steps.get("episode")
+    counts = []
+    for r in torch.unique(rounds).tolist():
+        mine = rounds == r
+        entry = {"round": int(r), "episodes": int(torch.unique(episode[mine]).numel())}
+        entry.update({f"{name}_steps": int((mine & (source == code)).sum()) for name, code in SOURCES.items()})
+        counts.append(entry)
+    return counts
 
 
 def check_dataset_output(folder: str | os.PathLike, replace: bool = False, option: str = "--out") -> Path:
@@ -263,6 +292,9 @@ def write_dataset(
         old = old.to_tensordict()
         if set(old.keys(True, True)) != set(steps.keys(True, True)):
             raise DatasetError(f"{folder}: the new episodes have other keys than the stored ones")
+        changed = [_key_name(k) for k, v in steps.items(True, True) if v.dtype != old.get(k).dtype]
+        if changed:
+            raise DatasetError(f"{folder}: the new episodes store {', '.join(changed)} with other dtypes")
         steps = torch.cat([old, steps], 0)
     folder.parent.mkdir(parents=True, exist_ok=True)
     _check_free_space(folder, steps)
@@ -279,10 +311,11 @@ def write_dataset(
         (partial / TORCHRL_PICKLE).unlink(missing_ok=True)  # nothing a dataset needs lives in a pickle
         keys = _key_shapes(steps)
         manifest = {
-            "format": FORMAT,
-            "format_version": FORMAT_VERSION,
             **(old_manifest or {}),
             **info,
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "rounds": round_counts(steps),
             "episodes": int(steps["episode"].max()) + 1,
             "steps": int(steps.shape[0]),
             "keys": keys,
@@ -333,10 +366,10 @@ def read_manifest(folder: str | os.PathLike) -> dict:
         raise DatasetError(f"{path} nests its JSON too deeply to be a manifest") from err
     if not isinstance(manifest, dict):
         raise DatasetError(f"{path} holds a JSON {type(manifest).__name__}, not a manifest object")
-    if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
+    if manifest.get("format") != FORMAT or manifest.get("format_version") not in READ_VERSIONS:
         raise DatasetError(
             f"{path} has format {manifest.get('format')!r} version {manifest.get('format_version')!r}; "
-            f"this beacon_rl reads {FORMAT!r} version {FORMAT_VERSION}"
+            f"this beacon_rl reads {FORMAT!r} versions {', '.join(map(str, READ_VERSIONS))}"
         )
     wrong = [
         f"{field} ({kind.__name__})"
@@ -374,6 +407,9 @@ def load_dataset(folder: str | os.PathLike, verify: bool = True) -> tuple[Tensor
     steps = TensorDict(batch_size=[manifest["steps"]])
     for name, (path, dtype, shape) in _key_files(folder, manifest).items():
         steps.set(tuple(name.split("/")), MemoryMappedTensor.from_filename(path, dtype, [manifest["steps"], *shape]))
+    if manifest["format_version"] == 1:  # demonstrations only: every step of round 0, the demonstrator's
+        for name in _PROVENANCE:
+            steps.set(name, torch.zeros(manifest["steps"], dtype=torch.int64))
     _check_numbering(folder, steps, manifest)
     return steps, manifest
 
@@ -392,6 +428,11 @@ def _check_numbering(folder: Path, steps: TensorDictBase, manifest: dict) -> Non
         raise DatasetError(
             f"{folder}: the manifest records {manifest['episodes']} episodes, the steps hold {int(episode[-1]) + 1}"
         )
+    rounds, source = steps.get("round"), steps.get("source")
+    if bool((rounds < 0).any()) or not torch.equal(rounds, rounds[first]):
+        raise DatasetError(f"{folder}: the round ids are negative or change within an episode")
+    if not bool(torch.isin(source, torch.tensor(list(SOURCES.values()))).all()):
+        raise DatasetError(f"{folder}: a step's source is none of {SOURCES}")
 
 
 def episode_bounds(episode: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -405,10 +446,13 @@ def episode_bounds(episode: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 __all__ = [
+    "DEMONSTRATION",
     "DatasetError",
     "FORMAT",
     "FORMAT_VERSION",
     "MANIFEST",
+    "RELABELLED",
+    "SOURCES",
     "check_dataset_output",
     "concat_episodes",
     "destination_state",
@@ -416,5 +460,6 @@ __all__ = [
     "is_dataset_folder",
     "load_dataset",
     "read_manifest",
+    "round_counts",
     "write_dataset",
 ]

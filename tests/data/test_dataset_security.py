@@ -182,6 +182,10 @@ def _zero_width(manifest):
         (None, {"episode": [0, 0, 10**12, 10**12]}, "episode ids do not number the episodes 0, 1, ... in order"),
         (None, {"step": [-3, -2, -1, 0]}, "step ids do not count 0, 1, ... within each episode"),
         (_set(("episodes",), 1000), {}, "the manifest records 1000 episodes, the steps hold 1"),
+        (None, {"source": [0, 0, 7, 0]}, "a step's source is none of"),
+        (None, {"round": [0, 1, 1, 1]}, "the round ids are negative or change within an episode"),
+        (None, {"round": [-1, -1, -1, -1]}, "the round ids are negative or change within an episode"),
+        (_set(("keys", "round", "dtype"), "float64"), {}, "key 'round' must be one int64 per step"),
     ],
 )  # fmt: skip
 def test_impossible_shapes_counts_and_numbering_are_refused(tmp_path, edit, columns, cause):

@@ -1,5 +1,6 @@
 """Dataset folders: round trip, padding of windows at episode ends, clear errors for broken folders."""
 
+import hashlib
 import json
 import logging
 import os
@@ -9,7 +10,15 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from beacon_rl.data.dataset_store import DatasetError, destination_state, load_dataset, read_manifest, write_dataset
+from beacon_rl.data.dataset_store import (
+    DEMONSTRATION,
+    RELABELLED,
+    DatasetError,
+    destination_state,
+    load_dataset,
+    read_manifest,
+    write_dataset,
+)
 from beacon_rl.data.row_dataset import RowDataset
 
 
@@ -52,6 +61,56 @@ def test_append_keeps_earlier_episodes(tmp_path):
     assert manifest["episodes"] == 2 and manifest["discarded"] == 3
     assert steps["episode"].tolist() == [0, 0, 0, 1, 1]
     assert not (tmp_path / "d.partial").exists() and not (tmp_path / "d.old").exists()
+
+
+def test_each_step_says_its_round_and_source_and_the_manifest_counts_them(tmp_path):
+    """Demonstrations are round 0 by default; a relabelled episode of round 1 keeps its per-step sources."""
+    write_dataset(tmp_path / "d", [_episode(3, 0)], INFO)
+    relabelled = _episode(4, 10)
+    relabelled["round"] = torch.ones(4, dtype=torch.int64)
+    relabelled["source"] = torch.tensor([DEMONSTRATION, RELABELLED, RELABELLED, DEMONSTRATION])
+    manifest = write_dataset(tmp_path / "d", [relabelled], INFO, append=True)
+    steps, _ = load_dataset(tmp_path / "d")
+    assert steps["round"].tolist() == [0, 0, 0, 1, 1, 1, 1]
+    assert steps["source"].tolist() == [0, 0, 0, 0, 1, 1, 0]
+    assert manifest["format_version"] == 2 and manifest["rounds"] == [
+        {"round": 0, "episodes": 1, "demonstration_steps": 3, "relabelled_steps": 0},
+        {"round": 1, "episodes": 1, "demonstration_steps": 2, "relabelled_steps": 2},
+    ]
+
+
+def _as_version_1(folder):
+    """Rewrite a dataset as format version 1 wrote it: no round or source keys, the checksum without them."""
+    manifest = json.loads((folder / "manifest.json").read_text())
+    for name in ("round", "source"):
+        (folder / "storage" / f"{name}.memmap").unlink()
+        del manifest["keys"][name]
+    del manifest["rounds"]
+    manifest["format_version"] = 1
+    digest = hashlib.sha256()
+    for path in sorted(folder / "storage" / f"{key}.memmap" for key in manifest["keys"]):
+        digest.update(str(path.relative_to(folder)).encode() + path.read_bytes())
+    manifest["checksum"] = digest.hexdigest()
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+
+
+def test_a_version_1_dataset_loads_as_round_0_demonstrations_and_appends_as_version_2(tmp_path):
+    write_dataset(tmp_path / "d", [_episode(3, 0), _episode(2, 5)], INFO)
+    _as_version_1(tmp_path / "d")
+    steps, manifest = load_dataset(tmp_path / "d")
+    assert manifest["format_version"] == 1 and "rounds" not in manifest  # the manifest as stored
+    assert steps["round"].tolist() == [0] * 5 and steps["source"].tolist() == [DEMONSTRATION] * 5
+    appended = write_dataset(tmp_path / "d", [_episode(1, 9)], INFO, append=True)
+    assert appended["format_version"] == 2 and appended["rounds"][0]["demonstration_steps"] == 6
+    assert load_dataset(tmp_path / "d")[0]["obs"][:, 0].tolist() == [0.0, 1.0, 2.0, 5.0, 6.0, 9.0]
+
+
+def test_appending_a_key_of_another_dtype_is_refused(tmp_path):
+    write_dataset(tmp_path / "d", [_episode(3, 0)], INFO)
+    other = _episode(2, 0)
+    other["contact"] = other["contact"].float()
+    with pytest.raises(DatasetError, match="store contact with other dtypes"):
+        write_dataset(tmp_path / "d", [other], INFO, append=True)
 
 
 def test_missing_folder_and_manifest(tmp_path):
