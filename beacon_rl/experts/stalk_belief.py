@@ -24,7 +24,7 @@ from torchrl.data import Unbounded
 
 from beacon_rl.envs.geometry import capsule_gripper_distance, gripper_segments, rotate, stalk_angle
 from beacon_rl.envs.stalk_align import StalkAlignConfig
-from beacon_rl.experts.policy_state import PolicyState
+from beacon_rl.experts.policy_state import STATE, PolicyState
 from beacon_rl.experts.stalk_control import (
     PRE_APPROACH_CLEARANCE,
     contact_label,
@@ -155,6 +155,28 @@ class BeliefStalkExpert(PolicyState, TensorDictModuleBase):
         fresh["side"], fresh["dir"], fresh["count"] = side, side, first
         return {k: torch.where(starts.view(-1, *[1] * (v.dim() - 1)), fresh[k], v) for k, v in state.items()}
 
+    # ----------------------------------------------------------- labelling
+    @staticmethod
+    def _slide_progress(phase: torch.Tensor, direction: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """[B] cm an action moves along the slide leg's direction in the SLIDE phase (0 elsewhere)."""
+        return (phase == SLIDE).to(action.dtype) * action[:, 1] * direction
+
+    def follow_executed(self, tensordict: TensorDictBase, own: torch.Tensor, executed: torch.Tensor) -> None:
+        """Make the state for t + 1 (written by forward, assuming its action `own` [B, 4] ran) follow the action
+        that ran, `executed`: the slide leg's travel counts the executed move. The rest of the state follows
+        the observations (contacts, the pose reached, the belief) or counts steps, whoever acts; rows whose
+        executed action is its own keep the state bit for bit."""
+        key = ("next", STATE, "travel")
+        phase = tensordict.get(("next", STATE, "phase")).reshape(-1)
+        direction = tensordict.get(("next", STATE, "dir")).reshape(-1)
+        travel = tensordict.get(key).reshape(-1)
+        own, executed = own.reshape(-1, 4), executed.reshape(-1, 4)
+        followed = (
+            travel - self._slide_progress(phase, direction, own) + self._slide_progress(phase, direction, executed)
+        )
+        same = (own[:, 1] == executed[:, 1]) | (phase != SLIDE)
+        tensordict.set(key, torch.where(same, travel, followed).reshape(tensordict.get(key).shape))
+
     # ----------------------------------------------------------- forward
     def _probe_kind(self, m: dict[str, torch.Tensor], count: torch.Tensor) -> torch.Tensor:
         """Next probe [B]: while phi is the widest relative to its threshold, the next of ANGLE_PROBES
@@ -266,7 +288,7 @@ class BeliefStalkExpert(PolicyState, TensorDictModuleBase):
         action = torch.where((nxt == COMMIT)[:, None], insert, action)
         action[:, 3] = torch.where(s["steps"] >= c.max_steps - 1, 1.0, action[:, 3])  # the last step deploys anyway
 
-        travel = travel + (nxt == SLIDE).float() * c.max_translation
+        travel = travel + self._slide_progress(nxt, direction, action)
         next_state = {
             "phase": nxt,
             "committed": committed,
