@@ -98,13 +98,15 @@ def train_row(
     stop_at: int | None = None,
     on_start: Callable[[DiffusionTrainer], None] | None = None,
     on_end: Callable[[dict], None] | None = None,
+    warm_start: Path | None = None,
 ) -> Path:
     """Train (or resume from out/latest.pt) the row's policy on the dataset folder `data`; returns the
     checkpoint to evaluate: out/selected.pt under a `selection` (log: out/selection.json), else latest.pt.
 
     Without a selection, `stop_at` stops after that step (keeping the schedule of `steps`) and
     on_end(summary) gets the trainer's summary. on_start(trainer) runs after the resume and the `stop_at`
-    check, before anything is written (`beacon train` opens its logger and writes its config there)."""
+    check, before anything is written (`beacon train` opens its logger and writes its config there).
+    `warm_start`: a checkpoint whose EMA weights a new run starts from (a fine-tune; a resumed run has them)."""
     if selection is not None and stop_at is not None:
         raise ValueError("stop_at stops a run without a selection; a selection stops at its candidates' steps")
     horizons = {k: overrides[k] for k in ("obs_horizon", "pred_horizon") if k in overrides}
@@ -113,6 +115,8 @@ def train_row(
     trainer = DiffusionTrainer(dataset, policy_config, trainer_config, out, logger)
     if (out / "latest.pt").exists():
         trainer.resume(out / "latest.pt")
+    elif warm_start is not None:
+        trainer.warm_start(warm_start)
     trainer.end_step(stop_at)  # a stop_at before the resumed step fails here, before any write
     if on_start is not None:
         on_start(trainer)

@@ -127,6 +127,7 @@ class DiffusionTrainer:
         self.generator = torch.Generator().manual_seed(config.seed)
         self.step = 0
         self.best_val_loss = math.inf
+        self.warm_start_from: str | None = None
 
     # ---- checkpoints -------------------------------------------------------------------------
     def checkpoint_state(self) -> dict[str, Any]:
@@ -146,7 +147,18 @@ class DiffusionTrainer:
             "trainer_config": self.config.to_dict(),
             "manifest": self.dataset.manifest,
             "row": self.dataset.row,
+            "warm_start": self.warm_start_from,
         }
+
+    def warm_start(self, path) -> None:
+        """Fine-tune instead of training from scratch: start from the EMA weights of a checkpoint of the same
+        row and policy config, its fitted normalizers included (the weights were trained on their scale).
+        The optimizer, the lr schedule, the EMA warm-up and the step count start afresh."""
+        state = read_checkpoint(path)
+        check_checkpoint_matches(state, path, row=self.dataset.row, policy_config=self.policy_config)
+        self.policy.load_state_dict(state["ema"]["model"])
+        self.ema.model.load_state_dict(state["ema"]["model"])
+        self.warm_start_from = str(path)
 
     def resume(self, path) -> None:
         """Continue from a checkpoint of the same row, dataset, policy config and trainer config.
@@ -176,6 +188,7 @@ class DiffusionTrainer:
         torch.set_rng_state(state["rng"]["torch"])
         self.step = int(state["step"])
         self.best_val_loss = float(state["best_val_loss"])
+        self.warm_start_from = state.get("warm_start")
 
     # ---- one step, validation ----------------------------------------------------------------
     def zero_grad(self) -> None:

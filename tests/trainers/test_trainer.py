@@ -171,6 +171,23 @@ def test_resume_is_bit_exact(tmp_path):
     assert straight.best_val_loss == resumed.best_val_loss
 
 
+def test_a_warm_start_begins_at_the_checkpoints_ema_weights_and_trains_afresh(tmp_path):
+    ds, pcfg, tcfg, out = _setup(tmp_path, steps=4)
+    DiffusionTrainer(ds, pcfg, tcfg, out).fit(progress=False)
+    ema = read_checkpoint(out / "latest.pt")["ema"]["model"]
+    other = synthetic_row_dataset(episodes=6, steps_per_episode=10, seed=1)  # new data: its own normalizer fit
+    tuned = DiffusionTrainer(other, pcfg, tcfg, tmp_path / "tuned")
+    tuned.warm_start(out / "latest.pt")
+    for model in (tuned.policy, tuned.ema.model):  # the normalizers included: the weights were trained on them
+        assert all(torch.equal(model.state_dict()[k], v) for k, v in ema.items())
+    assert (tuned.step, tuned.ema.updates, tuned.lr_scheduler.last_epoch) == (0, 0, 0)
+    tuned.fit(progress=False)
+    assert read_checkpoint(tmp_path / "tuned" / "latest.pt")["warm_start"] == str(out / "latest.pt")
+    _, wide_cfg, _, _ = _setup(tmp_path, down_dims=(16, 48))
+    with pytest.raises(ValueError, match=r"policy config: down_dims: \(16, 32\) -> \(16, 48\)"):
+        DiffusionTrainer(ds, wide_cfg, tcfg, tmp_path / "wide").warm_start(out / "latest.pt")
+
+
 def test_mismatched_row_or_config_is_a_clear_error(tmp_path):
     ds, pcfg, tcfg, out = _setup(tmp_path, steps=2)
     DiffusionTrainer(ds, pcfg, tcfg, out).fit(progress=False)
