@@ -33,6 +33,7 @@ POLICY_STREAM = 5  # a policy's own generator, per evaluation batch
 SHOWCASE_STREAM = 6  # the seed of an evaluation's showcase episodes (index 0)
 NOISE_STREAM = 7  # action noise: of a collect batch (DART), of evaluation episode i (the policy's sampling)
 VALIDATION_STREAM = 8  # the evaluation seed of training's validation episodes (index 0)
+DAGGER_STREAM = 9  # the evaluation seed of the labelled rollouts of DAgger round r (index: r)
 
 
 def derive_seed(seed: int, batch: int, stream: int) -> int:

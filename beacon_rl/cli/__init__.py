@@ -32,6 +32,7 @@ COMMANDS = {
     "collect": "beacon_rl.cli.collect",
     "teleop": "beacon_rl.cli.teleop",
     "train": "beacon_rl.cli.train",
+    "dagger": "beacon_rl.cli.dagger",
     "eval": "beacon_rl.cli.eval",
     "reproduce": "beacon_rl.cli.reproduce",
 }
