@@ -192,7 +192,12 @@ def run_dagger(
     env = env_config(row.domain, parse_k(manifest.get("k"), row.domain))
     if config.max_steps is not None:
         env = dataclasses.replace(env, max_steps=config.max_steps)
-    make_demonstrator(row.domain, demonstrator, env)  # an unknown or human demonstrator fails here
+    try:  # an unknown or human demonstrator, or settings it refuses, fail here
+        make_demonstrator(row.domain, demonstrator, env)
+    except UserError:
+        raise
+    except ValueError as err:
+        raise UserError(f"demonstrator {demonstrator!r} cannot label these episodes: {err}") from err
     if checkpoint is not None:
         check_checkpoint_matches(read_checkpoint(checkpoint), checkpoint, row=row.name, manifest=manifest)
     settings = {

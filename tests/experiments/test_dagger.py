@@ -9,6 +9,7 @@ import torch
 from beacon_rl import cli
 from beacon_rl.data.dataset_store import DEMONSTRATION, RELABELLED, load_dataset
 from beacon_rl.data.row_dataset import load_row_dataset
+from beacon_rl.experiments.collect import collect
 from beacon_rl.experiments.dagger import DaggerConfig, run_dagger
 from beacon_rl.experiments.training import train_row
 from beacon_rl.files import UserError
@@ -70,6 +71,7 @@ def test_each_round_fine_tunes_the_previous_rounds_policy(dagger_run):
     ]
 
 
+@pytest.mark.slow
 def test_a_resumed_run_continues_at_its_last_finished_round_bit_for_bit(dagger_run, door_dataset, tmp_path):
     out = tmp_path / "run"
     run_dagger(ROW, door_dataset[0], out, dataclasses.replace(CONFIG, rounds=1), bc_overrides=TINY, progress=False)
@@ -99,6 +101,14 @@ def test_command_errors_are_one_line(dagger_run, door_dataset, stalk_dataset, tm
     stalk = ["dagger", "--data", str(stalk_dataset[0]), "--out", str(tmp_path / "new"), "--checkpoint", str(other)]
     assert cli.main(stalk) == 2
     assert "row 'PTHB' belongs to the door domain" in capsys.readouterr().err
+    belief = collect(
+        "stalk", "belief", 1, 0, tmp_path / "belief", envs=1, particles=16, keep_failed=True, progress=False
+    )
+    short = ["dagger", "--data", str(tmp_path / "belief"), "--row", "beacon", "--out", str(tmp_path / "new")]
+    assert belief["demonstrator"] == "belief" and cli.main([*short, "--max-steps", "100"]) == 2
+    assert "demonstrator 'belief' cannot label these episodes: BeliefStalkExpert commit_after=300" in (
+        capsys.readouterr().err
+    )
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("x")
     assert cli.main([*base, "--out", str(tmp_path / "mine"), "--row", "PTHB"]) == 2
