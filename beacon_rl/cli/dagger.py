@@ -115,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         out,
         config,
         checkpoint=checkpoint,
-        bc_overrides=given,
+        training=given,
         demonstrator=args.demonstrator,
         progress=not args.no_progress,
     )

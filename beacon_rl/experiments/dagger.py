@@ -163,11 +163,10 @@ def fine_tune_overrides(state: dict, steps: int, seed: int, given: dict) -> dict
     """The settings of a fine-tune from checkpoint `state`: its policy config (the weights fix it), its
     optimization settings (KEPT_TRAINER_FIELDS) under the caller's `given` ones, `steps` and `seed`."""
     policy = {k: v for k, v in state["policy_config"].items() if k in POLICY_FIELDS}
-    policy = {k: tuple(v) if isinstance(v, list) else v for k, v in policy.items()}
-    trainer = {k: state["trainer_config"][k] for k in KEPT_TRAINER_FIELDS if k in state["trainer_config"]}
-    trainer["betas"] = tuple(trainer.get("betas", ()))
+    trainer = {k: v for k, v in state["trainer_config"].items() if k in KEPT_TRAINER_FIELDS}
     trainer.update({k: v for k, v in given.items() if k in KEPT_TRAINER_FIELDS})
-    return {**policy, **trainer, "steps": steps, "seed": seed}
+    settings = {**policy, **trainer, "steps": steps, "seed": seed}
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in settings.items()}  # as the configs hold them
 
 
 def run_dagger(
@@ -176,14 +175,14 @@ def run_dagger(
     out: Path,
     config: DaggerConfig,
     checkpoint: Path | None = None,
-    bc_overrides: dict | None = None,
+    training: dict | None = None,
     demonstrator: str | None = None,
     progress: bool = True,
 ) -> dict:
     """Run (or resume) the DAgger rounds of the module docstring in `out`; returns the log (dagger.json).
 
-    Round 0 is `checkpoint` (trained on `data` for `row`), or without one a train_row run of `data` with
-    `bc_overrides` in out/round_0. `demonstrator` (default: the one that recorded `data`) labels the steps;
+    Round 0 is `checkpoint` (trained on `data` for `row`), or without one a train_row run of `data` with the
+    settings `training` (config fields) in out/round_0; the fine-tunes take its optimization settings. `demonstrator` (default: the one that recorded `data`) labels the steps;
     the rollouts run at the demonstrations' k, filter and particle count. Every check runs before any work."""
     manifest = read_manifest(data)
     if manifest.get("domain") != row.domain:
@@ -204,9 +203,10 @@ def run_dagger(
         "format": FORMAT,
         "row": row.name,
         "data": str(data),
+        "data_checksum": manifest["checksum"],
         "demonstrator": demonstrator,
         "checkpoint": None if checkpoint is None else str(checkpoint),
-        "bc": dict(bc_overrides or {}),
+        "training": dict(training or {}),
         **{k: v for k, v in config.to_dict().items() if k != "rounds"},
     }
     settings = json.loads(to_json(settings))  # as dagger.json holds them (tuples as lists)
@@ -219,7 +219,7 @@ def run_dagger(
 
     if checkpoint is None:
         t0 = time.perf_counter()
-        checkpoint = train_row(row, data, out / "round_0", dict(bc_overrides or {}), progress=progress)
+        checkpoint = train_row(row, data, out / "round_0", dict(training or {}), progress=progress)
         log.setdefault("bc_minutes", (time.perf_counter() - t0) / 60)
         write_json(log_path, log)
     folder = out / DATA
@@ -241,13 +241,13 @@ def run_dagger(
                 filter_settings["belief_filter"], progress, desc=f"dagger round {r}/{config.rounds} (beta {beta:.3g})",
             )  # fmt: skip
             rollout = float(torch.cat([ep.get(("next", "metrics", "success"))[-1] for ep in episodes]).float().mean())
-            rounds = read_manifest(folder)["dagger"].get("rounds", [])
+            aggregate = read_manifest(folder)["dagger"]
             entry = {"round": r, "beta": beta, "policy": str(checkpoint), "demonstrator": demonstrator}
-            info = {"dagger": {**read_manifest(folder)["dagger"], "rounds": [*rounds, entry]}}
+            info = {"dagger": {**aggregate, "rounds": [*aggregate.get("rounds", []), entry]}}
             write_dataset(folder, [as_round(ep, r, dtypes) for ep in episodes], info, append=True)
         t1 = time.perf_counter()
         state = read_checkpoint(checkpoint)
-        overrides = fine_tune_overrides(state, config.steps_per_round, config.seed, dict(bc_overrides or {}))
+        overrides = fine_tune_overrides(state, config.steps_per_round, config.seed, dict(training or {}))
         latest = train_row(row, folder, run_dir, overrides, progress=progress, warm_start=checkpoint)
         counts = next(c for c in read_manifest(folder)["rounds"] if c["round"] == r)
         log["rounds"].append(

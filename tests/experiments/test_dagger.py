@@ -24,7 +24,7 @@ ROW = get_row("PTHB")
 @pytest.fixture(scope="module")
 def dagger_run(door_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("dagger") / "run"
-    return out, run_dagger(ROW, door_dataset[0], out, CONFIG, bc_overrides=TINY, progress=False)
+    return out, run_dagger(ROW, door_dataset[0], out, CONFIG, training=TINY, progress=False)
 
 
 def test_the_beta_schedule_halves_from_one_half():
@@ -74,15 +74,15 @@ def test_each_round_fine_tunes_the_previous_rounds_policy(dagger_run):
 @pytest.mark.slow
 def test_a_resumed_run_continues_at_its_last_finished_round_bit_for_bit(dagger_run, door_dataset, tmp_path):
     out = tmp_path / "run"
-    run_dagger(ROW, door_dataset[0], out, dataclasses.replace(CONFIG, rounds=1), bc_overrides=TINY, progress=False)
-    log = run_dagger(ROW, door_dataset[0], out, CONFIG, bc_overrides=TINY, progress=False)
+    run_dagger(ROW, door_dataset[0], out, dataclasses.replace(CONFIG, rounds=1), training=TINY, progress=False)
+    log = run_dagger(ROW, door_dataset[0], out, CONFIG, training=TINY, progress=False)
     assert [r["round"] for r in log["rounds"]] == [1, 2]
     assert load_dataset(out / "data")[1]["checksum"] == load_dataset(dagger_run[0] / "data")[1]["checksum"]
     resumed = read_checkpoint(out / "round_2" / "latest.pt")["ema"]["model"]
     straight = read_checkpoint(dagger_run[0] / "round_2" / "latest.pt")["ema"]["model"]
     assert all(torch.equal(resumed[k], straight[k]) for k in straight)
     with pytest.raises(UserError, match=r"other settings \(beta: 0.5 -> 0.9\)"):
-        run_dagger(ROW, door_dataset[0], out, dataclasses.replace(CONFIG, beta=0.9), bc_overrides=TINY)
+        run_dagger(ROW, door_dataset[0], out, dataclasses.replace(CONFIG, beta=0.9), training=TINY)
 
 
 def test_command_errors_are_one_line(dagger_run, door_dataset, stalk_dataset, tmp_path, capsys):
