@@ -21,6 +21,7 @@ from beacon_rl.cli import build_parser
 from beacon_rl.data.row_dataset import load_row_dataset
 from beacon_rl.data.synthetic import synthetic_row_dataset
 from beacon_rl.devices import resolve_device
+from beacon_rl.experiments.dagger import DaggerConfig, run_dagger
 from beacon_rl.experiments.evaluate import episode_seeds, eval_env_factory
 from beacon_rl.experiments.reproduce import PRESETS, preset_rows, reproduce
 from beacon_rl.experiments.training import build_configs
@@ -46,6 +47,7 @@ needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="torch see
 COMMANDS = {
     "collect": ["--domain", "door", "--demonstrator", "belief", "--episodes", "1", "--out", "x"],
     "train": ["--data", "x", "--row", "PTHB", "--out", "y"],
+    "dagger": ["--data", "x", "--row", "PTHB", "--out", "y"],
     "eval": ["--checkpoint", "x", "--out", "y"],
     "reproduce": ["--domain", "door", "--out", "x"],
     "demo": [],
@@ -217,3 +219,14 @@ def test_a_checkpoint_trained_on_the_cpu_loads_on_cuda():
         atol=1e-4,
         rtol=1e-4,
     )
+
+
+@needs_cuda
+def test_a_tiny_dagger_runs_on_cuda(door_dataset, tmp_path):
+    """Round 0's training, the labelled rollouts (policy, eval stack and demonstrator) and the fine-tune on cuda."""
+    training = {"steps": 2, "batch_size": 8, "down_dims": (8, 16), "sampler": "ddim", "num_inference_steps": 2}
+    config = DaggerConfig(rounds=1, episodes_per_round=2, envs=2, steps_per_round=2, max_steps=30)
+    log = run_dagger(
+        get_row("PTHB"), door_dataset[0], tmp_path / "run", config, training=training, progress=False, device=CUDA
+    )
+    assert [r["round"] for r in log["rounds"]] == [1] and log["rounds"][0]["labels"] > 0
