@@ -14,8 +14,8 @@ $(STAMP): pyproject.toml constraints.txt
 
 # the particle filter's C++ kernels, built now rather than at first use (again when their source or the
 # code that builds, records and verifies them changes)
-$(KERNELS): $(STAMP) $(wildcard beacon_rl/transforms/fused_*.cpp beacon_rl/transforms/fused_*.py)
-	$(PY) -c "from beacon_rl.transforms.fused_filter import main; main()"
+$(KERNELS): $(STAMP) $(wildcard beacon_rl/fast/fused_*.cpp beacon_rl/fast/fused_*.py)
+	$(PY) -c "from beacon_rl.fast.fused_filter import main; main()"
 	touch $(KERNELS)
 
 install: $(STAMP) $(KERNELS)

@@ -32,9 +32,10 @@ from timing import cpu_model, median_seconds  # benchmarks/timing.py (run as scr
 
 from beacon_rl.envs import StalkAlignConfig
 from beacon_rl.envs.geometry import capsule_touching_segment, gripper_segments, stalk_params, stalk_state
+from beacon_rl.fast import fused_filter
 from beacon_rl.heap import applied_megabytes, keep_freed_memory
 from beacon_rl.seeding import env_generators
-from beacon_rl.transforms import ParticleFilter, fused_filter
+from beacon_rl.transforms import ParticleFilter
 from beacon_rl.transforms.particle_belief import FilterDraws
 
 

@@ -11,6 +11,7 @@ LAYERS = (
     "seeding",
     "files",
     "envs",
+    "fast",  # the fast twins of references above (filter kernels, dense U-Net, flat buffers): docs/design.md
     "transforms",
     "modules",
     "data",

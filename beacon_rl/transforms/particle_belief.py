@@ -63,8 +63,8 @@ from beacon_rl.envs.geometry import (
     stalk_params,
     stalk_state,
 )
+from beacon_rl.fast import fused_draws, fused_filter
 from beacon_rl.seeding import Seeds, env_generators
-from beacon_rl.transforms import fused_draws, fused_filter
 from beacon_rl.transforms.refilter import refilter
 from beacon_rl.transforms.resampling import systematic_draw
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from beacon_rl.transforms import fused_filter
+from beacon_rl.fast import fused_filter
 
 
 def systematic_draw(weights: torch.Tensor, num: int, offset: torch.Tensor, fused: bool = True) -> torch.Tensor:

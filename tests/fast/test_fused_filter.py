@@ -16,8 +16,9 @@ from beacon_rl.envs.geometry import (
     segment_normal,
     stalk_state,
 )
+from beacon_rl.fast import fused_filter
 from beacon_rl.seeding import env_generators
-from beacon_rl.transforms import ParticleBelief, ParticleFilter, contact_log_likelihood, fused_filter
+from beacon_rl.transforms import ParticleBelief, ParticleFilter, contact_log_likelihood
 from beacon_rl.transforms.particle_belief import FilterDraws, columns_first, weighted_std
 from beacon_rl.transforms.resampling import systematic_draw
 

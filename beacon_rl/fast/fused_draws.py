@@ -1,5 +1,8 @@
 """FilterDraws' per-row draws in one C++ call (fused_draws.cpp, a torch extension): torch's numbers, faster.
 
+The twin of FilterDraws' Python loop over the rows' generators (transforms/particle_belief.py);
+tests/fast/test_fused_draws.py compares their numbers and generator states.
+
 Why: each env row has its own torch.Generator, so a step's roughening noise is one `normal_` call per
 row, and torch draws every word of its Mersenne twister through an out-of-line call. The extension
 runs torch's own distribution code on each row's engine with the words produced a block at a time:
@@ -22,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from beacon_rl.transforms.fused_filter import (
+from beacon_rl.fast.fused_filter import (
     UntrustedLibraryError,
     cache_dir,
     compiler,

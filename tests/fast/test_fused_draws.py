@@ -3,8 +3,8 @@
 import pytest
 import torch
 
+from beacon_rl.fast import fused_draws
 from beacon_rl.seeding import env_generators
-from beacon_rl.transforms import fused_draws
 from beacon_rl.transforms.particle_belief import FilterDraws
 
 

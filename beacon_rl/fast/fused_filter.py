@@ -1,5 +1,9 @@
 """The particle filter's hot loops in C++ (fused_filter.cpp), one pass over the particles each, for CPU tensors.
 
+The twin of the torch code in transforms/particle_belief.py (contact_log_likelihood, the manifold
+projection, weighted_std, the roughening) and transforms/resampling.py (systematic_draw), which
+take it when `usable`; tests/fast/test_fused_filter.py runs both and compares them bit for bit.
+
 Why: eager torch pays a dispatch and a pass through memory for each of the ~140 elementwise ops of
 eq. 1-2 and the manifold projection; `torch.compile` fuses them, but compiles for tens of seconds in
 every new process. The kernel performs the same float operations in the same order as the torch code
@@ -345,7 +349,7 @@ def roughen(by_coordinate: torch.Tensor, index: torch.Tensor, scale: torch.Tenso
 def main() -> None:
     """Build and check the kernels ahead of time (`make install`): this one and fused_draws' extension, which
     is only ever built here; without a compiler, say so and carry on."""
-    from beacon_rl.transforms import fused_draws
+    from beacon_rl.fast import fused_draws
 
     library = _library()
     status = f"built in {library._name}" if library is not None else "not used, the filter runs in torch (see above)"
