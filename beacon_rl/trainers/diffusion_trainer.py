@@ -18,11 +18,11 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
+from beacon_rl.fast.flat_parameters import clip_flat_gradients_, flatten_parameters
 from beacon_rl.files import UserError
 from beacon_rl.modules.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from beacon_rl.trainers.checkpoint import check_checkpoint_matches, read_checkpoint, save_checkpoint
 from beacon_rl.trainers.ema import EMA
-from beacon_rl.trainers.flat_parameters import flatten_parameters
 
 
 @dataclass
@@ -190,8 +190,7 @@ class DiffusionTrainer:
         if self.flat_grads is None:
             torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.config.grad_clip, foreach=False)
         else:
-            norm = torch.linalg.vector_norm(self.flat_grads)
-            self.flat_grads.mul_((self.config.grad_clip / (norm + 1e-6)).clamp_(max=1.0))
+            clip_flat_gradients_(self.flat_grads, self.config.grad_clip)
 
     def train_step(self) -> float:
         self.policy.train()

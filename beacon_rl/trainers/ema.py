@@ -7,7 +7,7 @@ import copy
 import torch
 from torch import nn
 
-from beacon_rl.trainers.flat_parameters import flat_view, flatten_parameters
+from beacon_rl.fast.flat_parameters import flat_view, flatten_parameters
 
 
 class EMA:

@@ -10,6 +10,7 @@ from beacon_rl import cli
 from beacon_rl.cli import train as train_cli
 from beacon_rl.data.synthetic import synthetic_row_dataset
 from beacon_rl.experiments.training import train_row
+from beacon_rl.fast.flat_parameters import flat_view, flatten_parameters
 from beacon_rl.modules.diffusion_policy import DiffusionPolicyConfig
 from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 from beacon_rl.trainers.diffusion_trainer import (
@@ -19,7 +20,6 @@ from beacon_rl.trainers.diffusion_trainer import (
     warmup_cosine,
 )
 from beacon_rl.trainers.ema import EMA
-from beacon_rl.trainers.flat_parameters import flat_view, flatten_parameters
 from beacon_rl.trainers.loggers import wandb_offline
 
 TINY = dict(down_dims=(16, 32), kernel_size=3, n_groups=4, step_embed_dim=16)

@@ -4,6 +4,10 @@ On CPU a per-parameter update (gradient clipping, the EMA) costs a kernel call p
 `_foreach` ops fall back to the same per-tensor loop; over one flat buffer each is a single call.
 The parameters stay the same Parameter objects (same state_dict keys, shapes and values; the
 optimizer keeps its per-parameter state), only their storage moves.
+
+The twin of the per-parameter loops of DiffusionTrainer(fast=False): clip_grad_norm_ and the EMA's
+update (trainers/ema.py, `flat`); tests/trainers/test_trainer.py compares them
+(test_flat_ema_update_is_bit_identical_to_the_loop, test_fast_trainer_steps_like_the_reference_trainer).
 """
 
 from __future__ import annotations
@@ -41,3 +45,10 @@ def flat_view(tensors: list[torch.Tensor]) -> torch.Tensor | None:
             return None
         end += t.numel()
     return first.new_empty(0).set_(storage, start, (end - start,))
+
+
+def clip_flat_gradients_(gradients: torch.Tensor, max_norm: float) -> None:
+    """torch.nn.utils.clip_grad_norm_'s scaling, in place, of the flat gradient buffer of `flatten_parameters`:
+    one norm and one multiply over all the gradients."""
+    norm = torch.linalg.vector_norm(gradients)
+    gradients.mul_((max_norm / (norm + 1e-6)).clamp_(max=1.0))
