@@ -54,16 +54,16 @@ class Stages:
 def query_stages(policy, obs, stages: Stages) -> torch.Tensor:
     """DiffusionPolicy.sample_chunk's steps, each timed (same calls, same order)."""
     with torch.no_grad():
-        net, schedule = policy.noise_net, policy.sample_schedule
+        net, dense, schedule = policy.noise_net, policy.dense_noise_net, policy.sample_schedule
         cond = stages.run("condition encoder", policy.condition_encoder, obs)
         x = torch.randn(cond.shape[0], policy.config.pred_horizon, policy.config.action_dim)
         timesteps = schedule.timesteps()
         if policy.fast:
-            plan = stages.run("prepare (condition FiLM, dense convs)", net.prepare, cond)
-            films = stages.run("step embeddings (all timesteps)", net.step_film, plan, torch.tensor(timesteps))
+            plan = stages.run("prepare (condition FiLM, dense convs)", dense.prepare, cond)
+            films = stages.run("step embeddings (all timesteps)", dense.step_film, plan, torch.tensor(timesteps))
         for i, t in enumerate(timesteps):
             if policy.fast:
-                eps = stages.run("denoiser x10", net.denoise, plan, x, plan.films(films[i : i + 1]))
+                eps = stages.run("denoiser x10", dense.denoise, plan, x, plan.films(films[i : i + 1]))
             else:
                 eps = stages.run("denoiser x10", net, x, torch.full((1,), t), cond)
             x = stages.run("scheduler step x10", schedule.step, eps, t, x)

@@ -10,6 +10,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from beacon_rl.fast.dense_unet import DenseUnet1D
 from beacon_rl.files import UserError
 from beacon_rl.modules.condition_encoder import CONDITION_ENCODERS
 from beacon_rl.modules.noise_schedules import DDIMSchedule, DDPMSchedule
@@ -113,7 +114,7 @@ class DiffusionPolicy(TensorDictModuleBase):
     env's episode key and its step in the episode), env b's noise is the counter-based draw of
     (key_b, step_b, denoising step), so its actions do not depend on which other envs are queried with
     it; otherwise it comes from `generator`, else from `self.generator` when one is set (`set_seed`).
-    `fast` (default True) runs the U-Net's fast path (`ConditionalUnet1D.prepare` / `denoise`: the
+    `fast` (default True) runs the U-Net's fast twin (fast/dense_unet.py's `prepare` / `denoise`: the
     condition's FiLM share and the timesteps' embeddings computed once per query); False runs the
     plain module forward at every step, the reference the tests and benchmarks compare it with.
     """
@@ -137,6 +138,7 @@ class DiffusionPolicy(TensorDictModuleBase):
             n_groups=config.n_groups,
             step_embed_dim=config.step_embed_dim,
         )
+        self.dense_noise_net = DenseUnet1D(self.noise_net)
         self.train_schedule = DDPMSchedule(config.num_train_steps, config.clip_sample)
         self.sample_schedule = (
             self.train_schedule
@@ -182,8 +184,8 @@ class DiffusionPolicy(TensorDictModuleBase):
         k = torch.randint(self.config.num_train_steps, (b,), generator=generator, device=x0.device)
         x_k = self.train_schedule.add_noise(x0, noise, k)
         if self.fast:
-            net = self.noise_net
-            eps = net.denoise(net.dense_weights(repeated_film=False), x_k, net.row_films(k, cond))
+            dense = self.dense_noise_net
+            eps = dense.denoise(dense.dense_weights(repeated_film=False), x_k, dense.row_films(k, cond))
         else:
             eps = self.noise_net(x_k, k, cond)
         return torch.nn.functional.mse_loss(eps, noise)
@@ -225,11 +227,11 @@ class DiffusionPolicy(TensorDictModuleBase):
         x = torch.randn(shape, generator=generator, device=cond.device, dtype=cond.dtype) if keys is None else keyed(0)
         timesteps = self.sample_schedule.timesteps()
         if self.fast:
-            plan = self.noise_net.prepare(cond)
-            step_films = self.noise_net.step_film(plan, torch.tensor(timesteps, device=cond.device))
+            plan = self.dense_noise_net.prepare(cond)
+            step_films = self.dense_noise_net.step_film(plan, torch.tensor(timesteps, device=cond.device))
         for i, t in enumerate(timesteps):
             if self.fast:
-                eps = self.noise_net.denoise(plan, x, plan.films(step_films[i : i + 1]))
+                eps = self.dense_noise_net.denoise(plan, x, plan.films(step_films[i : i + 1]))
             else:
                 eps = self.noise_net(x, torch.full((1,), t, device=cond.device, dtype=torch.long), cond)
             x = self.sample_schedule.step(eps, t, x, generator, None if keys is None else keyed(i + 1))

@@ -7,13 +7,8 @@ import pytest
 import torch
 from torch import nn
 
-from beacon_rl.modules.unet1d import (
-    ConditionalUnet1D,
-    SinusoidalStepEmbedding,
-    _RepeatColumns,
-    dense_conv,
-    fast_mish,
-)
+from beacon_rl.fast.dense_unet import DenseUnet1D, _RepeatColumns, dense_conv, fast_mish
+from beacon_rl.modules.unet1d import ConditionalUnet1D, SinusoidalStepEmbedding
 
 TINY = dict(down_dims=(16, 32), kernel_size=3, n_groups=4, step_embed_dim=16)
 
@@ -127,19 +122,20 @@ def test_fast_mish_hand_values_and_derivative():
 def test_fast_path_equals_the_plain_forward_on_the_same_weights(horizon):
     torch.manual_seed(0)
     net = ConditionalUnet1D(action_dim=3, cond_dim=6, horizon=horizon, **TINY)
+    dense = DenseUnet1D(net)
     x, k, c = torch.randn(5, horizon, 3), torch.randint(100, (5,)), torch.randn(5, 6)
     with torch.no_grad():
-        plan = net.prepare(c)
+        plan = dense.prepare(c)
         reference = net(x, k, c)
         torch.testing.assert_close(
-            net.denoise(plan, x, plan.films(net.step_film(plan, k))), reference, atol=1e-5, rtol=0
+            dense.denoise(plan, x, plan.films(dense.step_film(plan, k))), reference, atol=1e-5, rtol=0
         )
         # a training step's FiLM outputs (`row_films`: unrepeated linears, then repeated over L)
-        training = net.denoise(net.dense_weights(repeated_film=False), x, net.row_films(k, c))
+        training = dense.denoise(dense.dense_weights(repeated_film=False), x, dense.row_films(k, c))
         torch.testing.assert_close(training, reference, atol=1e-5, rtol=0)
         # one k for the whole batch (a sampling step): a [1, F] step share broadcasts
         same_k = torch.full((5,), 40)
-        fast = net.denoise(plan, x, plan.films(net.step_film(plan, same_k[:1])))
+        fast = dense.denoise(plan, x, plan.films(dense.step_film(plan, same_k[:1])))
         torch.testing.assert_close(fast, net(x, same_k, c), atol=1e-5, rtol=0)
 
 
@@ -147,15 +143,16 @@ def test_fast_path_equals_the_plain_forward_on_the_same_weights(horizon):
 def test_fast_path_gradients_equal_the_plain_forward_gradients(training_films):
     torch.manual_seed(0)
     net = ConditionalUnet1D(action_dim=2, cond_dim=4, horizon=4, **TINY)
+    dense = DenseUnet1D(net)
     x, k, c = torch.randn(8, 4, 2), torch.randint(100, (8,)), torch.randn(8, 4)
     net(x, k, c).square().mean().backward()
     reference = [p.grad.clone() for p in net.parameters()]
     net.zero_grad()
     if training_films:  # what DiffusionPolicy.loss runs
-        eps = net.denoise(net.dense_weights(repeated_film=False), x, net.row_films(k, c))
+        eps = dense.denoise(dense.dense_weights(repeated_film=False), x, dense.row_films(k, c))
     else:
-        plan = net.prepare(c)
-        eps = net.denoise(plan, x, plan.films(net.step_film(plan, k)))
+        plan = dense.prepare(c)
+        eps = dense.denoise(plan, x, plan.films(dense.step_film(plan, k)))
     eps.square().mean().backward()
     for (name, p), g in zip(net.named_parameters(), reference):
         torch.testing.assert_close(p.grad, g, atol=1e-5, rtol=1e-4, msg=name)
@@ -165,14 +162,15 @@ def test_cached_dense_weights_follow_in_place_weight_changes():
     torch.manual_seed(0)
     net = ConditionalUnet1D(action_dim=2, cond_dim=4, horizon=4, **TINY)
     other = ConditionalUnet1D(action_dim=2, cond_dim=4, horizon=4, **TINY)
+    dense = DenseUnet1D(net)
     x, k, c = torch.randn(3, 4, 2), torch.full((3,), 7), torch.randn(3, 4)
 
     def fast():
-        plan = net.prepare(c)
-        return net.denoise(plan, x, plan.films(net.step_film(plan, k)))
+        plan = dense.prepare(c)
+        return dense.denoise(plan, x, plan.films(dense.step_film(plan, k)))
 
     with torch.no_grad():
-        assert net.dense_weights() is net.dense_weights()  # unchanged weights: the cached plan
+        assert dense.dense_weights() is dense.dense_weights()  # unchanged weights: the cached plan
         fast()
         net.down[0][0].block1[0].weight.add_(0.5)  # an optimizer-like in-place step
         torch.testing.assert_close(fast(), net(x, k, c), atol=1e-5, rtol=0)
