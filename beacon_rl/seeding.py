@@ -33,6 +33,7 @@ POLICY_STREAM = 5  # a policy's own generator, per evaluation batch
 SHOWCASE_STREAM = 6  # the seed of an evaluation's showcase episodes (index 0)
 NOISE_STREAM = 7  # action noise: of a collect batch (DART), of evaluation episode i (the policy's sampling)
 VALIDATION_STREAM = 8  # the evaluation seed of training's validation episodes (index 0)
+TRAINING_ROLLOUT_STREAM = 9  # the evaluation seed of the rollouts `beacon train --eval-every` logs (index 0)
 
 
 def derive_seed(seed: int, batch: int, stream: int) -> int:
@@ -101,3 +102,10 @@ def counter_normal(key: torch.Tensor, counter, n: int, dtype=torch.float32) -> t
     radius = torch.sqrt(-2.0 * torch.log(u[..., :half]))
     angle = 2.0 * torch.pi * u[..., half:]
     return torch.cat((radius * torch.cos(angle), radius * torch.sin(angle)), -1)[..., :n].to(dtype)
+
+
+def drawn_for(like: torch.Tensor, generator: torch.Generator | None, draw, *args, **kwargs) -> torch.Tensor:
+    """draw(*args, generator=, device=, **kwargs) (torch.randn, torch.randint, ...) made on the generator's device
+    (like's without one) and moved to like's: a CPU generator gives a GPU run the numbers it gives the CPU run."""
+    device = like.device if generator is None else generator.device
+    return draw(*args, generator=generator, device=device, **kwargs).to(like.device)

@@ -164,7 +164,7 @@ PRESETS = {
 }
 
 
-def collect_demo_set(domain: str, out: Path, preset: Preset, seed: int, name: str, progress: bool) -> Path:
+def collect_demo_set(domain: str, out: Path, preset: Preset, seed: int, name: str, progress: bool, device=None) -> Path:
     """One demonstration set of the domain into DIR/demos/NAME (kept if already written: the dataset
     store writes a set whole, so a folder with a manifest is complete)."""
     demo_set = DEMO_SETS[name]
@@ -181,6 +181,7 @@ def collect_demo_set(domain: str, out: Path, preset: Preset, seed: int, name: st
             keep_failed=preset.keep_failed,
             progress=progress,
             action_noise=preset.action_noise,
+            device=device,
             **set_settings(name, preset),
         )
     return folder
@@ -224,26 +225,33 @@ def _config(domain: str, preset: Preset, k: str | None = None):
     return config if preset.eval_max_steps is None else dataclasses.replace(config, max_steps=preset.eval_max_steps)
 
 
-def _recording_env_factory(domain: str, config, particles: int, **settings):
+def _recording_env_factory(domain: str, config, particles: int, device=None, **settings):
     """make_env(env_seeds, filter_seeds, noise_seeds) of the recording stack (run_first_episodes): the
-    initial states of the eval stack, and the episode keys of a scripted policy's draws (NoiseKeys);
-    `settings`: the other recording settings (make_recording_env's)."""
+    initial states of the eval stack on `device`, and the episode keys of a scripted policy's draws
+    (NoiseKeys); `settings`: the other recording settings (make_recording_env's)."""
 
     def make_env(env_seeds, filter_seeds, noise_seeds):
         env = make_recording_env(
-            domain, len(env_seeds), config, env_seeds, filter_seed=filter_seeds, particles=particles, **settings
+            domain,
+            len(env_seeds),
+            config,
+            env_seeds,
+            filter_seed=filter_seeds,
+            particles=particles,
+            device=device,
+            **settings,
         )
         return env.append_transform(NoiseKeys(noise_seeds))
 
     return make_env
 
 
-def billiard_traces(preset: Preset, seed: int, progress: bool) -> list[torch.Tensor]:
+def billiard_traces(preset: Preset, seed: int, progress: bool, device=None) -> list[torch.Tensor]:
     """Entropy traces of the billiard search on the stalk's evaluation episodes (k = 1.0, same seeds)."""
     config = _config("stalk", preset, "1.0")
     run = run_first_episodes(
-        _recording_env_factory("stalk", config, preset.particles),
-        lambda s: make_scripted_policy("stalk", "billiard", config, s),
+        _recording_env_factory("stalk", config, preset.particles, device),
+        lambda s: make_scripted_policy("stalk", "billiard", config, s).to(device),
         preset.episodes,
         preset.envs,
         seed,
@@ -268,15 +276,15 @@ def row_demonstrator(row, preset: Preset) -> str:
     return set_demonstrator(row.demos, preset)
 
 
-def demonstrator_success(row, preset: Preset, config, seed: int, progress: bool) -> dict:
+def demonstrator_success(row, preset: Preset, config, seed: int, progress: bool, device=None) -> dict:
     """Success of the row's demonstrator, as it recorded the row's demonstrations (its config and recording
     settings: the demo set's), on the row's test episodes (the base env `config`, evaluate_policy's env and
     filter seeds)."""
     domain, demonstrator = row.domain, row_demonstrator(row, preset)
     recorded_as = env_config(domain, parse_k(DEMO_SETS[row.demos].k, domain))
     run = run_first_episodes(
-        _recording_env_factory(domain, config, **set_settings(row.demos, preset)),
-        lambda s: make_demonstrator(domain, demonstrator, recorded_as, s),
+        _recording_env_factory(domain, config, device=device, **set_settings(row.demos, preset)),
+        lambda s: make_demonstrator(domain, demonstrator, recorded_as, s).to(device),
         preset.episodes,
         preset.envs,
         seed,
@@ -420,7 +428,15 @@ def training_seeds(preset: Preset, seed: int) -> list[int]:
 
 
 def train_stage(
-    out: Path, name: str, training_seed: int, demos: Path, preset: Preset, config, loggers: RunLoggers, progress: bool
+    out: Path,
+    name: str,
+    training_seed: int,
+    demos: Path,
+    preset: Preset,
+    config,
+    loggers: RunLoggers,
+    progress: bool,
+    device=None,
 ) -> Path:
     """Train (or resume) row `name` with one training seed into DIR/rows/ROW/seedS/train; returns the
     checkpoint to evaluate (train_row: a finished training is only read back)."""
@@ -433,7 +449,7 @@ def train_stage(
         )
     seed_dir = out / "rows" / name / f"seed{training_seed}"
     overrides = preset.training_overrides(row, training_seed)
-    return train_row(row, demos, seed_dir / "train", overrides, run_logger, progress, selection)
+    return train_row(row, demos, seed_dir / "train", overrides, run_logger, progress, selection, device=device)
 
 
 def evaluate_stage(
@@ -447,6 +463,7 @@ def evaluate_stage(
     showcase: int,
     loggers: RunLoggers,
     progress: bool,
+    device=None,
     tag: str = "",
 ) -> Evaluation:
     """Evaluate a (row, training seed)'s checkpoint on the test episodes of `seed` (every row and training
@@ -456,7 +473,7 @@ def evaluate_stage(
     row = ROWS[name]
     logged_as = run_name(f"{name}{tag}", training_seed)
     run_logger = loggers.get(logged_as)
-    policy = load_policy(checkpoint, row=row.trained_as or name)
+    policy = load_policy(checkpoint, row=row.trained_as or name, device=device)
     ev = evaluate_policy(
         row,
         policy,
@@ -483,11 +500,11 @@ def evaluate_stage(
     return ev
 
 
-def ablation_stage(checkpoint: Path, k: str, preset: Preset, seed: int, progress: bool) -> Evaluation:
+def ablation_stage(checkpoint: Path, k: str, preset: Preset, seed: int, progress: bool, device=None) -> Evaluation:
     """The stalk BEACON policy of one training seed on the test episodes at initial belief spread k."""
     return evaluate_policy(
         ROWS["beacon"],
-        load_policy(checkpoint, row="beacon"),
+        load_policy(checkpoint, row="beacon", device=device),
         preset.episodes,
         seed,
         _config("stalk", preset, k),
@@ -543,12 +560,12 @@ class Stage:
 
 
 def reproduction_stages(
-    domain: str, out: Path, preset: Preset, seed: int, loggers: RunLoggers, progress: bool
+    domain: str, out: Path, preset: Preset, seed: int, loggers: RunLoggers, progress: bool, device=None
 ) -> list[Stage]:
     """The stages of the domain's experiment, each after those whose outputs it takes (the local backend's
     order): the demonstration sets; per row, each training seed's training and evaluation, the row's
     demonstrator (once per demonstrator) and the row's pooled entry; stalk: the ablation's evaluations and
-    the billiard search."""
+    the billiard search. Every stage that runs envs, training or a policy runs them on `device`."""
     configs = {tag: _config(domain, preset, k) for tag, k in get_task(domain).test_protocols.items()}
     config = configs[""]
     seeds = training_seeds(preset, seed)
@@ -559,10 +576,10 @@ def reproduction_stages(
 
     stages = [
         stage(f"demos_{name}", "demos", collect_demo_set, domain=domain, out=out, preset=preset, seed=seed,
-              name=name, progress=progress)
+              name=name, progress=progress, device=device)
         for name in domain_demo_sets(domain, preset)
     ]  # fmt: skip
-    common = dict(out=out, preset=preset, loggers=loggers, progress=progress)
+    common = dict(out=out, preset=preset, loggers=loggers, progress=progress, device=device)
     demonstrator_stages = {}
     for name in preset_rows(domain, preset):
         row = ROWS[name]
@@ -586,7 +603,7 @@ def reproduction_stages(
                 demonstrator_stages[demonstrator, runs_as, tag] = f"demonstrator{tag}_{demonstrator}{runs_as}"
                 stages.append(
                     stage(demonstrator_stages[demonstrator, runs_as, tag], "eval", demonstrator_success, row=row,
-                          preset=preset, config=test_config, seed=seed, progress=progress)
+                          preset=preset, config=test_config, seed=seed, progress=progress, device=device)
                 )  # fmt: skip
             inputs = {
                 "evaluations": tuple(f"eval{tag}_{name}_seed{s}" for s in seeds),
@@ -597,20 +614,22 @@ def reproduction_stages(
             )  # fmt: skip
     extras = PAPER_EXTRAS.get(domain)
     if extras is not None and extras.stages is not None:
-        stages += extras.stages(stage, preset, seed, seeds, progress)
+        stages += extras.stages(stage, preset, seed, seeds, progress, device)
     return stages
 
 
-def stalk_stages(stage: Callable, preset: Preset, seed: int, seeds: list[int], progress: bool) -> list[Stage]:
-    """The stalk's stages besides the rows': the BEACON policies at k = 0.1 and 0.5 (k = 1.0: the BEACON row's
-    own evaluations at k = 1) and the billiard search."""
+def stalk_stages(
+    stage: Callable, preset: Preset, seed: int, seeds: list[int], progress: bool, device=None
+) -> list[Stage]:
+    """The stalk's stages besides the rows' (on `device`): the BEACON policies at k = 0.1 and 0.5 (k = 1.0: the
+    BEACON row's own evaluations at k = 1) and the billiard search."""
+    common = dict(preset=preset, seed=seed, progress=progress, device=device)
     stages = [
-        stage(f"ablation_k{k}_seed{s}", "eval", ablation_stage, {"checkpoint": f"train_beacon_seed{s}"},
-              k=k, preset=preset, seed=seed, progress=progress)
+        stage(f"ablation_k{k}_seed{s}", "eval", ablation_stage, {"checkpoint": f"train_beacon_seed{s}"}, k=k, **common)
         for k in ABLATION_K[:-1]
         for s in seeds
-    ]  # fmt: skip
-    return stages + [stage("billiard", "eval", billiard_traces, preset=preset, seed=seed, progress=progress)]
+    ]
+    return stages + [stage("billiard", "eval", billiard_traces, **common)]
 
 
 def run_in_order(stages: list[Stage]) -> dict:
@@ -676,7 +695,7 @@ def door_results(results: dict, out: Path, preset: Preset, seeds: list[int], out
 @dataclass(frozen=True)
 class PaperExtras:
     """What the paper reports for a domain besides its table of rows: stages(stage, preset, seed, seeds,
-    progress) -> more stages; results(results, out, preset, seeds, outputs) adds to results.json and returns
+    progress, device) -> more stages; results(results, out, preset, seeds, outputs) adds to results.json and returns
     the figures by name; markdown(results) -> the lines results.md gives them."""
 
     stages: Callable | None = None
@@ -729,10 +748,12 @@ def reproduce(
     preset_name: str = "custom",
     progress: bool = True,
     backend: Callable[[list[Stage]], dict] | None = None,
+    device=None,
 ) -> dict:
     """Run the domain's whole experiment into `out`; returns results.json's content. `backend` runs the
     stages and returns their outputs by name: None runs them in turn here (run_in_order), ray_backend's
-    RayBackend as tasks on a Ray cluster (in other processes, elsewhere: they get `out` as an absolute path)."""
+    RayBackend as tasks on a Ray cluster (in other processes, elsewhere: they get `out` as an absolute path).
+    `device`: where envs, filters, training and policies run (None: cpu)."""
     get_task(domain)  # an unknown domain fails here
     out = Path(out) if backend is None else Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -741,7 +762,7 @@ def reproduce(
     write_json(
         out / "preset.json", {"domain": domain, "seed": seed, "preset": preset_name, **dataclasses.asdict(preset)}
     )
-    stages = reproduction_stages(domain, out, preset, seed, loggers, progress)
+    stages = reproduction_stages(domain, out, preset, seed, loggers, progress, device)
     outputs = (backend or run_in_order)(stages)
     results = write_results(domain, out, preset, preset_name, seed, loggers, outputs)
     print(

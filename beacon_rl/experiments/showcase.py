@@ -1,7 +1,7 @@
 """The showcase of `beacon demo`: the shipped pretrained BEACON policy of a domain, evaluated on a batch of episodes.
 
-The checkpoints under beacon_rl/pretrained/ were made by `beacon reproduce` and exported with
-`beacon_rl.trainers.checkpoint.export_policy` (the commands are in beacon_rl/pretrained/README.md).
+The checkpoints under beacon_rl/pretrained/ were made by `beacon reproduce`; the next ones are written by
+`beacon export` (the commands are in beacon_rl/pretrained/README.md).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def showcase_pretrained(args: argparse.Namespace) -> int:
     row = get_row(task.showcase_row)
     checkpoint = pretrained_checkpoint(args.domain)
     # DDIM-10: 10 network calls per chunk where DDPM-100 makes 100 (timings: docs/benchmarks.md)
-    policy = load_policy(checkpoint, row=row.name, sampler="ddim", num_inference_steps=10)
+    policy = load_policy(checkpoint, row=row.name, sampler="ddim", num_inference_steps=10, device=args.device)
     settings = task.recording_settings(**checkpoint_filter(read_checkpoint(checkpoint)))
     config = task.env_config(task.k(None))
     print(

@@ -97,9 +97,11 @@ def belief_transforms(epsilon: float, n_bins: int = 12, window: int = 4) -> list
     return [DoorTactile(), DoorAttemptHistory(window), CategoricalBelief(n_bins, epsilon)]
 
 
-def make_recording_env(num_envs: int, config: LatchedDoorConfig, seed: int, n_bins: int = 12, window: int = 4):
-    """The batched recording stack (see the module docstring)."""
-    base = LatchedDoorEnv(config, num_envs=num_envs, seed=seed)
+def make_recording_env(
+    num_envs: int, config: LatchedDoorConfig, seed: int, n_bins: int = 12, window: int = 4, device=None
+):
+    """The batched recording stack (see the module docstring) on `device` (None: torch's default)."""
+    base = LatchedDoorEnv(config, num_envs=num_envs, seed=seed, device=device)
     transforms = [InitTracker(), *belief_transforms(config.epsilon, n_bins, window), DoorEvents(REPLAN_EVENT_KEY)]
     return TransformedEnv(base, Compose(*transforms))
 
@@ -238,7 +240,9 @@ def teleop_view(env, show_truth: bool):
 TASK = Task(
     name="door",
     env_config=lambda k=None: env_config(),
-    recording_stack=lambda num_envs, config, seed, filter_seed=0: make_recording_env(num_envs, config, seed),
+    recording_stack=lambda num_envs, config, seed, filter_seed=0, device=None: make_recording_env(
+        num_envs, config, seed, device=device
+    ),
     own_rows=ROWS,
     demo_sets=DEMO_SETS,
     demonstrators=experts.DOOR_DEMONSTRATORS,

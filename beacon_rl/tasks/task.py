@@ -29,9 +29,10 @@ OUTCOME_KEYS = ("reward", "done", "terminated", "truncated", "metrics")
 @dataclass(frozen=True)
 class Task:
     """One domain. Callables: env_config(k) -> the base env config (k as parse_k gives it);
-    recording_stack(num_envs, config, seed, filter_seed, **settings) -> the batched recording stack, `settings`
-    the recording settings it names with their defaults (the stalk filter's particles and belief_filter, which
-    `beacon collect` and `beacon eval` set: --particles, --belief-filter);
+    recording_stack(num_envs, config, seed, filter_seed, device=, **settings) -> the batched recording stack on
+    `device` (None: torch's default), `settings` the recording settings it names with their defaults (the
+    stalk filter's particles and belief_filter, which `beacon collect` and `beacon eval` set: --particles,
+    --belief-filter);
     demonstrators / scripted_policies: name -> factory(config, seed) -> a policy writing "action";
     metrics(episodes, config) -> the metrics of evaluated episodes; frames(episode, config, size) -> one RGB
     frame per step, status_line(episode, t) and outcome_line(episode) -> (text, success) for the videos;
@@ -109,10 +110,11 @@ class Task:
         """("next", ...) entries each recorded step holds: the outcomes and the task's extra ones."""
         return (*OUTCOME_KEYS, *self.extra_next_keys)
 
-    def make_recording_env(self, num_envs: int, config, seed, filter_seed=0, **settings):
-        """The batched recording stack, ending with the belief transforms of the rows that bring their own
-        (RowSpec.transforms); `settings`: recording_settings."""
-        env = self.recording_stack(num_envs, config, seed, filter_seed, **self.recording_settings(**settings))
+    def make_recording_env(self, num_envs: int, config, seed, filter_seed=0, device=None, **settings):
+        """The batched recording stack on `device` (None: torch's default), ending with the belief transforms of
+        the rows that bring their own (RowSpec.transforms); `settings`: recording_settings."""
+        settings = self.recording_settings(**settings)
+        env = self.recording_stack(num_envs, config, seed, filter_seed, device=device, **settings)
         for row in self.rows():
             for transform in row.transforms(config) if row.transforms is not None else ():
                 env.append_transform(transform)

@@ -100,8 +100,10 @@ def load_policy(
     num_inference_steps: int | None = None,
     action_horizon: int | None = None,
     replan_on_events: bool | None = None,
+    device=None,
 ) -> DiffusionPolicy:
-    """The EMA policy of a checkpoint, in eval mode, ready for rollouts.
+    """The EMA policy of a checkpoint, in eval mode, ready for rollouts on `device` (default cpu; the file is
+    read onto the CPU whatever device it was trained on).
 
     `sampler` / `num_inference_steps` override the stored sampling choice (e.g. DDIM-10 for a
     policy trained and stored with DDPM), `action_horizon` (T_a) / `replan_on_events` the stored
@@ -120,15 +122,18 @@ def load_policy(
         config_dict["replan_on_events"] = replan_on_events
     policy = DiffusionPolicy(DiffusionPolicyConfig.from_dict(config_dict))
     policy.load_state_dict(state["ema"]["model"])
-    return policy.eval().requires_grad_(False)
+    return policy.to("cpu" if device is None else device).eval().requires_grad_(False)
 
 
-def export_policy(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
+def export_policy(src: str | os.PathLike, dst: str | os.PathLike, provenance: dict | None = None) -> Path:
     """A slim evaluation-only copy of a checkpoint: EMA weights (with the fitted normalizers), the
     configs, row, step and dataset manifest; no optimizer or RNG state, so it cannot be resumed.
-    `load_policy` reads it like any checkpoint."""
+    `provenance` (where a shipped file came from: `beacon export`) is stored as is. `load_policy` reads
+    it like any checkpoint; the same source and provenance give the same bytes."""
     state = read_checkpoint(src)
     slim = {key: state[key] for key in ("policy_config", "trainer_config", "manifest", "row", "step")}
     slim["ema"] = {"model": state["ema"]["model"]}
     slim["exported_from"] = str(src)
+    if provenance is not None:
+        slim["provenance"] = provenance
     return save_checkpoint(dst, slim)

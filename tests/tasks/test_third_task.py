@@ -191,10 +191,10 @@ class GoToLikeliest(TensorDictModuleBase):
         return td.set("action", torch.stack((move, declare.float()), -1))
 
 
-def recording_stack(num_envs, config, seed, filter_seed=0):
+def recording_stack(num_envs, config, seed, filter_seed=0, device=None):
     """The base env, its InitTracker and the histogram belief (it draws nothing: `filter_seed` unused)."""
     return TransformedEnv(
-        SearchEnv(config, num_envs, seed), Compose(InitTracker(), TargetHistogram(config.cells, config.epsilon))
+        SearchEnv(config, num_envs, seed, device), Compose(InitTracker(), TargetHistogram(config.cells, config.epsilon))
     )
 
 
