@@ -12,7 +12,7 @@ LAYERS = (
     "files",
     "devices",  # devices.resolve_device: a device name (--device, device=) to a torch.device
     "envs",
-    "fast",  # the fast twins of references above (filter kernels, dense U-Net, flat buffers): docs/design.md
+    "fast",  # the fast twins (filter kernels, the U-Net's dense path, flat parameters) of code in the layers above
     "transforms",
     "modules",
     "data",
