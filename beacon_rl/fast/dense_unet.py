@@ -193,7 +193,7 @@ class DenoiserPlan:
     the blocks side by side (F = sum of 2 C L, `film_sizes`); step_weight [F, step_embed_dim],
     cond_weight [F, cond_dim] and film_bias [F]: the FiLM linears' columns and bias, rows likewise
     (None in a training step's plan, `dense_weights(repeated_film=False)`); blocks: each FiLM block's
-    `dense()`; down / up: the resampling convs as `dense_conv` pairs (None where a level keeps its
+    two `DenseConvBlock`s; down / up: the resampling convs as `dense_conv` pairs (None where a level keeps its
     length); final: the output head's conv block and its 1x1 conv.
     """
 
