@@ -77,7 +77,9 @@ from beacon_rl.trainers.loggers import finish, log_run, make_logger
 from beacon_rl.transforms.noise_keys import NoiseKeys
 
 ABLATION_K = ("0.1", "0.5", "1.0")
-STALK_BELIEF_DEMONSTRATORS = ("belief", "belief_markov")  # the phase machine, the Markovian one
+# the phase machine committing on its belief alone (the default), the same with a hidden step budget (the runs
+# before it), the Markovian one
+STALK_BELIEF_DEMONSTRATORS = ("belief_untimed", "belief", "belief_markov")
 # rows only the full reproduction runs: BEACON trained and tested with the paper's eq. 1 filter (its own demos)
 FULL_ONLY_ROWS = ("beacon_paper_likelihood",)
 
@@ -103,7 +105,7 @@ class Preset:
     showcase: int = 2
     eval_max_steps: int | None = None
     keep_failed: bool = False
-    stalk_demonstrator: str = "belief"
+    stalk_demonstrator: str = STALK_BELIEF_DEMONSTRATORS[0]
     seeds: int = 1
     selection_episodes: int = 0
     selection_candidates: int = 3
@@ -134,8 +136,7 @@ PRESETS = {
         selection_episodes=20,
     ),
     # the short check: 100 demos, 1500 steps at batch 128 with the default U-Net, 20 episodes, 200 particles,
-    # DDIM-10; 1 seed, the last checkpoint (no validation rollouts). 20 demos at batch 64 with a small U-Net
-    # trained no row but the privileged one to any success (docs/results.md)
+    # DDIM-10; 1 seed, the last checkpoint (no validation rollouts)
     "quick": Preset(
         demos=100,
         episodes=20,

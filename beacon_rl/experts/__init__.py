@@ -14,6 +14,12 @@ def _stalk_belief(config, seed: int):
     return BeliefStalkExpert(config, seed=seed)
 
 
+def _stalk_belief_untimed(config, seed: int):
+    from beacon_rl.experts.stalk_belief import UNTIMED_COMMIT, BeliefStalkExpert
+
+    return BeliefStalkExpert(config, seed=seed, **UNTIMED_COMMIT)
+
+
 def _stalk_belief_markov(config, seed: int):
     from beacon_rl.experts.stalk_belief_markov import MarkovianBeliefStalkExpert
 
@@ -38,7 +44,12 @@ def _door_oracle(config, seed: int):
     return OracleDoorExpert(config)  # deterministic: it reads the thresholds, the env's seed draws them
 
 
-STALK_DEMONSTRATORS = {"belief": _stalk_belief, "belief_markov": _stalk_belief_markov, "privileged": _stalk_privileged}
+STALK_DEMONSTRATORS = {
+    "belief": _stalk_belief,  # commits on its thresholds or at 300 steps, a count no policy reads
+    "belief_untimed": _stalk_belief_untimed,  # on its thresholds alone: the belief sets' recorder
+    "belief_markov": _stalk_belief_markov,
+    "privileged": _stalk_privileged,
+}
 DOOR_DEMONSTRATORS = {"belief": _door_belief, "oracle": _door_oracle}
 
 

@@ -7,9 +7,11 @@ align with the belief mean's side normal, advance until a contact, back off a li
 slide along the axis both ways until each finger's inner side meets an end of the stalk
 (the two ends give the midpoint), then retreat and re-align with the updated belief. The
 probes' directions follow the belief, so each cycle approaches from a new angle. Once the
-belief's std along the axis, across it (depth) and of phi are all under thresholds, or when
-the step budget is spent, it commits: the straight insertion on the belief mean. The first
-slide's side is drawn per episode from the seed (both orders are valid demonstrations).
+belief's std along the axis, across it (depth) and of phi are all under thresholds, or (demonstrator
+`belief` only) when its step budget is spent, it commits: the straight insertion on the belief mean.
+Demonstrator `belief_untimed` (UNTIMED_COMMIT) has no step budget, so its deploy is a function of the
+belief a policy reads. The first slide's side is drawn per episode from the seed (both orders are
+valid demonstrations).
 The phase machine's per-env state is carried in the TensorDict under ("expert", ...) (policy_state.py).
 """
 
@@ -24,7 +26,7 @@ from torchrl.data import Unbounded
 
 from beacon_rl.envs.geometry import capsule_gripper_distance, gripper_segments, rotate, stalk_angle
 from beacon_rl.envs.stalk_align import StalkAlignConfig
-from beacon_rl.experts.policy_state import PolicyState
+from beacon_rl.experts.policy_state import STATE, PolicyState
 from beacon_rl.experts.stalk_control import (
     PRE_APPROACH_CLEARANCE,
     contact_label,
@@ -38,6 +40,10 @@ from beacon_rl.experts.stalk_control import (
 )
 
 STATES_KEY, WEIGHTS_KEY = ("particles", "states"), ("particles", "weights")
+
+# the commit rule of `belief_untimed`: the belief's thresholds alone, the angle's loosened from 4 to 8 deg so that
+# short, thick stalks (whose angle the probes barely reveal) still commit; no step budget (docs/design.md)
+UNTIMED_COMMIT = {"commit_after": None, "max_std_phi_deg": 8.0}
 
 ALIGN, ADVANCE, BACKOFF, SLIDE, RETREAT, COMMIT = range(6)  # phases
 PALM_SLIDE, TIP_LEFT, TILT_POS, TIP_RIGHT, TILT_NEG = range(5)  # probe kinds
@@ -100,7 +106,7 @@ class BeliefStalkExpert(PolicyState, TensorDictModuleBase):
     std_along < `max_std_along` cm, std_across < `max_std_depth` cm and std_phi <
     `max_std_phi_deg`, chosen well inside the success thresholds (1.5 cm, 15 deg) so that a
     2-3 sigma error still succeeds; `commit_after` steps force a commit on the mean (None: never,
-    so a policy that cannot see the step count is not asked to imitate a commit it triggers).
+    so a policy that cannot see the step count is not asked to imitate a commit it triggers; UNTIMED_COMMIT).
     """
 
     def __init__(
@@ -154,6 +160,28 @@ class BeliefStalkExpert(PolicyState, TensorDictModuleBase):
         fresh = {name: torch.zeros_like(value) for name, value in state.items()}
         fresh["side"], fresh["dir"], fresh["count"] = side, side, first
         return {k: torch.where(starts.view(-1, *[1] * (v.dim() - 1)), fresh[k], v) for k, v in state.items()}
+
+    # ----------------------------------------------------------- labelling
+    @staticmethod
+    def _slide_progress(phase: torch.Tensor, direction: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """[B] cm an action moves along the slide leg's direction in the SLIDE phase (0 elsewhere)."""
+        return (phase == SLIDE).to(action.dtype) * action[:, 1] * direction
+
+    def follow_executed(self, tensordict: TensorDictBase, own: torch.Tensor, executed: torch.Tensor) -> None:
+        """Make the state for t + 1 (written by forward, assuming its action `own` [B, 4] ran) follow the action
+        that ran, `executed`: the slide leg's travel counts the executed move. The rest of the state follows
+        the observations (contacts, the pose reached, the belief) or counts steps, whoever acts; rows whose
+        executed action is its own keep the state bit for bit."""
+        key = ("next", STATE, "travel")
+        phase = tensordict.get(("next", STATE, "phase")).reshape(-1)
+        direction = tensordict.get(("next", STATE, "dir")).reshape(-1)
+        travel = tensordict.get(key).reshape(-1)
+        own, executed = own.reshape(-1, 4), executed.reshape(-1, 4)
+        followed = (
+            travel - self._slide_progress(phase, direction, own) + self._slide_progress(phase, direction, executed)
+        )
+        same = (own[:, 1] == executed[:, 1]) | (phase != SLIDE)
+        tensordict.set(key, torch.where(same, travel, followed).reshape(tensordict.get(key).shape))
 
     # ----------------------------------------------------------- forward
     def _probe_kind(self, m: dict[str, torch.Tensor], count: torch.Tensor) -> torch.Tensor:
@@ -266,7 +294,7 @@ class BeliefStalkExpert(PolicyState, TensorDictModuleBase):
         action = torch.where((nxt == COMMIT)[:, None], insert, action)
         action[:, 3] = torch.where(s["steps"] >= c.max_steps - 1, 1.0, action[:, 3])  # the last step deploys anyway
 
-        travel = travel + (nxt == SLIDE).float() * c.max_translation
+        travel = travel + self._slide_progress(nxt, direction, action)
         next_state = {
             "phase": nxt,
             "committed": committed,

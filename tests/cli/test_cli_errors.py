@@ -61,6 +61,7 @@ def _one_line_error(capsys, command: str) -> str:
         (["train", "--data", "d", "--row", "beacon", "--out", "r", "--steps", "2.5"], "expected an integer"),
         (["train", "--data", "d", "--row", "beacon", "--out", "r", "--eval-every", "-1"], "--eval-every: must be >= 0"),
         (["eval", "--checkpoint", "c.pt", "--out", "e", "--seed", "-1"], "--seed: must be >= 0"),
+        (["dagger", "--data", "d", "--row", "PTHB", "--out", "r", "--rounds", "0"], "--rounds: must be >= 1"),
         (["reproduce", "--domain", "stalk", "--out", "r", "--seed", "-1"], "--seed: must be >= 0"),
     ],
 )
