@@ -64,6 +64,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--max-steps", type=positive_int, default=None, help="cap the labelled episodes (default: the env's)"
     )
+    parser.add_argument(
+        "--max-labels-per-episode",
+        type=positive_int,
+        default=DEFAULTS.max_labels_per_episode,
+        help="aggregate each labelled episode's first M steps only (default: all of them)",
+    )
     parser.add_argument("--demonstrator", default=None, help="who labels (default: the one that recorded --data)")
     add_config_arguments(
         parser,
@@ -109,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
         seed=given.get("seed", TrainerConfig.seed),
         envs=args.envs,
         max_steps=args.max_steps,
+        max_labels_per_episode=args.max_labels_per_episode,
     )
     log = run_dagger(
         get_row(row_name),

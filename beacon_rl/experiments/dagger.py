@@ -5,7 +5,7 @@ never retried). The demonstrators are programs, so they can be asked what they w
 round r (1..R) rolls out the current policy on `episodes_per_round` fresh episodes, executing at each
 step the demonstrator's action with probability beta_r = beta * beta_decay^(r - 1), else the learner's
 (experts/labelling.py); the demonstrator labels every visited step; the labelled episodes are appended
-to the aggregated dataset, and the policy is fine-tuned on all of it for `steps_per_round` steps from
+to the aggregated dataset (with `max_labels_per_episode` M, each episode's first M steps only), and the policy is fine-tuned on all of it for `steps_per_round` steps from
 the previous round's weights (fine-tuning, not retraining: on two CPU cores a retrain per round would
 cost the whole BC budget R times).
 
@@ -22,6 +22,11 @@ episodes are in data/ once written (its manifest counts the rounds), its trainin
 round_r/latest.pt bit for bit (train_row), and a finished round is in dagger.json. The rollouts are
 seeded per round on a stream of their own (seeding.DAGGER_STREAM), never the test, validation or
 demonstration episodes, and keyed per episode like an evaluation, so a rerun labels the same steps.
+
+`max_labels_per_episode` M (off by default) keeps each labelled episode's first M steps, consecutive ones (the
+training windows, observation history and action chunk, read consecutive steps), to bound what one looping
+episode weighs against the demonstrations. On door PTHO (docs/results.md) M = 100 lost 43 and 14 points to no cap: the
+steps it cuts are the long episodes' recoveries.
 """
 
 from __future__ import annotations
@@ -73,9 +78,10 @@ class DaggerConfig:
     seed: int = 0
     envs: int = 50
     max_steps: int | None = None  # cap the labelled episodes at this many steps (None: the env's)
+    max_labels_per_episode: int | None = None  # keep each labelled episode's first M steps (None: all of them)
 
     def __post_init__(self):
-        for name in ("rounds", "episodes_per_round", "steps_per_round", "envs", "max_steps"):
+        for name in ("rounds", "episodes_per_round", "steps_per_round", "envs", "max_steps", "max_labels_per_episode"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise UserError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         for name in ("beta", "beta_decay"):
@@ -247,9 +253,12 @@ def run_dagger(
             )  # fmt: skip
             rollout = float(torch.cat([ep.get(("next", "metrics", "success"))[-1] for ep in episodes]).float().mean())
             aggregate = read_manifest(folder)["dagger"]
+            kept = [as_round(ep, r, dtypes)[: config.max_labels_per_episode] for ep in episodes]
             entry = {"round": r, "beta": beta, "policy": str(checkpoint), "demonstrator": demonstrator}
+            entry["max_labels_per_episode"] = config.max_labels_per_episode
+            entry["dropped_steps"] = sum(len(ep) for ep in episodes) - sum(len(ep) for ep in kept)
             info = {"dagger": {**aggregate, "rounds": [*aggregate.get("rounds", []), entry]}}
-            write_dataset(folder, [as_round(ep, r, dtypes) for ep in episodes], info, append=True)
+            write_dataset(folder, kept, info, append=True)
         t1 = time.perf_counter()
         state = read_checkpoint(checkpoint)
         overrides = fine_tune_overrides(state, config.steps_per_round, config.seed, dict(training or {}))

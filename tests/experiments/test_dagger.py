@@ -135,3 +135,29 @@ def test_command_errors_are_one_line(dagger_run, door_dataset, stalk_dataset, tm
     (tmp_path / "mine" / "notes.txt").write_text("x")
     assert cli.main([*base, "--out", str(tmp_path / "mine"), "--row", "PTHB"]) == 2
     assert "not a beacon_rl DAgger run" in capsys.readouterr().err
+
+
+def test_max_labels_per_episode_keeps_each_episodes_first_steps(dagger_run, door_dataset, tmp_path):
+    """M = 5 on round 1's 2 episodes of the uncapped run (the same round 0, seeds and rollouts): 2 x 5 steps stored,
+    each episode's first 5, the rest counted as dropped; dagger.json and the manifest record M, and a resume with
+    another M is refused."""
+    capped = dataclasses.replace(CONFIG, rounds=1, max_labels_per_episode=5)
+    log = run_dagger(ROW, door_dataset[0], tmp_path / "run", capped, training=TINY, progress=False)
+    steps, manifest = load_dataset(tmp_path / "run" / "data")
+    full = load_dataset(dagger_run[0] / "data")[0]
+    mine, theirs = steps["round"] == 1, full["round"] == 1
+    first = theirs & (full["step"] < 5)
+    assert (
+        int(mine.sum()) == 10 == int(first.sum()) == log["rounds"][0]["labels"] + log["rounds"][0]["demonstrated_steps"]
+    )
+    for key in ("action", "executed_action", "source"):
+        assert torch.equal(steps[key][mine], full[key][first])
+    entry = manifest["dagger"]["rounds"][0]
+    assert entry["max_labels_per_episode"] == 5 == log["max_labels_per_episode"]
+    assert entry["dropped_steps"] == int(theirs.sum()) - 10 > 0
+    with pytest.raises(UserError, match=r"other settings \(max_labels_per_episode: 5 -> 6\)"):
+        run_dagger(
+            ROW, door_dataset[0], tmp_path / "run", dataclasses.replace(capped, max_labels_per_episode=6), training=TINY
+        )
+    with pytest.raises(UserError, match="--max-labels-per-episode must be >= 1, got 0"):
+        DaggerConfig(max_labels_per_episode=0)
