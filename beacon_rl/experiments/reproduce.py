@@ -69,7 +69,7 @@ from beacon_rl.tasks import (
     record_next_keys,
     task_rows,
 )
-from beacon_rl.tasks.stats import entropy_trace, episode_outcomes, paired_difference, rate_with_interval
+from beacon_rl.tasks.stats import entropy_trace, episode_outcomes, mean_value, paired_difference, rate_with_interval
 from beacon_rl.tasks.tables import rows_table
 from beacon_rl.tasks.task import ENTROPY
 from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
@@ -655,8 +655,8 @@ def stalk_results(results: dict, out: Path, preset: Preset, seeds: list[int], ou
             "contacts": torch.stack([ep.get(("next", "contacts"))[-1, 0] for ep in episodes]),
         }
         results["ablation"][k] = {
-            "steps_mean": float(per_k[k]["steps"].double().mean()),
-            "contacts_mean": float(per_k[k]["contacts"].double().mean()),
+            "steps_mean": mean_value(per_k[k]["steps"]),
+            "contacts_mean": mean_value(per_k[k]["contacts"]),
             "episodes": len(episodes),
             "seeds": [
                 {"seed": s, "steps_mean": ev.metrics["steps_mean"], "contacts_mean": ev.metrics["contacts_mean"]}
@@ -667,7 +667,7 @@ def stalk_results(results: dict, out: Path, preset: Preset, seeds: list[int], ou
     billiard = outputs["billiard"]
     results["entropy"] = {
         "beacon_final_mean": results["rows_at_k1"]["beacon"]["entropy_final_mean"],
-        "billiard_final_mean": float(torch.stack([t[-1] for t in billiard]).double().mean()),
+        "billiard_final_mean": mean_value(torch.stack([t[-1] for t in billiard])),
     }
     curves = {"BEACON": beacon_traces, "billiard search": billiard}
     return {

@@ -34,7 +34,7 @@ from beacon_rl import experts
 from beacon_rl.envs.latched_door import LatchedDoorConfig, LatchedDoorEnv
 from beacon_rl.experts.teleop_keys import DOOR_KEYS
 from beacon_rl.tasks.row_spec import DemoSet, RowSpec
-from beacon_rl.tasks.stats import episode_outcomes, rate_with_interval
+from beacon_rl.tasks.stats import episode_outcomes, mean_steps, mean_value, rate_with_interval
 from beacon_rl.tasks.tables import figure_cell, rate_cell, seeds_cell
 from beacon_rl.tasks.task import ENTROPY, FONT_PX, Task, get_row
 from beacon_rl.transforms.categorical_belief import CategoricalBelief
@@ -118,10 +118,6 @@ METRIC_NAMES = (
 )
 
 
-def _mean(x: torch.Tensor) -> float:
-    return float(x.double().mean())
-
-
 def metrics(episodes: list, config=None) -> dict:
     """METRIC_NAMES over the episodes (experiments/evaluate.py says what they are; `config` unused)."""
     final = episode_outcomes(episodes).get("metrics")
@@ -130,10 +126,10 @@ def metrics(episodes: list, config=None) -> dict:
         "episodes": len(episodes),
         "success_rate": success,
         "success_ci95": success_ci,
-        "steps_mean": _mean(torch.tensor([ep.shape[0] for ep in episodes])),
-        "dtheta_H_mean": _mean(final.get("dtheta_H")),
-        "dtheta_L_mean": _mean(final.get("dtheta_L")),
-        "n_grasp_mean": _mean(final.get("n_grasp")),
+        "steps_mean": mean_steps(episodes),
+        "dtheta_H_mean": mean_value(final.get("dtheta_H")),
+        "dtheta_L_mean": mean_value(final.get("dtheta_L")),
+        "n_grasp_mean": mean_value(final.get("n_grasp")),
         "success_per_episode": final.get("success").reshape(-1).int().tolist(),
     }
 

@@ -25,7 +25,14 @@ from beacon_rl.experts.teleop_keys import STALK_KEYS
 from beacon_rl.files import UserError
 from beacon_rl.tasks.calibration import FAILURES, as_stalk_state, failure_classes
 from beacon_rl.tasks.row_spec import DemoSet, RowSpec
-from beacon_rl.tasks.stats import entropy_trace, episode_outcomes, rate_with_interval, running_mean_std
+from beacon_rl.tasks.stats import (
+    entropy_trace,
+    episode_outcomes,
+    mean_steps,
+    mean_value,
+    rate_with_interval,
+    running_mean_std,
+)
 from beacon_rl.tasks.tables import figure_cell, rate_cell, seeds_cell
 from beacon_rl.tasks.task import ENTROPY, Task, get_row
 from beacon_rl.transforms.contact_events import REPLAN_EVENT_KEY, ContactEvents  # the key: a task attribute
@@ -175,10 +182,6 @@ METRIC_NAMES = (
 FINAL_KEYS = (GAUSSIAN, GRIPPER, TRUTH)
 
 
-def _mean(x: torch.Tensor) -> float:
-    return float(x.double().mean())
-
-
 def metrics(episodes: list, config=None) -> dict:
     """METRIC_NAMES over the episodes (experiments/evaluate.py says what they are); `config` (default the
     domain's) gives the success thresholds the failure classes test the belief mean against."""
@@ -203,13 +206,13 @@ def metrics(episodes: list, config=None) -> dict:
         "success_ci95": success_ci,
         "insertion_rate": inserted,
         "insertion_ci95": inserted_ci,
-        "steps_mean": _mean(torch.tensor([ep.shape[0] for ep in episodes])),
-        "dist_cm_mean": _mean(outcome.get("dist_cm")),
-        "align_deg_mean": _mean(outcome.get("align_deg")),
-        "contacts_mean": _mean(final.get("contacts")),
+        "steps_mean": mean_steps(episodes),
+        "dist_cm_mean": mean_value(outcome.get("dist_cm")),
+        "align_deg_mean": mean_value(outcome.get("align_deg")),
+        "contacts_mean": mean_value(final.get("contacts")),
         "entropy_per_step": entropy_mean.tolist(),
-        "entropy_final_mean": _mean(final.get(ENTROPY)),
-        **{f"{name}_rate": _mean(classes[name]) for name in FAILURES},
+        "entropy_final_mean": mean_value(final.get(ENTROPY)),
+        **{f"{name}_rate": mean_value(classes[name]) for name in FAILURES},
         "success_per_episode": outcome.get("success").reshape(-1).int().tolist(),
     }
 

@@ -33,6 +33,16 @@ def wilson_interval(successes: int, trials: int, z: float = Z95) -> tuple[float,
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def mean_value(x: torch.Tensor) -> float:
+    """The mean as a Python float, summed in float64 (the tables' figures do not depend on the dtype)."""
+    return float(x.double().mean())
+
+
+def mean_steps(episodes: Sequence[TensorDictBase]) -> float:
+    """Mean episode length in env-steps (each episode a TensorDict of its steps)."""
+    return mean_value(torch.tensor([ep.shape[0] for ep in episodes]))
+
+
 def rate_with_interval(flags: torch.Tensor) -> tuple[float, list[float]]:
     """(rate, [lo, hi]) of a boolean tensor of per-episode outcomes, one entry per episode."""
     flags = flags.reshape(-1).bool()
