@@ -26,7 +26,8 @@ stages whose outputs it takes. A backend runs them: run_in_order, in turn in thi
 default), or ray_backend.RayBackend, as Ray tasks (`--backend ray`); both call these stage functions,
 so the files are the same. Every file a stage writes appears whole (datasets, checkpoints and JSON
 through a rename, GIFs and figures through `publish`), so a stage killed midway leaves nothing that
-looks finished, and its rerun resumes.
+looks finished, and its rerun resumes. The evaluations' outputs are kept in DIR/stages (stored_outputs,
+keyed by their settings and the checkpoint's bytes), so a rerun evaluates only what changed.
 
 Presets (`PRESETS`): "full" is the paper's protocol (50 demos per set, >= 100 eval episodes per
 row); "quick" is the short check (its run time: docs/benchmarks.md); "tiny" is the test's smoke run.
@@ -55,6 +56,7 @@ from beacon_rl.experiments.evaluate import (
     run_first_episodes,
     save_videos,
 )
+from beacon_rl.experiments.stored_outputs import describe, file_digest, stored_output
 from beacon_rl.experiments.training import RolloutSelection, train_row
 from beacon_rl.files import write_json
 from beacon_rl.tasks import (
@@ -547,6 +549,7 @@ class Stage:
     kwargs: dict
     log: Path
     inputs: dict = dataclasses.field(default_factory=dict)
+    stored: Path | None = None  # where its output is kept for a rerun (stored_outputs; None: it resumes itself)
 
     def needs(self) -> list[str]:
         """The stages whose outputs this one takes, in the order `run` takes them."""
@@ -557,7 +560,22 @@ class Stage:
         values, outputs = {}, iter(needed)
         for argument, names in self.inputs.items():
             values[argument] = next(outputs) if isinstance(names, str) else [next(outputs) for _ in names]
-        return self.fn(**self.kwargs, **values)
+        if self.stored is None:
+            return self.fn(**self.kwargs, **values)
+        return stored_output(self.stored, self.key(needed), lambda: self.fn(**self.kwargs, **values))
+
+    def key(self, needed: list) -> dict:
+        """What its output depends on: its settings, and the bytes of each file it takes (checkpoints)."""
+        settings = {k: describe(v) for k, v in self.kwargs.items() if k not in UNKEYED}
+        return {"stage": self.name, "settings": settings, "inputs": [_digest(v) for v in needed]}
+
+
+# stage arguments that do not change an output: where the reproduction is, its logger runs, progress bars
+UNKEYED = ("out", "loggers", "progress")
+
+
+def _digest(value):
+    return file_digest(value) if isinstance(value, Path) else None
 
 
 def reproduction_stages(
@@ -572,8 +590,9 @@ def reproduction_stages(
     seeds = training_seeds(preset, seed)
     logs = out / "logs"
 
-    def stage(stage_name, kind, fn, inputs=None, /, **kwargs):
-        return Stage(stage_name, kind, fn, kwargs, logs / f"{stage_name}.log", inputs or {})
+    def stage(stage_name, kind, fn, inputs=None, /, **kwargs):  # evaluations keep their outputs for a rerun
+        stored = out / "stages" / f"{stage_name}.pt" if kind == "eval" else None
+        return Stage(stage_name, kind, fn, kwargs, logs / f"{stage_name}.log", inputs or {}, stored)
 
     stages = [
         stage(f"demos_{name}", "demos", collect_demo_set, domain=domain, out=out, preset=preset, seed=seed,

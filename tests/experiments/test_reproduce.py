@@ -8,6 +8,7 @@ import pytest
 from beacon_rl.cli import build_parser
 from beacon_rl.cli.reproduce import preset_from_args
 from beacon_rl.data.dataset_store import read_manifest
+from beacon_rl.experiments import reproduce as reproduce_module
 from beacon_rl.experiments.reproduce import PRESETS, collect_demos, preset_rows, reproduce
 from beacon_rl.tasks import ROWS
 from beacon_rl.tasks.door import METRIC_NAMES as DOOR_METRICS
@@ -65,6 +66,19 @@ def test_tiny_reproduction_writes_every_row_and_the_schema(tmp_path, domain, see
         assert list(results) == ["domain", "test_k", "rows", "paired"]
         assert (tmp_path / "door_belief.png").stat().st_size > 0
     assert any((tmp_path / "videos").glob("*.gif"))
+
+
+@pytest.mark.slow
+def test_a_rerun_reads_every_evaluation_back(tmp_path, monkeypatch):
+    tiny = PRESETS["tiny"]
+    first = reproduce("door", tmp_path, tiny, seed=0, logger="none", progress=False)
+
+    def evaluated_again(*args, **kwargs):
+        raise AssertionError("a finished evaluation ran again")
+
+    monkeypatch.setattr(reproduce_module, "evaluate_policy", evaluated_again)
+    monkeypatch.setattr(reproduce_module, "run_first_episodes", evaluated_again)
+    assert reproduce("door", tmp_path, tiny, seed=0, logger="none", progress=False) == first
 
 
 def test_reproduce_options_are_checked(tmp_path):
