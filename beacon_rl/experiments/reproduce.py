@@ -7,7 +7,10 @@ Stages (each skipped or resumed when its output is already there, so an interrup
 2. training: every row of the domain's table, once per training seed (seed, seed + 1, ...), via
    training.train_row -> DIR/rows/ROW/seedS/train (resumed from latest.pt when present); the
    checkpoint evaluated is the one with the best closed-loop success on validation episodes
-   (training.RolloutSelection; seeded apart from the test episodes), or the last one;
+   (training.RolloutSelection; seeded apart from the test episodes), or the last one; with the preset's
+   dagger rounds, each seed of the task's dagger_rows then runs DAgger from that checkpoint
+   (dagger.run_dagger -> DIR/rows/ROW/seedS/dagger), its policy evaluated like the row's and entered
+   beside it (results.json: the row's "dagger");
 3. evaluation: every row and seed on the same seeded test episodes (evaluate.evaluate_policy) under each
    of the task's test protocols (Task.test_protocols; the stalk: k in [0, 1], and k = 1), with a few GIFs,
    and the row's demonstrator on those same episodes; stalk: the BEACON
@@ -37,6 +40,7 @@ Rows beyond the paper's table that only the full protocol runs (FULL_ONLY_ROWS) 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import shutil
 import time
@@ -48,6 +52,8 @@ import torch
 
 from beacon_rl.data.dataset_store import MANIFEST
 from beacon_rl.experiments.collect import collect
+from beacon_rl.experiments.dagger import LOG as DAGGER_LOG
+from beacon_rl.experiments.dagger import DaggerConfig, run_dagger
 from beacon_rl.experiments.evaluate import (
     Evaluation,
     checkpoint_filter,
@@ -57,7 +63,7 @@ from beacon_rl.experiments.evaluate import (
     save_videos,
 )
 from beacon_rl.experiments.stored_outputs import describe, file_digest, stored_output
-from beacon_rl.experiments.training import RolloutSelection, train_row
+from beacon_rl.experiments.training import SELECTION_LOG, RolloutSelection, train_row, validation_seed
 from beacon_rl.files import write_json
 from beacon_rl.tasks import (
     DEMO_SETS,
@@ -96,7 +102,8 @@ class Preset:
     seeds: training seeds per row; selection_episodes: validation episodes per candidate checkpoint
     (0: evaluate the last checkpoint), selection_candidates: how many; action_noise: the DART sigma of
     the demonstrations (collect.collect; None: the domain's default); skip_rows: rows of the domain this
-    preset leaves out (with the demonstration sets only they train on)."""
+    preset leaves out (with the demonstration sets only they train on); dagger: the DAgger rounds run from
+    each training seed of the task's dagger_rows (None: none; its seed is the training seed's)."""
 
     demos: int
     episodes: int
@@ -113,6 +120,7 @@ class Preset:
     selection_candidates: int = 3
     action_noise: float | None = None
     skip_rows: tuple[str, ...] = ()
+    dagger: DaggerConfig | None = None
 
     def training_overrides(self, row, seed: int) -> dict:
         """The row's training settings under this preset."""
@@ -127,7 +135,8 @@ PRESETS = {
     # >= 100 eval episodes per row (ablation: 100 per k). Evaluation samples
     # with DDIM-10 (the paper: DDPM-100, 10x the network calls; `beacon eval --sampler ddpm` runs it)
     # 3 training seeds; the checkpoint with the best success on 20 validation episodes of 3 candidates; the
-    # domains' default demonstration noise (tasks: ACTION_NOISE)
+    # domains' default demonstration noise (tasks: ACTION_NOISE); DAgger from the dagger rows' selected
+    # checkpoints: 2 rounds of 50 episodes, 750 fine-tune steps each (door PTHO: +18 points, docs/results.md)
     "full": Preset(
         demos=200,
         episodes=100,
@@ -136,6 +145,7 @@ PRESETS = {
         training={"steps": 3000, "sampler": "ddim"},
         seeds=3,
         selection_episodes=20,
+        dagger=DaggerConfig(rounds=2, episodes_per_round=50, steps_per_round=750),
     ),
     # the short check: 100 demos, 1500 steps at batch 128 with the default U-Net, 20 episodes, 200 particles,
     # DDIM-10; 1 seed, the last checkpoint (no validation rollouts)
@@ -163,6 +173,7 @@ PRESETS = {
         selection_episodes=2,
         selection_candidates=2,
         skip_rows=FULL_ONLY_ROWS,
+        dagger=DaggerConfig(rounds=1, episodes_per_round=2, steps_per_round=2, envs=2, max_steps=30),
     ),
 }
 
@@ -337,7 +348,46 @@ def results_markdown(domain: str, results: dict, preset_name: str) -> str:
                 f"| {pair.replace('_vs_', ' vs ')} | {protocol} | {100 * d['difference']:+.1f} | "
                 f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {d['only_first']} / {d['only_second']} | {d['mcnemar_p']:.3g} |"
             )
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + dagger_markdown(domain, results)) + "\n"
+
+
+def dagger_markdown(domain: str, results: dict) -> list[str]:
+    """results.md's DAgger table: each DAgger row against its behaviour cloning and its demonstrator, on the
+    same episodes, and what DAgger cost."""
+    entries = [
+        (name, protocol, m) for protocol in results if protocol.startswith("rows")
+        for name, m in results[protocol].items() if "dagger" in m
+    ]  # fmt: skip
+    if not entries:
+        return []
+    first = entries[0][2]["dagger"]
+    lines = [
+        "",
+        f"## DAgger ({first['rounds']} rounds of {first['episodes_per_round']} labelled episodes, "
+        f"{first['steps_per_round']} fine-tune steps each, from each seed's selected checkpoint)",
+        "",
+        "| row | protocol | BC SR % | DAgger SR % | DAgger by seed | Demo SR | DAgger / Demo | DAgger - BC (points) "
+        "| McNemar p | labels by seed | extra minutes by seed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, protocol, m in entries:
+        d, paired = m["dagger"], m["dagger"]["vs_bc"]
+        lo, hi = paired["difference_ci95"]
+        by_seed = [" / ".join(f"{e[key]:{f}}" for e in d["seeds"]) for key, f in (("labels", "d"), ("minutes", ".1f"))]
+        ratio = "-" if d["of_demonstrator"] is None else f"{d['of_demonstrator']:.2f}"
+        lines.append(
+            f"| {name} | {protocol} | {_rate(m)} | {_rate(d)} | "
+            f"{' / '.join(format(100 * e['success_rate'], '.0f') for e in d['seeds'])} | "
+            f"{100 * m['demonstrator_success_rate']:.0f} | {ratio} | "
+            f"{100 * paired['difference']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] | {paired['mcnemar_p']:.3g} | "
+            f"{by_seed[0]} | {by_seed[1]} |"
+        )
+    return lines
+
+
+def _rate(m: dict) -> str:
+    lo, hi = m["success_ci95"]
+    return f"{100 * m['success_rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] n={m['episodes']}"
 
 
 def stalk_markdown(results: dict) -> list[str]:
@@ -537,6 +587,81 @@ def row_stage(
     return result
 
 
+def dagger_rows(domain: str, preset: Preset) -> tuple[str, ...]:
+    """The rows of the domain this preset runs DAgger on (none without preset.dagger)."""
+    rows = preset_rows(domain, preset)
+    return tuple(n for n in get_task(domain).dagger_rows if n in rows) if preset.dagger is not None else ()
+
+
+def dagger_stage(
+    out: Path, name: str, training_seed: int, checkpoint: Path, demos: Path, preset: Preset, config, progress: bool,
+    device=None,
+) -> Path:  # fmt: skip
+    """preset.dagger's rounds from a (row, training seed)'s selected checkpoint, labelled by the row's
+    demonstrator, into DIR/rows/ROW/seedS/dagger (run_dagger: resumable per round); its last checkpoint on
+    the validation episodes the training's selection used (dagger/validation.json), which a shipped policy
+    is chosen by. Returns the last checkpoint."""
+    row = ROWS[name]
+    folder = out / "rows" / name / f"seed{training_seed}" / "dagger"
+    settings = dataclasses.replace(preset.dagger, seed=training_seed)
+    demonstrator = row_demonstrator(row, preset)
+    final = Path(run_dagger(row, demos, folder, settings, checkpoint, demonstrator=demonstrator, progress=progress,
+                            device=device)["final"])  # fmt: skip
+    if preset.selection_episodes and not (folder / "validation.json").exists():
+        ev = evaluate_policy(
+            row, load_policy(final, row=name, device=device), preset.selection_episodes,
+            validation_seed(training_seed), config, num_envs=min(preset.envs, preset.selection_episodes),
+            progress=progress, **checkpoint_filter(read_checkpoint(final)),
+        )  # fmt: skip
+        write_json(
+            folder / "validation.json", {"success_rate": ev.metrics["success_rate"], "episodes": len(ev.episodes)}
+        )
+    return final
+
+
+def dagger_entry(
+    out: Path, name: str, preset: Preset, seeds: list[int], evaluations: list, bc: dict, tag: str = ""
+) -> dict:
+    """The `dagger` entry of a row of results.json (also DIR/rows/ROW/dagger{tag}.json): the DAgger policies of
+    its seeds on the row's test episodes, pooled, against the row's own (`bc`) on the same episodes, with
+    what DAgger cost per seed (labels, minutes of rollouts and fine-tunes) and each seed's validation success
+    beside its behaviour-cloned checkpoint's (the selection's best candidate)."""
+    pooled = pooled_metrics(ROWS[name].domain, list(zip(seeds, evaluations)))
+    per_seed = []
+    for s, entry in zip(seeds, pooled["seeds"]):
+        seed_dir = out / "rows" / name / f"seed{s}"
+        log = _read_json(seed_dir / "dagger" / DAGGER_LOG)
+        validation = _read_json(seed_dir / "dagger" / "validation.json")
+        selection = _read_json(seed_dir / "train" / SELECTION_LOG)
+        per_seed.append({
+            **entry,
+            "labels": sum(r["labels"] for r in log["rounds"]),
+            "minutes": sum(r["rollout_minutes"] + r["train_minutes"] for r in log["rounds"]),
+            "validation_success_rate": validation.get("success_rate"),
+            "bc_validation_success_rate": max((c["success_rate"] for c in selection.get("candidates", [])), default=None),
+        })  # fmt: skip
+    result = {
+        "success_rate": pooled["success_rate"],
+        "success_ci95": pooled["success_ci95"],
+        "episodes": pooled["episodes"],
+        "seeds": per_seed,
+        "rounds": preset.dagger.rounds,
+        "episodes_per_round": preset.dagger.episodes_per_round,
+        "steps_per_round": preset.dagger.steps_per_round,
+        "labels": sum(e["labels"] for e in per_seed),
+        "minutes": sum(e["minutes"] for e in per_seed),
+        "of_demonstrator": pooled["success_rate"] / demo if (demo := bc["demonstrator_success_rate"]) else None,
+        "vs_bc": paired_difference(pooled["success_per_episode"], bc["success_per_episode"]),
+        "success_per_episode": pooled["success_per_episode"],
+    }
+    write_json(out / "rows" / name / f"dagger{tag}.json", result)
+    return result
+
+
+def _read_json(path: Path) -> dict:
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
 @dataclass(frozen=True)
 class Stage:
     """One unit of a reproduction: `fn(**kwargs, **inputs)`, where `inputs` maps an argument to the name of
@@ -632,9 +757,34 @@ def reproduction_stages(
             stages.append(
                 stage(f"row{tag}_{name}", "rows", row_stage, inputs, out=out, name=name, preset=preset, seeds=seeds, tag=tag)
             )  # fmt: skip
+        if name in dagger_rows(domain, preset):
+            stages += dagger_stages(stage, name, seeds, configs, seed, common)
     extras = PAPER_EXTRAS.get(domain)
     if extras is not None and extras.stages is not None:
         stages += extras.stages(stage, preset, seed, seeds, progress, device)
+    return stages
+
+
+def dagger_stages(stage: Callable, name: str, seeds: list[int], configs: dict, seed: int, common: dict) -> list[Stage]:
+    """A DAgger row's stages: each training seed's rounds from its selected checkpoint, their policies'
+    evaluations under each test protocol (on the row's test episodes), and the row's dagger entries."""
+    row, out, preset = ROWS[name], common["out"], common["preset"]
+    kept = {k: common[k] for k in ("out", "preset", "progress", "device")}
+    stages = [
+        stage(f"dagger_{name}_seed{s}", "train", dagger_stage,
+              {"checkpoint": f"train_{name}_seed{s}", "demos": f"demos_{row.demos}"},
+              name=name, training_seed=s, config=configs[""], **kept)
+        for s in seeds
+    ]  # fmt: skip
+    for tag, test_config in configs.items():
+        stages += [
+            stage(f"eval_dagger{tag}_{name}_seed{s}", "eval", evaluate_stage, {"checkpoint": f"dagger_{name}_seed{s}"},
+                  name=name, training_seed=s, seed=seed, showcase=0, config=test_config, tag=f"_dagger{tag}", **common)
+            for s in seeds
+        ]  # fmt: skip
+        inputs = {"evaluations": tuple(f"eval_dagger{tag}_{name}_seed{s}" for s in seeds), "bc": f"row{tag}_{name}"}
+        stages.append(stage(f"dagger{tag}_{name}", "rows", dagger_entry, inputs, out=out, name=name, preset=preset,
+                            seeds=seeds, tag=tag))  # fmt: skip
     return stages
 
 
@@ -738,7 +888,8 @@ def write_results(
     results = {"domain": domain, "test_k": get_task(domain).test_protocols[""]}
     rows = preset_rows(domain, preset)
     for tag in get_task(domain).test_protocols:
-        results[rows_key(tag)] = {name: outputs[f"row{tag}_{name}"] for name in rows}
+        dagger = {name: {"dagger": outputs[f"dagger{tag}_{name}"]} for name in dagger_rows(domain, preset)}
+        results[rows_key(tag)] = {name: {**outputs[f"row{tag}_{name}"], **dagger.get(name, {})} for name in rows}
     results["paired"] = {
         f"{a}_vs_{b}": {
             rows_key(tag): paired_difference(

@@ -259,4 +259,5 @@ TASK = Task(
     teleop_keys=DOOR_KEYS,
     showcase_row="PTHB",
     paired_rows=(("PTHB", "PTH"), ("PTHB", "P")),
+    dagger_rows=("PTHB", "PTHBO", "PTHO"),
 )

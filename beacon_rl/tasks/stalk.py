@@ -348,4 +348,5 @@ TASK = Task(
     showcase_row="beacon",
     test_protocols={"": TEST_K, "_k1": "1.0"},
     paired_rows=(("beacon", "belief_k1"), ("beacon", "init_estimate"), ("beacon", "beacon_paper_likelihood")),
+    dagger_rows=("beacon",),
 )

@@ -66,6 +66,7 @@ class Task:
     # main one, results.json's "rows"), and the (row, row) pairs compared on the same episodes ("paired")
     test_protocols: Mapping = field(default_factory=lambda: {"": None})
     paired_rows: tuple = ()
+    dagger_rows: tuple = ()  # the rows `beacon reproduce` also runs DAgger on (a preset with dagger rounds)
     teleop_view: Callable | None = None
     teleop_keys: tuple = ()
     showcase_row: str | None = None  # the row whose shipped policy `beacon demo` shows

@@ -87,11 +87,11 @@ def test_ray_backend_survives_a_killed_worker_writes_the_local_results_and_reuse
         assert (out / "results.md").read_text() == (tmp_path / "local" / "results.md").read_text()
         last_progress = [line for line in capsys.readouterr().out.splitlines() if line.startswith("[ray")][-1]
         assert last_progress.endswith(
-            "demos 2 done, 0 running, 0 pending | train 5 done, 0 running, 0 pending"
-            " | eval 7 done, 0 running, 0 pending | rows 5 done, 0 running, 0 pending"
-        )
+            "demos 2 done, 0 running, 0 pending | train 8 done, 0 running, 0 pending"
+            " | eval 10 done, 0 running, 0 pending | rows 8 done, 0 running, 0 pending"
+        )  # train: 5 rows and 3 DAgger runs; eval: theirs and 2 demonstrators; rows: 5 rows and 3 DAgger entries
         logs = {p.stem: p.read_text() for p in (out / "logs").glob("*.log")}
-        assert len(logs) == 2 + 5 + 7 + 5
+        assert len(logs) == 2 + 8 + 10 + 8
         assert all(
             [line for line in text.splitlines() if line.startswith("--- ")][-1].endswith(": done")
             for text in logs.values()

@@ -9,12 +9,14 @@ from beacon_rl.cli import build_parser
 from beacon_rl.cli.reproduce import preset_from_args
 from beacon_rl.data.dataset_store import read_manifest
 from beacon_rl.experiments import reproduce as reproduce_module
-from beacon_rl.experiments.reproduce import PRESETS, collect_demos, preset_rows, reproduce
+from beacon_rl.experiments.reproduce import PRESETS, collect_demos, dagger_rows, preset_rows, reproduce
 from beacon_rl.tasks import ROWS
 from beacon_rl.tasks.door import METRIC_NAMES as DOOR_METRICS
 from beacon_rl.tasks.stalk import METRIC_NAMES as STALK_METRICS
 
 DEMONSTRATOR_KEYS = ("demonstrator_success_rate", "demonstrator_success_ci95", "demonstrator_episodes")
+DAGGER_KEYS = ("success_rate", "success_ci95", "episodes", "seeds", "rounds", "episodes_per_round", "steps_per_round")
+DAGGER_KEYS += ("labels", "minutes", "of_demonstrator", "vs_bc", "success_per_episode")
 
 
 @pytest.mark.slow
@@ -25,9 +27,17 @@ def test_tiny_reproduction_writes_every_row_and_the_schema(tmp_path, domain, see
     results = json.loads((tmp_path / "results.json").read_text())
     rows, metric_keys = preset_rows(domain, tiny), (STALK_METRICS if domain == "stalk" else DOOR_METRICS)
     assert results["domain"] == domain and list(results["rows"]) == list(rows)
+    dagger = dagger_rows(domain, tiny)
+    assert dagger == (("beacon",) if domain == "stalk" else ("PTHB", "PTHBO", "PTHO"))
     for name in rows:
         m = results["rows"][name]
-        assert tuple(m) == (*metric_keys, "seeds", "demonstrator", *DEMONSTRATOR_KEYS)
+        assert tuple(m) == (
+            *metric_keys,
+            "seeds",
+            "demonstrator",
+            *DEMONSTRATOR_KEYS,
+            *(("dagger",) if name in dagger else ()),
+        )
         assert [e["seed"] for e in m["seeds"]] == list(range(tiny.seeds))
         assert m["episodes"] == sum(e["episodes"] for e in m["seeds"]) == tiny.seeds * tiny.episodes  # pooled
         pooled = sum(e["success_rate"] * e["episodes"] for e in m["seeds"]) / m["episodes"]
@@ -38,7 +48,19 @@ def test_tiny_reproduction_writes_every_row_and_the_schema(tmp_path, domain, see
             if ROWS[name].trained_as is None:
                 log = json.loads((tmp_path / "rows" / name / f"seed{s}" / "train" / "selection.json").read_text())
                 assert [c["step"] for c in log["candidates"]] == [1, 2]
+    for name in dagger:  # DAgger from each seed's selected checkpoint, on the row's test episodes
+        d = results["rows"][name]["dagger"]
+        assert tuple(d) == DAGGER_KEYS and d["rounds"] == tiny.dagger.rounds
+        assert d["episodes"] == tiny.seeds * tiny.episodes and d["vs_bc"]["episodes"] == d["episodes"]
+        assert [e["seed"] for e in d["seeds"]] == list(range(tiny.seeds)) and d["labels"] == sum(
+            e["labels"] for e in d["seeds"]
+        )
+        for e in d["seeds"]:
+            assert e["labels"] > 0 and e["minutes"] > 0 and e["validation_success_rate"] is not None
+            log = json.loads((tmp_path / "rows" / name / f"seed{e['seed']}" / "dagger" / "dagger.json").read_text())
+            assert log["checkpoint"].endswith("selected.pt") and len(log["rounds"]) == tiny.dagger.rounds
     table = (tmp_path / "results.md").read_text()
+    assert "## DAgger" in table
     for name in rows:
         assert ROWS[name].label in table and f"n={tiny.seeds * tiny.episodes}" in table
         assert f"({ROWS[name].paper['SR']})" in table  # the paper's figure beside ours
