@@ -465,7 +465,10 @@ def publish(path: Path, write: Callable[[Path], object]) -> Path:
 
 
 def publish_videos(row, episodes: list, folder: Path, config, progress: bool = True) -> list[Path]:
-    """save_videos through a partial folder of the row's own, each GIF renamed into `folder` when written."""
+    """save_videos through a partial folder of the row's own, each GIF renamed into `folder` when written.
+    Without episodes it touches nothing: another stage of the row (its DAgger evaluations) may be writing there."""
+    if not episodes:
+        return []
     partial = folder / f".{row.name}.partial"
     shutil.rmtree(partial, ignore_errors=True)  # left by a killed attempt
     paths = []
