@@ -1,7 +1,7 @@
 """`beacon export`: a shipped checkpoint (beacon_rl/pretrained/NAME.pt) written from a run's checkpoint.
 
 The file holds what evaluation needs (trainers.checkpoint.export_policy) and its provenance: the source
-path as given, its SHA-256, the step, how the run chose it (experiments.training.selection_rule) and
+path as given, its SHA-256, the step, how the run chose it (experiments.dagger.selection_rule: a DAgger run's, or training's) and
 the git commit of the code. The same source, name and commit give the same bytes: shipped files are
 exported, never edited.
 """
@@ -14,12 +14,13 @@ import re
 import subprocess
 from pathlib import Path
 
+from beacon_rl.experiments.dagger import selection_rule
 from beacon_rl.experiments.showcase import PRETRAINED
-from beacon_rl.experiments.training import selection_rule
 from beacon_rl.trainers.checkpoint import export_policy, read_checkpoint
 
 HELP = (
     "write a shipped checkpoint (evaluation-only, with its provenance) from a run's selected.pt / best.pt / latest.pt"
+    " or a DAgger run's last round_R/latest.pt"
 )
 
 

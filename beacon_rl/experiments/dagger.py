@@ -50,6 +50,7 @@ from beacon_rl.data.dataset_store import (
 )
 from beacon_rl.experiments.evaluate import checkpoint_filter, eval_env_factory, run_first_episodes
 from beacon_rl.experiments.training import POLICY_FIELDS, train_row
+from beacon_rl.experiments.training import selection_rule as training_selection_rule
 from beacon_rl.experts.action_noise import EXECUTED_ACTION, EXPERT_ACTION, as_labelled
 from beacon_rl.experts.labelling import DEMONSTRATED, DemonstratorLabels
 from beacon_rl.files import UserError, to_json, write_json
@@ -287,6 +288,30 @@ def run_dagger(
     log["final"] = str(checkpoint)
     write_json(log_path, log)
     return log
+
+
+def selection_rule(checkpoint: Path, state: dict) -> str:
+    """How a checkpoint was chosen, in words (a shipped file's provenance): a DAgger run's last round
+    (round_R/latest.pt beside OUT/dagger.json) by its rounds, labels and the checkpoint it started from, with
+    its validation success where a reproduction took it (OUT/validation.json); any other by training's rule."""
+    log_path = checkpoint.parent.parent / LOG
+    if not (checkpoint.parent.name.startswith("round_") and checkpoint.name == "latest.pt" and log_path.is_file()):
+        return training_selection_rule(checkpoint, state)
+    log = json.loads(log_path.read_text())
+    if log.get("final") != str(checkpoint) or not log["rounds"]:
+        raise UserError(f"{checkpoint} is not the last round of the DAgger run in {log_path.parent}")
+    start = Path(log["checkpoint"]) if log["checkpoint"] else checkpoint.parent.parent / "round_0" / "latest.pt"
+    started = training_selection_rule(start, read_checkpoint(start)) if start.is_file() else str(start)
+    labels = sum(r["labels"] for r in log["rounds"])
+    rule = (
+        f"the last of {len(log['rounds'])} DAgger rounds ({log['episodes_per_round']} episodes and "
+        f"{log['steps_per_round']} fine-tune steps each, {labels} labels) from: {started}"
+    )
+    validation = log_path.parent / "validation.json"
+    if validation.is_file():
+        v = json.loads(validation.read_text())
+        rule += f"; {v['success_rate']:.0%} success on {v['episodes']} validation episodes"
+    return rule
 
 
 def read_log(path: Path, settings: dict) -> dict:

@@ -72,6 +72,19 @@ def test_each_round_fine_tunes_the_previous_rounds_policy(dagger_run):
     ]
 
 
+def test_export_says_a_dagger_checkpoint_is_the_last_round_of_its_run(dagger_run, tmp_path):
+    out, log = dagger_run
+    assert cli.main(["export", log["final"], "--name", "dagger", "--dir", str(tmp_path)]) == 0
+    rule = read_checkpoint(tmp_path / "dagger.pt")["provenance"]["selection"]
+    labels = sum(r["labels"] for r in log["rounds"])
+    assert rule == (
+        f"the last of 2 DAgger rounds (2 episodes and 2 fine-tune steps each, {labels} labels) from: "
+        "the last step trained of a 2-step run"
+    )
+    with pytest.raises(UserError, match="is not the last round"):
+        dagger.selection_rule(out / "round_1" / "latest.pt", {})
+
+
 @pytest.mark.slow
 def test_a_resumed_run_continues_at_its_last_finished_round_bit_for_bit(dagger_run, door_dataset, tmp_path):
     out = tmp_path / "run"
