@@ -466,7 +466,8 @@ def publish(path: Path, write: Callable[[Path], object]) -> Path:
 
 def publish_videos(row, episodes: list, folder: Path, config, progress: bool = True) -> list[Path]:
     """save_videos through a partial folder of the row's own, each GIF renamed into `folder` when written.
-    Without episodes it touches nothing: another stage of the row (its DAgger evaluations) may be writing there."""
+    Without episodes it touches nothing: the row's other evaluations (its k = 1 and DAgger ones) run beside the
+    one that writes its GIFs."""
     if not episodes:
         return []
     partial = folder / f".{row.name}.partial"

@@ -9,7 +9,7 @@ from beacon_rl.cli import build_parser
 from beacon_rl.cli.reproduce import preset_from_args
 from beacon_rl.data.dataset_store import read_manifest
 from beacon_rl.experiments import reproduce as reproduce_module
-from beacon_rl.experiments.reproduce import PRESETS, collect_demos, dagger_rows, preset_rows, reproduce
+from beacon_rl.experiments.reproduce import PRESETS, collect_demos, dagger_rows, preset_rows, publish_videos, reproduce
 from beacon_rl.tasks import ROWS
 from beacon_rl.tasks.door import METRIC_NAMES as DOOR_METRICS
 from beacon_rl.tasks.stalk import METRIC_NAMES as STALK_METRICS
@@ -129,3 +129,11 @@ def test_the_stalk_demonstrator_option_records_the_belief_sets_only(tmp_path):
         "stalk_belief_k1": "belief_markov",
         "stalk_privileged": "privileged",
     }
+
+
+def test_an_evaluation_without_videos_leaves_the_rows_partial_gif_folder_alone(tmp_path):
+    writing = tmp_path / ".beacon.partial"  # the row's evaluation that draws its GIFs, running beside this one
+    writing.mkdir()
+    (writing / "beacon_episode0.gif").write_bytes(b"GIF89a")
+    assert publish_videos(ROWS["beacon"], [], tmp_path, config=None) == []
+    assert (writing / "beacon_episode0.gif").exists()
