@@ -67,6 +67,20 @@ def test_an_address_where_nothing_listens_is_a_one_line_error_before_any_work(tm
         check_reachable(f"127.0.0.1:{head.getsockname()[1]}")
 
 
+def _timeless(results: dict) -> dict:
+    """results.json without the DAgger entries' minutes (a wall time), which are checked to be there."""
+    results = json.loads(json.dumps(results))
+    for entry in (m["dagger"] for m in results["rows"].values() if "dagger" in m):
+        assert entry.pop("minutes") == sum(seed.pop("minutes") for seed in entry["seeds"]) > 0
+    return results
+
+
+def _timeless_table(markdown: str) -> str:
+    """results.md without the DAgger table's last column (its minutes)."""
+    head, dagger = markdown.split("## DAgger")
+    return head + "\n".join(line.rsplit("|", 2)[0] for line in dagger.splitlines())
+
+
 def _files(folder: Path) -> dict[str, int]:
     return {str(p.relative_to(folder)): p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()}
 
@@ -83,8 +97,10 @@ def test_ray_backend_survives_a_killed_worker_writes_the_local_results_and_reuse
         out = tmp_path / "ray"
         results = reproduce("door", out, tiny, preset_name="tiny", progress=False, backend=RayBackend(poll_s=1))
         assert marker.exists()  # a worker died mid-training
-        assert results == local == json.loads((out / "results.json").read_text())
-        assert (out / "results.md").read_text() == (tmp_path / "local" / "results.md").read_text()
+        assert results == json.loads((out / "results.json").read_text())
+        assert _timeless(results) == _timeless(local)  # the same but for how long DAgger took
+        ray_md, local_md = ((folder / "results.md").read_text() for folder in (out, tmp_path / "local"))
+        assert _timeless_table(ray_md) == _timeless_table(local_md)
         last_progress = [line for line in capsys.readouterr().out.splitlines() if line.startswith("[ray")][-1]
         assert last_progress.endswith(
             "demos 2 done, 0 running, 0 pending | train 8 done, 0 running, 0 pending"
@@ -107,7 +123,7 @@ def test_ray_backend_survives_a_killed_worker_writes_the_local_results_and_reuse
 
         done = {k: v for k, v in _files(out).items() if k.startswith("demos/") or "/train/" in k}
         rerun = reproduce("door", out, tiny, preset_name="tiny", progress=False, backend=RayBackend(poll_s=1))
-        assert rerun == local
+        assert rerun == results
         assert {k: v for k, v in _files(out).items() if k in done} == done  # demos and trainings reused, untouched
     finally:
         ray.shutdown()
