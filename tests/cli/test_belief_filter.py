@@ -26,7 +26,7 @@ def test_collect_records_the_filter_it_ran(tmp_path, belief_filter):
 
 
 def test_checkpoints_from_before_the_choice_run_the_paper_filter():
-    state = read_checkpoint(PRETRAINED / "beacon_stalk.pt")
+    state = read_checkpoint(PRETRAINED / "beacon_world_stalk.pt")
     assert "belief_filter" not in state["manifest"]
     assert checkpoint_filter(state)["belief_filter"] == "paper"
     paper = belief_transforms(16, belief_filter="paper")[0].filter
@@ -45,7 +45,7 @@ def test_eval_runs_the_checkpoints_filter_unless_told(tmp_path, monkeypatch):
         raise _Stop
 
     monkeypatch.setattr(eval_cli, "evaluate_policy", evaluate_policy)
-    base = ["eval", "--checkpoint", str(PRETRAINED / "beacon_stalk.pt"), "--episodes", "1", "--envs", "1"]
+    base = ["eval", "--checkpoint", str(PRETRAINED / "beacon_world_stalk.pt"), "--episodes", "1", "--envs", "1"]
     for extra, expected in (([], "paper"), (["--belief-filter", "calibrated"], "calibrated")):
         with pytest.raises(_Stop):
             cli.main(base + ["--out", str(tmp_path / expected)] + extra)
