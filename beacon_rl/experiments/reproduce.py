@@ -78,7 +78,7 @@ from beacon_rl.tasks import (
     task_rows,
 )
 from beacon_rl.tasks.stats import entropy_trace, episode_outcomes, mean_value, paired_difference, rate_with_interval
-from beacon_rl.tasks.tables import rows_table
+from beacon_rl.tasks.tables import interval_cell, rows_table
 from beacon_rl.tasks.task import ENTROPY
 from beacon_rl.trainers.checkpoint import load_policy, read_checkpoint
 from beacon_rl.trainers.loggers import finish, log_run, make_logger
@@ -376,18 +376,13 @@ def dagger_markdown(domain: str, results: dict) -> list[str]:
         by_seed = [" / ".join(f"{e[key]:{f}}" for e in d["seeds"]) for key, f in (("labels", "d"), ("minutes", ".1f"))]
         ratio = "-" if d["of_demonstrator"] is None else f"{d['of_demonstrator']:.2f}"
         lines.append(
-            f"| {name} | {protocol} | {_rate(m)} | {_rate(d)} | "
+            f"| {name} | {protocol} | {interval_cell(m)} | {interval_cell(d)} | "
             f"{' / '.join(format(100 * e['success_rate'], '.0f') for e in d['seeds'])} | "
             f"{100 * m['demonstrator_success_rate']:.0f} | {ratio} | "
             f"{100 * paired['difference']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] | {paired['mcnemar_p']:.3g} | "
             f"{by_seed[0]} | {by_seed[1]} |"
         )
     return lines
-
-
-def _rate(m: dict) -> str:
-    lo, hi = m["success_ci95"]
-    return f"{100 * m['success_rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] n={m['episodes']}"
 
 
 def stalk_markdown(results: dict) -> list[str]:

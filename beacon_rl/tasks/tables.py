@@ -9,9 +9,14 @@ def figure_cell(ours: float, paper, fmt: str = "{:.1f}") -> str:
     return f"{fmt.format(ours)} ({'-' if paper is None else paper})"
 
 
-def rate_cell(m: dict, rate: str, ci: str, paper) -> str:
+def interval_cell(m: dict, rate: str = "success_rate", ci: str = "success_ci95") -> str:
+    """A rate in %, its 95% interval and its trial count."""
     lo, hi = m[ci]
-    return f"{100 * m[rate]:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] n={m['episodes']} ({'-' if paper is None else paper})"
+    return f"{100 * m[rate]:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] n={m['episodes']}"
+
+
+def rate_cell(m: dict, rate: str, ci: str, paper) -> str:
+    return f"{interval_cell(m, rate, ci)} ({'-' if paper is None else paper})"
 
 
 def seeds_cell(m: dict) -> str:
