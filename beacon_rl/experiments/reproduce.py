@@ -622,9 +622,10 @@ def dagger_entry(
     out: Path, name: str, preset: Preset, seeds: list[int], evaluations: list, bc: dict, tag: str = ""
 ) -> dict:
     """The `dagger` entry of a row of results.json (also DIR/rows/ROW/dagger{tag}.json): the DAgger policies of
-    its seeds on the row's test episodes, pooled, against the row's own (`bc`) on the same episodes, with
-    what DAgger cost per seed (labels, minutes of rollouts and fine-tunes) and each seed's validation success
-    beside its behaviour-cloned checkpoint's (the selection's best candidate)."""
+    its seeds on the row's test episodes, pooled (the task's metrics, as in the row's own entry), against the
+    row's own (`bc`) on the same episodes, with what DAgger cost per seed (labels, minutes of rollouts and
+    fine-tunes) and each seed's validation success beside its behaviour-cloned checkpoint's (the selection's
+    best candidate)."""
     pooled = pooled_metrics(ROWS[name].domain, list(zip(seeds, evaluations)))
     per_seed = []
     for s, entry in zip(seeds, pooled["seeds"]):
@@ -640,9 +641,7 @@ def dagger_entry(
             "bc_validation_success_rate": max((c["success_rate"] for c in selection.get("candidates", [])), default=None),
         })  # fmt: skip
     result = {
-        "success_rate": pooled["success_rate"],
-        "success_ci95": pooled["success_ci95"],
-        "episodes": pooled["episodes"],
+        **{k: v for k, v in pooled.items() if k != "seeds"},  # the task's metrics, as the row's own entry has them
         "seeds": per_seed,
         "rounds": preset.dagger.rounds,
         "episodes_per_round": preset.dagger.episodes_per_round,
@@ -651,7 +650,6 @@ def dagger_entry(
         "minutes": sum(e["minutes"] for e in per_seed),
         "of_demonstrator": pooled["success_rate"] / demo if (demo := bc["demonstrator_success_rate"]) else None,
         "vs_bc": paired_difference(pooled["success_per_episode"], bc["success_per_episode"]),
-        "success_per_episode": pooled["success_per_episode"],
     }
     write_json(out / "rows" / name / f"dagger{tag}.json", result)
     return result

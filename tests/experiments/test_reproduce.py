@@ -15,8 +15,8 @@ from beacon_rl.tasks.door import METRIC_NAMES as DOOR_METRICS
 from beacon_rl.tasks.stalk import METRIC_NAMES as STALK_METRICS
 
 DEMONSTRATOR_KEYS = ("demonstrator_success_rate", "demonstrator_success_ci95", "demonstrator_episodes")
-DAGGER_KEYS = ("success_rate", "success_ci95", "episodes", "seeds", "rounds", "episodes_per_round", "steps_per_round")
-DAGGER_KEYS += ("labels", "minutes", "of_demonstrator", "vs_bc", "success_per_episode")
+DAGGER_KEYS = ("seeds", "rounds", "episodes_per_round", "steps_per_round", "labels", "minutes", "of_demonstrator")
+DAGGER_KEYS += ("vs_bc",)
 
 
 @pytest.mark.slow
@@ -50,7 +50,10 @@ def test_tiny_reproduction_writes_every_row_and_the_schema(tmp_path, domain, see
                 assert [c["step"] for c in log["candidates"]] == [1, 2]
     for name in dagger:  # DAgger from each seed's selected checkpoint, on the row's test episodes
         d = results["rows"][name]["dagger"]
-        assert tuple(d) == DAGGER_KEYS and d["rounds"] == tiny.dagger.rounds
+        bc_metrics = [
+            k for k in results["rows"][name] if not k.startswith("demonstrator") and k not in ("seeds", "dagger")
+        ]
+        assert list(d) == bc_metrics + list(DAGGER_KEYS) and d["rounds"] == tiny.dagger.rounds  # as a row, and more
         assert d["episodes"] == tiny.seeds * tiny.episodes and d["vs_bc"]["episodes"] == d["episodes"]
         assert [e["seed"] for e in d["seeds"]] == list(range(tiny.seeds)) and d["labels"] == sum(
             e["labels"] for e in d["seeds"]
