@@ -1,9 +1,9 @@
 """`beacon export`: a shipped checkpoint (beacon_rl/pretrained/NAME.pt) written from a run's checkpoint.
 
 The file holds what evaluation needs (trainers.checkpoint.export_policy) and its provenance: the source
-path as given, its SHA-256, the step, how the run chose it (experiments.dagger.selection_rule: a DAgger run's, or training's) and
-the git commit of the code. The same source, name and commit give the same bytes: shipped files are
-exported, never edited.
+path as given, its SHA-256, the step, how the run chose it (experiments.dagger.selection_rule: a DAgger
+run's, or training's) and the git commit of the code. The same source, name and commit give the same bytes:
+shipped files are exported, never edited.
 """
 
 from __future__ import annotations
